@@ -1,0 +1,105 @@
+"""The planner base class: one `nn.Module` that is trained by `methods.training.train` and plans at test time.
+
+A planner is a config dataclass plus a subclass of `Planner`, registered by id in `methods.registry`. Its
+normalisers are submodules, so they live in the state dict and are saved with the checkpoint. Everything a
+planner needs from the task comes in the `PlanningProblem`; it never imports `bench`.
+
+Subclasses implement:
+  * `fit_normalizers(data)`: fit the normalisers on the training episodes (called once, before training);
+  * `training_data(data, device)`: the in-memory training set (a tensor dict or a `WindowDataset`);
+  * `loss(batch) -> (loss, logs)`: the whole training objective (diffusion + dynamics / inverse dynamics ...);
+  * `plan(obs, goal, ...) -> Plan`: actions (and predicted states) for a batch of current observations.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import torch
+from torch import nn
+
+from methods.base import EpisodeBatch, Plan, PlanningProblem
+from methods.checkpoint import CheckpointMeta, latest_checkpoint, load_checkpoint
+from methods.training import TrainConfig, TrainResult, train
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Fields every planner shares; subclasses add their own. Defaults are the paper's appendix values."""
+
+    horizon: int = 32  # training horizon (the paper: 32)
+    dim: int = 32
+    dim_mults: tuple[int, ...] = (1, 2, 4, 8)
+    n_diffusion_steps: int = 20  # K
+    prediction_type: str = "sample"  # x0 prediction, as the paper does for DexHandDiff and the CFG baselines
+    beta_schedule: str = "squaredcos_cap_v2"
+    normalizer: str = "limits"
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+class Planner(nn.Module):
+    method_id: ClassVar[str] = ""
+    Config: ClassVar[type[PlannerConfig]] = PlannerConfig
+    predicts_states: ClassVar[bool] = True
+
+    def __init__(self, config: PlannerConfig, problem: PlanningProblem):
+        super().__init__()
+        if not isinstance(config, self.Config):
+            raise TypeError(f"{type(self).__name__} needs a {self.Config.__name__}, got {type(config).__name__}")
+        self.config = config
+        self.problem = problem
+
+    # ---- training -------------------------------------------------------------------------------------------
+    def fit_normalizers(self, data: EpisodeBatch) -> None:
+        raise NotImplementedError
+
+    def training_data(self, data: EpisodeBatch, device: torch.device | str = "cpu") -> Any:
+        raise NotImplementedError
+
+    def loss(self, batch: Any) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        raise NotImplementedError
+
+    def fit(
+        self,
+        data: EpisodeBatch,
+        train_config: TrainConfig,
+        run_dir: str | Path,
+        meta: CheckpointMeta,
+        device: torch.device | str = "cpu",
+        resume: bool = True,
+    ) -> TrainResult:
+        """Fit normalisers, then train every parameter with the shared loop (resumes from `run_dir`)."""
+        self.fit_normalizers(data)
+        self.to(device)
+        result = train(self, self.training_data(data, device), train_config, run_dir, meta, resume=resume)
+        if result.ema is not None:  # plan with the EMA weights, as Diffuser does
+            result.ema.copy_to(self)
+        return result
+
+    # ---- inference ------------------------------------------------------------------------------------------
+    def plan(
+        self,
+        obs: torch.Tensor,
+        goal: torch.Tensor,
+        *,
+        history: torch.Tensor | None = None,
+        sampler: str = "ddpm",
+        steps: int | None = None,
+        generator: torch.Generator | None = None,
+        horizon: int | None = None,
+    ) -> Plan:
+        raise NotImplementedError
+
+    # ---- persistence ----------------------------------------------------------------------------------------
+    def load_trained(self, run_dir: str | Path, meta: CheckpointMeta, use_ema: bool = True) -> int:
+        """Load the latest checkpoint of `run_dir` (EMA weights by default); returns its training step."""
+        path = latest_checkpoint(Path(run_dir))
+        if path is None:
+            raise FileNotFoundError(f"no checkpoint in {run_dir}")
+        ck = load_checkpoint(path, expected=meta, map_location=next(self.parameters()).device)
+        self.load_state_dict(ck.group("ema" if use_ema else "model"))
+        return ck.step
