@@ -1,0 +1,192 @@
+"""Training episodes of a task, as an `EpisodeBatch` (what `Planner.fit` takes).
+
+`training_episodes(task, source="auto", root=None, max_episodes=None)`:
+
+1. loads the task's training dataset (Adroit: `data_collection.adroit.load_adroit_dataset(task.train_data, source,
+   root)`, i.e. the local D4RL expert set, else the DAPG-regenerated one; block: the local
+   `dexbench/block-rotate-z/tqc-expert-v0`);
+2. keeps the episodes `task.episode_filter(ep)` accepts (the train side of half-side splits), at most
+   `max_episodes` of them (first ones, in dataset order);
+3. per episode: observations `(T+1, S)` (block: the flat `observation` entry), actions `(T, A)`, both float32,
+   and the goal vector of the goal the episode *pursued*: `data_task.goal_vector(data_task.goal_from_episode(ep))`
+   where `data_task` is the task the data was recorded for. Door and hammer data carry no per-episode goal and
+   their tasks' `from_episode` answer with the *task's* goal (door_open30 would label the open-90 demos "30 deg");
+   a planner conditioned on that would be trained on the test goal. So door data is labelled by `door_open90`
+   (1.5708 rad) and hammer data by `hammer_full` (depth 0.0816) for every door / hammer task (`DATA_TASKS`); pen,
+   relocate and block episodes carry their own goal.
+
+Identity (goes into the checkpoint key): `dataset_id` is the loaded dataset's id, plus `#<split name>` when a split
+filter applies and `[:N]` when `max_episodes` cuts it; `dataset_hash` is a sha256 of (the dataset's
+`metadata.json`, the size and sha256 of its `main_data.hdf5`, the selection). The file digest is computed once and
+cached in `<dataset>/data/.dexbench_digest.json` keyed by the file's size and mtime (recomputed when either
+changes; when the folder is read-only it is simply recomputed each time).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from methods.base import EpisodeBatch
+
+BLOCK_DATASET_HINT = ("the block expert set is built by the TQC+HER collector (data_collection.block, "
+                      "`python -m data_collection.block`)")
+DIGEST_CACHE = ".dexbench_digest.json"
+# The task whose goal space describes what the recorded episodes pursued (see the module docstring).
+DATA_TASKS = {"door": "door_open90", "hammer": "hammer_full"}
+
+
+def data_task(task):
+    """The task whose goals label the training episodes of `task` (itself unless in DATA_TASKS)."""
+    from bench.tasks import get_task
+
+    name = DATA_TASKS.get(task.train_data)
+    return get_task(name) if name is not None else task
+
+
+class DataError(RuntimeError):
+    """A user-facing dataset problem: missing, empty after filtering, or of the wrong shape."""
+
+
+# ---------------------------------------------------------------------------------------------------------------
+def _file_digest(path: Path) -> str:
+    st = path.stat()
+    cache = path.parent / DIGEST_CACHE
+    key = {"file": path.name, "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+    try:
+        cached = json.loads(cache.read_text())
+        if {k: cached.get(k) for k in key} == key and isinstance(cached.get("sha256"), str):
+            return cached["sha256"]
+    except (OSError, ValueError):
+        pass
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    digest = h.hexdigest()
+    try:
+        tmp = cache.with_name(cache.name + f".tmp{os.getpid()}")
+        tmp.write_text(json.dumps({**key, "sha256": digest}))
+        os.replace(tmp, cache)
+    except OSError:
+        pass
+    return digest
+
+
+def dataset_digest(data_dir: str | os.PathLike, selection: str = "") -> str:
+    """sha256 over metadata.json, main_data.hdf5 (size + content digest) and `selection` (16 hex digits)."""
+    data_dir = Path(data_dir)
+    main = data_dir / "main_data.hdf5"
+    h = hashlib.sha256()
+    meta = data_dir / "metadata.json"
+    if meta.is_file():
+        h.update(meta.read_bytes())
+    if main.is_file():
+        h.update(f"{main.stat().st_size}:{_file_digest(main)}".encode())
+    h.update(selection.encode())
+    return h.hexdigest()[:16]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+def _load_dataset(task, source: str, root):
+    from data_collection import minari_io
+
+    if task.train_data == "block":
+        if source not in ("auto", "local", "dapg"):
+            raise DataError(f"{task.id}: data source {source!r} does not exist for block; use auto")
+        if not minari_io.local_exists(task.dataset_id, root):
+            raise DataError(f"{task.id}: dataset {task.dataset_id} is not in {minari_io.resolve_root(root)}; "
+                            f"{BLOCK_DATASET_HINT}")
+        return minari_io.load_local(task.dataset_id, root)
+    from data_collection.adroit import load_adroit_dataset
+    from data_collection.minari_io import DatasetError
+
+    try:
+        return load_adroit_dataset(task.train_data, source=source, root=root)
+    except DatasetError as e:
+        msg = str(e)
+        if root is not None and "--out" not in msg and "build it with" in msg:
+            msg = msg.rstrip("`") + f" --out {minari_io.resolve_root(root)}`"
+        raise DataError(f"{task.id}: {msg}") from None
+
+
+def _expected_action_dim(task) -> int:
+    from bench.problem import planning_problem
+
+    return planning_problem(task).action_dim
+
+
+def training_episodes(task, source: str = "auto", root=None, max_episodes: int | None = None) -> EpisodeBatch:
+    """The task's training episodes (filtered, physical units, float32); see the module docstring."""
+    if isinstance(task, str):
+        from bench.tasks import get_task
+
+        task = get_task(task)
+    if max_episodes is not None and max_episodes <= 0:
+        raise DataError(f"max_episodes must be positive (got {max_episodes})")
+    ds = _load_dataset(task, source, root)
+    dataset_id = ds.spec.dataset_id
+    obs_dim = task.layout.obs_dim
+    act_dim = _expected_action_dim(task)
+    key = task.layout.obs_key
+    labeller = data_task(task)
+
+    observations, actions, goals = [], [], []
+    n_total = ds.total_episodes
+    for i in range(n_total):
+        ep = ds[i]
+        if not task.episode_filter(ep):
+            continue
+        obs = ep.observations
+        if isinstance(obs, dict):
+            if key is None or key not in obs:
+                raise DataError(f"{task.id}: dataset {dataset_id} has dict observations "
+                                f"({', '.join(obs)}), the task expects a flat vector")
+            obs = obs[key]
+        elif key is not None:
+            raise DataError(f"{task.id}: dataset {dataset_id} has flat observations, the task expects a dict "
+                            f"with {key!r}")
+        obs = np.asarray(obs, dtype=np.float32)
+        act = np.asarray(ep.actions, dtype=np.float32)
+        if obs.ndim != 2 or obs.shape[1] != obs_dim:
+            raise DataError(f"{task.id}: dataset {dataset_id} episode {i} has observations of shape "
+                            f"{tuple(obs.shape)}, expected (T+1, {obs_dim}) for {task.env_id}")
+        if act.ndim != 2 or act.shape[1] != act_dim:
+            raise DataError(f"{task.id}: dataset {dataset_id} episode {i} has actions of shape "
+                            f"{tuple(act.shape)}, expected (T, {act_dim}) for {task.env_id}")
+        observations.append(obs)
+        actions.append(act)
+        goals.append(np.asarray(labeller.goal_vector(labeller.goal_from_episode(ep)), dtype=np.float32))
+        if max_episodes is not None and len(observations) >= max_episodes:
+            break
+    if not observations:
+        why = (f" after the {task.split.name} filter (train side: {task.split.train_side})"
+               if task.split is not None else "")
+        raise DataError(f"{task.id}: no training episodes in {dataset_id} ({n_total} episodes){why}")
+
+    selection = ""
+    if task.split is not None:
+        selection += f"#{task.split.name}"
+    if max_episodes is not None:
+        selection += f"[:{max_episodes}]"
+    data_dir = Path(ds.storage.data_path)
+    return EpisodeBatch(
+        observations=observations,
+        actions=actions,
+        goals=goals,
+        dataset_id=dataset_id + selection,
+        dataset_hash=dataset_digest(data_dir, selection),
+    )
+
+
+def state_scale(data: EpisodeBatch, floor: float = 1e-3) -> np.ndarray:
+    """Per-dimension std of the training observations, floored (constant dims get 1): the ghost-L2 normaliser."""
+    rows = np.concatenate(data.observations, axis=0).astype(np.float64)
+    std = rows.std(axis=0)
+    return np.where(std < floor, 1.0, std)
+
+
+__all__ = ["DATA_TASKS", "DataError", "data_task", "dataset_digest", "state_scale", "training_episodes"]

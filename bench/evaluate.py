@@ -1,0 +1,297 @@
+"""Receding-horizon evaluation of a planner on a task's test goals (protocol: docs/protocol.md).
+
+* `tries x seeds` episodes; episode seed `episode_seed(try, seed_index)` (recorded), which seeds the env reset and
+  hence the test goal (`TaskEnv`: `goal_rng(seed)`, test side of a half split).
+* The `seeds` episodes of one try run as a batch of envs in lock-step (same length, same replanning schedule): at
+  each replanning step ONE batched `planner.plan(obs (B,S), goal (B,G), ...)` call plans for all of them; each env
+  then executes the first `replan_every` actions of its plan (fewer if the plan is shorter or the episode ends).
+* The torch generator of a try is seeded from `generator_seed(try, seeds)`, so a run is reproducible for the same
+  (planner, try, number of seeds, sampler, device).
+* Ghost-state L2: for every plan with states, at each executed step k >= 1 the distance
+  `|| (states[:, k] - s_k) / scale ||_2` between the predicted state and the state the simulator reached after the
+  first k executed actions, with `scale` the per-dimension std of the training observations (floored; constant
+  dims 1); averaged over the executed steps of a plan, then over an episode's plans.
+* Timing: `plan_ms` is the wall time of each batched plan call (for the whole batch); `control_hz` is measured on
+  separate batch-1 episode(s): executed actions per wall second, planning and env stepping included, after one
+  untimed warm-up plan call.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+EVAL_SEED_BASE = {"test": 1_000_000, "tune": 2_000_000}  # far from data seeds (episode i of a dataset: seed i)
+SEEDS_PER_TRY = 1000  # seed_index < SEEDS_PER_TRY
+TIMING_SEED_OFFSET = 999  # the batch-1 timing episode of try t uses seed_index 999 (never a scored episode)
+
+
+@dataclass(frozen=True)
+class Horizons:
+    plan_horizon: int  # length of the plan requested from the planner
+    replan_every: int  # actions executed before replanning (receding horizon)
+
+
+# Per-env inference horizons (docs/protocol.md, "Horizons"). The paper: inference T = 8 for door/block, 32 for
+# hammer/pen; receding horizon 8 for all tasks except door (32), which cannot both hold for the door. We follow the
+# Implementation Details (the setting of the result tables): the door plans 8 and executes 8; the efficiency
+# table's door setting is `--plan-horizon 32 --replan-every 32`. Relocate (not stated) plans 32 like hammer.
+TASK_HORIZONS: dict[str, Horizons] = {
+    "door": Horizons(8, 8),
+    "block": Horizons(8, 8),
+    "pen": Horizons(32, 8),
+    "hammer": Horizons(32, 8),
+    "relocate": Horizons(32, 8),
+}
+
+
+def horizons_for(task, train_horizon: int | None = None, plan_horizon: int | None = None,
+                 replan_every: int | None = None) -> Horizons:
+    """The task's horizons, with explicit overrides, capped at the training horizon (and replan <= plan)."""
+    from bench.problem import env_family
+
+    base = TASK_HORIZONS[env_family(task)]
+    ph = int(plan_horizon or base.plan_horizon)
+    if train_horizon is not None:
+        ph = min(ph, int(train_horizon))
+    re = int(replan_every or base.replan_every)
+    if ph <= 0 or re <= 0:
+        raise ValueError(f"plan horizon and replan period must be positive (got {ph}, {re})")
+    return Horizons(ph, min(re, ph))
+
+
+def episode_seed(try_idx: int, seed_idx: int, split: str = "test") -> int:
+    if not 0 <= seed_idx < SEEDS_PER_TRY:
+        raise ValueError(f"seed index must be in [0, {SEEDS_PER_TRY})")
+    return EVAL_SEED_BASE[split] + SEEDS_PER_TRY * int(try_idx) + int(seed_idx)
+
+
+def generator_seed(try_idx: int, n_seeds: int, split: str = "test") -> int:
+    return episode_seed(try_idx, 0, split) * 1009 + int(n_seeds)
+
+
+@dataclass
+class EvalConfig:
+    tries: int = 3
+    seeds: int = 10
+    sampler: str = "ddpm"
+    steps: int | None = None
+    plan_horizon: int = 8
+    replan_every: int = 8
+    max_episode_steps: int | None = None
+    split: str = "test"  # "test": the reported goals; "tune": held-out goals for tuning (e.g. guidance scales)
+    device: str = "cpu"
+    timing_episodes: int = 1
+    rule: str | None = None
+
+    def __post_init__(self):
+        for name in ("tries", "seeds", "plan_horizon", "replan_every"):
+            if int(getattr(self, name)) <= 0:
+                raise ValueError(f"{name} must be positive (got {getattr(self, name)})")
+        if self.steps is not None and self.steps <= 0:
+            raise ValueError(f"steps must be positive (got {self.steps})")
+        if self.seeds > SEEDS_PER_TRY - 1:
+            raise ValueError(f"at most {SEEDS_PER_TRY - 1} seeds per try")
+        if self.split not in EVAL_SEED_BASE:
+            raise ValueError(f"split must be one of {', '.join(EVAL_SEED_BASE)}")
+
+
+@dataclass
+class BatchResult:
+    records: list[dict]
+    plan_calls: int
+    plan_ms: list[float]
+    wall_s: float
+    env_steps: int
+
+
+def _state(task, obs) -> np.ndarray:
+    key = task.layout.obs_key
+    return np.asarray(obs[key] if key is not None else obs, dtype=np.float32)
+
+
+def _call_plan(planner, obs, goal, history, cfg: EvalConfig, generator):
+    # Planners with guidance need gradients inside plan(); they manage grad mode themselves.
+    return planner.plan(obs, goal, history=history, sampler=cfg.sampler, steps=cfg.steps, generator=generator,
+                        horizon=cfg.plan_horizon)
+
+
+def run_batch(planner, task, seeds: list[int], cfg: EvalConfig, *, scale: np.ndarray | None = None,
+              generator: torch.Generator | None = None, meta: dict | None = None) -> BatchResult:
+    """Run one episode per seed in lock-step, one batched plan call per replanning step; per-episode records."""
+    device = torch.device(cfg.device)
+    kw = {} if cfg.max_episode_steps is None else {"max_episode_steps": int(cfg.max_episode_steps)}
+    envs = [task.make_env(rule=cfg.rule, **kw) for _ in seeds]
+    try:
+        B = len(seeds)
+        obs_list, goal_vecs = [], []
+        for env, s in zip(envs, seeds):
+            o, info = env.reset(seed=int(s))
+            obs_list.append(_state(task, o))
+            goal_vecs.append(task.goal_vector(info["goal"]).astype(np.float32))
+        cur = np.stack(obs_list)
+        goal_t = torch.as_tensor(np.stack(goal_vecs), device=device)
+        history = [cur.copy()]
+        scale_t = None if scale is None else np.asarray(scale, dtype=np.float64)
+        done = np.zeros(B, dtype=bool)
+        steps = np.zeros(B, dtype=int)
+        returns = np.zeros(B)
+        successes = [False] * B
+        ghost_per_ep: list[list[float]] = [[] for _ in range(B)]
+        plan_ms: list[float] = []
+        plan_calls = 0
+        t0 = time.perf_counter()
+        while not done.all():
+            obs_t = torch.as_tensor(cur, device=device)
+            hist_t = torch.as_tensor(np.stack(history, axis=1), device=device)
+            tp = time.perf_counter()
+            plan = _call_plan(planner, obs_t, goal_t, hist_t, cfg, generator)
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            plan_ms.append((time.perf_counter() - tp) * 1000.0)
+            plan_calls += 1
+            actions = plan.actions.detach().to("cpu", torch.float64).numpy()
+            if actions.shape[0] != B or actions.ndim != 3:
+                raise RuntimeError(f"planner returned actions of shape {tuple(actions.shape)} for a batch of {B}")
+            pred = None if plan.states is None else plan.states.detach().to("cpu", torch.float64).numpy()
+            n_exec = min(cfg.replan_every, actions.shape[1])
+            reached: list[list[np.ndarray]] = [[] for _ in range(B)]
+            for k in range(n_exec):
+                for b, env in enumerate(envs):
+                    if done[b]:
+                        continue
+                    o, r, term, trunc, info = env.step(actions[b, k])
+                    s = _state(task, o)
+                    cur[b] = s
+                    reached[b].append(s.astype(np.float64))
+                    steps[b] += 1
+                    returns[b] += float(r)
+                    if term or trunc:
+                        done[b] = True
+                        successes[b] = bool(info.get("task_success", env.episode_success()))
+                history.append(cur.copy())
+                if done.all():
+                    break
+            if pred is not None:
+                for b in range(B):
+                    n = min(len(reached[b]), pred.shape[1] - 1)
+                    if n <= 0:
+                        continue
+                    diff = pred[b, 1: n + 1] - np.stack(reached[b][:n])
+                    if scale_t is not None:
+                        diff = diff / scale_t
+                    ghost_per_ep[b].append(float(np.linalg.norm(diff, axis=-1).mean()))
+        wall = time.perf_counter() - t0
+    finally:
+        for env in envs:
+            env.close()
+    meta = meta or {}
+    records = []
+    for b, s in enumerate(seeds):
+        g = ghost_per_ep[b]
+        records.append({
+            **meta,
+            "seed": int(s),
+            "success": bool(successes[b]),
+            "steps": int(steps[b]),
+            "return": float(returns[b]),
+            "plan_count": plan_calls,
+            "plan_ms_mean": float(np.mean(plan_ms)) if plan_ms else None,
+            "plan_ms": [round(x, 3) for x in plan_ms],
+            "ghost_l2": float(np.mean(g)) if g else None,
+            "goal": [float(x) for x in goal_vecs[b]],
+        })
+    return BatchResult(records, plan_calls, plan_ms, wall, int(steps.sum()))
+
+
+def measure_control_frequency(planner, task, cfg: EvalConfig, try_idx: int = 0) -> dict:
+    """Batch-1 episode(s): executed actions per wall second (planning + env stepping), after a warm-up plan."""
+    device = torch.device(cfg.device)
+    out = []
+    for i in range(cfg.timing_episodes):
+        seed = episode_seed(try_idx + i, TIMING_SEED_OFFSET, cfg.split)
+        gen = torch.Generator(device=device).manual_seed(seed)
+        env = task.make_env(rule=cfg.rule)
+        o, info = env.reset(seed=seed)
+        env.close()
+        obs_t = torch.as_tensor(_state(task, o)[None], device=device)
+        goal_t = torch.as_tensor(task.goal_vector(info["goal"]).astype(np.float32)[None], device=device)
+        _call_plan(planner, obs_t, goal_t, obs_t[:, None], cfg, gen)  # warm-up, untimed
+        res = run_batch(planner, task, [seed], cfg, generator=gen)
+        out.append({"seed": seed, "steps": res.env_steps, "wall_s": res.wall_s, "plans": res.plan_calls,
+                    "plan_ms_mean": float(np.mean(res.plan_ms)),
+                    "control_hz": res.env_steps / res.wall_s if res.wall_s > 0 else math.inf,
+                    "plan_hz": res.plan_calls / res.wall_s if res.wall_s > 0 else math.inf})
+    if not out:
+        return {}
+    return {
+        "episodes": out,
+        "control_hz": float(np.mean([o["control_hz"] for o in out])),
+        "plan_hz": float(np.mean([o["plan_hz"] for o in out])),
+        "plan_ms_batch1": float(np.mean([o["plan_ms_mean"] for o in out])),
+    }
+
+
+@dataclass
+class EvalResult:
+    records: list[dict]
+    per_try: list[dict]
+    summary: dict
+    timing: dict = field(default_factory=dict)
+    config: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def evaluate(planner, task, cfg: EvalConfig, *, scale: np.ndarray | None = None, method_id: str = "",
+             progress=None) -> EvalResult:
+    """The full protocol: `cfg.tries` batches of `cfg.seeds` lock-step episodes, then the batch-1 timing run."""
+    was_training = planner.training
+    planner.eval()
+    try:
+        records, per_try = [], []
+        device = torch.device(cfg.device)
+        for t in range(cfg.tries):
+            seeds = [episode_seed(t, i, cfg.split) for i in range(cfg.seeds)]
+            gseed = generator_seed(t, cfg.seeds, cfg.split)
+            gen = torch.Generator(device=device).manual_seed(gseed)
+            meta = {"task": task.id, "method": method_id, "try": t}
+            res = run_batch(planner, task, seeds, cfg, scale=scale, generator=gen, meta=meta)
+            for i, r in enumerate(res.records):
+                r["seed_index"] = i
+                r["generator_seed"] = gseed
+            records.extend(res.records)
+            rate = float(np.mean([r["success"] for r in res.records]))
+            per_try.append({"try": t, "success_rate": rate, "plan_calls": res.plan_calls,
+                            "plan_ms_mean": float(np.mean(res.plan_ms)), "wall_s": res.wall_s,
+                            "env_steps_per_s": res.env_steps / res.wall_s if res.wall_s > 0 else None,
+                            "generator_seed": gseed})
+            if progress is not None:
+                progress(f"try {t}: success {rate:.2f} ({res.plan_calls} plan calls, {res.wall_s:.1f} s)")
+        timing = measure_control_frequency(planner, task, cfg) if cfg.timing_episodes > 0 else {}
+    finally:
+        planner.train(was_training)
+    rates = np.array([p["success_rate"] for p in per_try])
+    ghosts = [r["ghost_l2"] for r in records if r["ghost_l2"] is not None]
+    summary = {
+        "episodes": len(records),
+        "success_mean": float(rates.mean()),
+        "success_std": float(rates.std(ddof=0)),  # population std across tries
+        "success_per_try": rates.tolist(),
+        "ghost_l2": float(np.mean(ghosts)) if ghosts else None,
+        "plan_ms_mean": float(np.mean([p["plan_ms_mean"] for p in per_try])),
+        "control_hz": timing.get("control_hz"),
+        "plan_hz": timing.get("plan_hz"),
+        "plan_ms_batch1": timing.get("plan_ms_batch1"),
+    }
+    return EvalResult(records, per_try, summary, timing, dataclasses.asdict(cfg))
+
+
+__all__ = ["EVAL_SEED_BASE", "EvalConfig", "EvalResult", "Horizons", "TASK_HORIZONS", "episode_seed", "evaluate",
+           "generator_seed", "horizons_for", "measure_control_frequency", "run_batch"]

@@ -1,0 +1,102 @@
+"""Named run presets: training config + planner config overrides + protocol settings.
+
+| preset | model (dim, dim_mults) | train horizon | K | train steps | batch | tries x seeds | episodes |
+|---|---|---|---|---|---|---|---|
+| smoke | 8, (1, 2) | 8 | 5 | 20 | 32 | 1 x 2 | `max_episode_steps` 24 (3 plans) |
+| quick | 16, (1, 2, 4) | 32 | 20 | 2000 | 64 | 1 x 5 | full length |
+| paper | 32, (1, 2, 4, 8) | 32 | 20 | 500 000 | 256 | 3 x 10 | full length |
+
+`smoke` checks the mechanics only (well under a minute per method on a door task, 2 CPU cores); `quick` is a
+sanity run of minutes on this CPU (2000 Adam steps of a 2x narrower U-Net, about 8 steps/s on
+2 cores for Diffuser on the door: ~4 min training); `paper` is the appendix
+(Adam 2e-4, batch 256, 5e5 steps, K = 20, train horizon 32, 3 tries x 10 seeds).
+The planning horizon and replanning period are per task (`bench.evaluate.TASK_HORIZONS`), capped at the preset's
+training horizon (a smoke model trained on 8-step windows plans 8 steps).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from methods.training import RESUMABLE_CHANGES, TrainConfig
+
+
+class UnknownPresetError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class Protocol:
+    tries: int = 3
+    seeds: int = 10
+    max_episode_steps: int | None = None  # None: the task's own episode length
+    sampler: str = "ddpm"
+    steps: int | None = None  # denoising steps at inference (None: the planner's K)
+    timing_episodes: int = 1  # batch-1 episodes run to measure the control frequency (0: skip)
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    description: str
+    train: TrainConfig
+    planner: dict[str, Any] = field(default_factory=dict)  # build_planner overrides
+    protocol: Protocol = Protocol()
+
+    def key(self) -> dict:
+        """What identifies the trained model of this preset (goes into the checkpoint key): the name and the
+        training config minus the fields a resumed run may change (so raising `steps` continues training)."""
+        train = {k: v for k, v in dataclasses.asdict(self.train).items() if k not in RESUMABLE_CHANGES}
+        return {"name": self.name, "train": train}
+
+    def with_protocol(self, **changes) -> "Preset":
+        changes = {k: v for k, v in changes.items() if v is not None}
+        return dataclasses.replace(self, protocol=dataclasses.replace(self.protocol, **changes))
+
+    def as_dict(self) -> dict:
+        return {"name": self.name, "description": self.description, "train": dataclasses.asdict(self.train),
+                "planner": dict(self.planner), "protocol": dataclasses.asdict(self.protocol)}
+
+
+PRESETS: dict[str, Preset] = {
+    "smoke": Preset(
+        name="smoke",
+        description="mechanics check: tiny U-Net, 20 training steps, 1 try x 2 seeds, 24-step episodes",
+        train=TrainConfig(steps=20, batch_size=32, lr=2e-4, ema_start_step=0, ema_update_every=1,
+                          log_every=10, checkpoint_every=20, keep_checkpoints=1, seed=0, progress=False),
+        planner={"dim": 8, "dim_mults": (1, 2), "horizon": 8, "n_diffusion_steps": 5},
+        protocol=Protocol(tries=1, seeds=2, max_episode_steps=24, timing_episodes=1),
+    ),
+    "quick": Preset(
+        name="quick",
+        description="minutes on a CPU: dim 16 (1,2,4), train horizon 32, 2000 steps, batch 64, 1 try x 5 seeds",
+        train=TrainConfig(steps=2000, batch_size=64, lr=2e-4, ema_start_step=500, log_every=100,
+                          checkpoint_every=500, keep_checkpoints=2, seed=0, progress=True),
+        planner={"dim": 16, "dim_mults": (1, 2, 4), "horizon": 32, "n_diffusion_steps": 20},
+        protocol=Protocol(tries=1, seeds=5, timing_episodes=1),
+    ),
+    "paper": Preset(
+        name="paper",
+        description="the paper's appendix: dim 32 (1,2,4,8), horizon 32, batch 256, Adam 2e-4, 5e5 steps, K=20, "
+                    "3 tries x 10 seeds",
+        train=TrainConfig(steps=500_000, batch_size=256, lr=2e-4, ema_start_step=2000, log_every=100,
+                          checkpoint_every=10_000, keep_checkpoints=2, seed=0, progress=True),
+        planner={"dim": 32, "dim_mults": (1, 2, 4, 8), "horizon": 32, "n_diffusion_steps": 20},
+        protocol=Protocol(tries=3, seeds=10, timing_episodes=1),
+    ),
+}
+
+
+def get_preset(name: str) -> Preset:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise UnknownPresetError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}") from None
+
+
+def list_presets() -> list[str]:
+    return list(PRESETS)
+
+
+__all__ = ["PRESETS", "Preset", "Protocol", "UnknownPresetError", "get_preset", "list_presets"]

@@ -1,0 +1,317 @@
+"""One benchmark cell: data -> trained (or reused) planner -> receding-horizon evaluation -> result record.
+
+    python -m bench.run --method M --task T [--preset smoke|quick|paper] [--tries N] [--seeds N]
+        [--sampler ddpm|ddim|dpmsolver++] [--steps K] [--guide FILE] [--data-source auto|dapg|minari]
+        [--data-root DIR] [--ckpt-dir DIR] [--out DIR] [--json] [--device cpu|cuda] [--retrain]
+        [--plan-horizon H] [--replan-every N] [--max-episode-steps N] [--split test|tune]
+
+Checkpoints: `<ckpt-dir>/<CheckpointMeta.key()>/` (default `$DEXBENCH_HOME/checkpoints`, else
+`~/.cache/dexbench/checkpoints`); the key covers method id + config, dataset id + hash and preset (name + training
+config minus resumable fields), so the same method, data and preset reuse the trained model, and an interrupted
+training run resumes from its last checkpoint. `TRAINED.json` in that folder marks a finished training run.
+Result records go to `--out` (default `$DEXBENCH_HOME/runs`, else `~/.cache/dexbench/runs`): outside the repo;
+results worth committing are copied deliberately.
+
+User errors print one line (`error: ...`) and exit 2.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime as _dt
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+SAMPLERS = ("ddpm", "ddim", "dpmsolver++")
+DATA_SOURCES = ("auto", "dapg", "minari")
+DEVICES = ("cpu", "cuda")
+TRAINED_MARKER = "TRAINED.json"
+GUIDE_FIELDS = ("guide", "guide_file", "guide_path")  # the planner config field a --guide FILE goes to
+REPO = Path(__file__).resolve().parent.parent
+
+
+class UserError(Exception):
+    """A mistake in the command line or a missing input: printed as one line, no traceback."""
+
+
+def dexbench_home() -> Path:
+    env = os.environ.get("DEXBENCH_HOME")
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "dexbench"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise UserError(message)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="python -m bench.run", description=__doc__.split("\n\n")[0])
+    p.add_argument("--method", required=True)
+    p.add_argument("--task", required=True)
+    p.add_argument("--preset", default="smoke")
+    p.add_argument("--tries", type=int, default=None)
+    p.add_argument("--seeds", type=int, default=None)
+    p.add_argument("--sampler", default=None, help=f"one of {', '.join(SAMPLERS)} (default ddpm)")
+    p.add_argument("--steps", type=int, default=None, help="denoising steps at inference (default: the model's K)")
+    p.add_argument("--guide", default=None, help="guidance spec file (methods that take one)")
+    p.add_argument("--data-source", default="auto", help=f"one of {', '.join(DATA_SOURCES)}")
+    p.add_argument("--data-root", default=None, help="Minari datasets root (default $MINARI_DATASETS_PATH)")
+    p.add_argument("--ckpt-dir", default=None)
+    p.add_argument("--out", default=None)
+    p.add_argument("--json", action="store_true", help="print the result record as JSON on stdout")
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--retrain", action="store_true", help="discard a cached model and train from scratch")
+    p.add_argument("--plan-horizon", type=int, default=None)
+    p.add_argument("--replan-every", type=int, default=None)
+    p.add_argument("--max-episode-steps", type=int, default=None)
+    p.add_argument("--split", default="test", help="test (reported goals) or tune (held-out tuning goals)")
+    p.add_argument("--max-episodes", type=int, default=None, help="train on at most N episodes")
+    return p
+
+
+def _method_ids() -> list[str]:
+    from methods import registry
+
+    out = []
+    for m in registry.list_methods():
+        out.append(m if isinstance(m, str) else getattr(m, "id", getattr(m, "method_id", str(m))))
+    return out
+
+
+def _validate(a) -> None:
+    from bench.presets import get_preset, UnknownPresetError
+    from bench.tasks import UnknownTaskError, get_task
+
+    try:
+        get_preset(a.preset)
+    except UnknownPresetError as e:
+        raise UserError(str(e)) from None
+    try:
+        get_task(a.task)
+    except UnknownTaskError as e:
+        raise UserError(str(e)) from None
+    try:
+        ids = _method_ids()
+    except ImportError as e:
+        raise UserError(f"the planner registry (methods.registry) cannot be imported: {e}") from None
+    if a.method not in ids:
+        raise UserError(f"unknown method {a.method!r}; valid methods: {', '.join(ids)}")
+    if a.sampler is not None and a.sampler not in SAMPLERS:
+        raise UserError(f"unknown sampler {a.sampler!r}; valid samplers: {', '.join(SAMPLERS)}")
+    if a.data_source not in DATA_SOURCES:
+        raise UserError(f"unknown data source {a.data_source!r}; valid: {', '.join(DATA_SOURCES)}")
+    if a.device not in DEVICES:
+        raise UserError(f"unknown device {a.device!r}; valid: {', '.join(DEVICES)}")
+    if a.split not in ("test", "tune"):
+        raise UserError(f"unknown split {a.split!r}; valid: test, tune")
+    for name in ("tries", "seeds", "steps", "plan_horizon", "replan_every", "max_episode_steps", "max_episodes"):
+        v = getattr(a, name)
+        if v is not None and v <= 0:
+            raise UserError(f"--{name.replace('_', '-')} must be positive (got {v})")
+    if a.seeds is not None and a.seeds > 998:
+        raise UserError(f"--seeds must be at most 998 (got {a.seeds})")
+    if a.guide is not None and not Path(a.guide).is_file():
+        raise UserError(f"--guide {a.guide}: no such file")
+    if a.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise UserError("--device cuda: no CUDA device is available")
+
+
+def git_commit() -> dict:
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=10)
+        if head.returncode != 0:
+            return {"commit": "unknown", "dirty": None}
+        st = subprocess.run(["git", "status", "--porcelain"], cwd=REPO, capture_output=True, text=True, timeout=10)
+        return {"commit": head.stdout.strip(), "dirty": bool(st.stdout.strip()) if st.returncode == 0 else None}
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": "unknown", "dirty": None}
+
+
+def machine(device: str) -> dict:
+    import torch
+
+    name = platform.processor() or platform.machine()
+    if device == "cuda" and torch.cuda.is_available():
+        name = torch.cuda.get_device_name(0)
+    return {"platform": platform.platform(), "nproc": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "device": device, "device_name": name, "hostname": platform.node()}
+
+
+def versions() -> dict:
+    import importlib.metadata as md
+
+    out = {"python": platform.python_version()}
+    for pkg in ("torch", "numpy", "diffusers", "mujoco", "gymnasium", "gymnasium-robotics", "minari", "dexbench"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def train_or_load(planner, data, preset, meta, run_dir: Path, device: str, retrain: bool = False) -> dict:
+    """Reuse a finished model in `run_dir`, else train (resuming from its checkpoints); returns what happened."""
+    if retrain and run_dir.exists():
+        shutil.rmtree(run_dir)
+    marker = run_dir / TRAINED_MARKER
+    t0 = time.perf_counter()
+    if marker.is_file():
+        done = json.loads(marker.read_text())
+        if int(done.get("step", -1)) >= preset.train.steps:
+            planner.fit_normalizers(data)
+            planner.to(device)
+            step = planner.load_trained(run_dir, meta)
+            return {"trained": False, "loaded_step": step, "run_dir": str(run_dir),
+                    "wall_s": time.perf_counter() - t0}
+    result = planner.fit(data, preset.train, run_dir, meta, device=device, resume=True)
+    info = {"trained": True, "step": result.step, "resumed_from": result.resumed_from, "run_dir": str(run_dir),
+            "last_logs": result.last_logs, "wall_s": time.perf_counter() - t0}
+    run_dir.mkdir(parents=True, exist_ok=True)
+    tmp = marker.with_name(marker.name + ".tmp")
+    tmp.write_text(json.dumps({"step": result.step, "meta": meta.as_dict(),
+                               "finished_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}))
+    os.replace(tmp, marker)
+    return info
+
+
+def run(a) -> dict:
+    import torch
+
+    from bench.data import state_scale, training_episodes
+    from bench.evaluate import EvalConfig, evaluate, horizons_for
+    from bench.presets import get_preset
+    from bench.problem import planning_problem
+    from bench.tasks import get_task
+    from methods import registry
+    from methods.checkpoint import CheckpointMeta, to_jsonable
+
+    t_start = time.perf_counter()
+    preset = get_preset(a.preset)
+    proto = preset.protocol
+    task = get_task(a.task)
+    max_steps = a.max_episode_steps or proto.max_episode_steps
+    problem = planning_problem(task, max_episode_steps=max_steps)
+    data = training_episodes(task, source=a.data_source, root=a.data_root, max_episodes=a.max_episodes)
+    _log(f"{task.id}: {len(data)} training episodes from {data.dataset_id} (hash {data.dataset_hash})")
+
+    overrides = dict(preset.planner)
+    try:
+        entry = registry.get_method(a.method).resolve(problem)
+        config_fields = {f.name for f in dataclasses.fields(entry.planner_class().Config)}
+    except (ImportError, ValueError) as e:
+        raise UserError(f"method {a.method} is not available: {e}") from None
+    if a.guide is not None:
+        field = next((f for f in GUIDE_FIELDS if f in config_fields), None)
+        if field is None:
+            raise UserError(f"method {a.method} takes no guide file (--guide is for guided DexHandDiff variants)")
+        overrides[field] = str(Path(a.guide).resolve())
+    torch.manual_seed(preset.train.seed)
+    try:
+        planner = registry.build_planner(a.method, problem, **overrides)
+    except TypeError as e:
+        raise UserError(f"method {a.method} does not take these settings ({e})") from None
+    meta = CheckpointMeta(a.method, planner.config, data.dataset_id, data.dataset_hash, preset.key())
+    ckpt_dir = Path(a.ckpt_dir).expanduser() if a.ckpt_dir else dexbench_home() / "checkpoints"
+    run_dir = ckpt_dir / meta.key()
+    train_info = train_or_load(planner, data, preset, meta, run_dir, a.device, a.retrain)
+    _log(("trained" if train_info["trained"] else "reused") + f" model in {run_dir} ({train_info['wall_s']:.1f} s)")
+
+    hz = horizons_for(task, train_horizon=getattr(planner.config, "horizon", None),
+                      plan_horizon=a.plan_horizon, replan_every=a.replan_every)
+    cfg = EvalConfig(tries=a.tries or proto.tries, seeds=a.seeds or proto.seeds,
+                     sampler=a.sampler or proto.sampler, steps=a.steps or proto.steps,
+                     plan_horizon=hz.plan_horizon, replan_every=hz.replan_every, max_episode_steps=max_steps,
+                     split=a.split, device=a.device, timing_episodes=proto.timing_episodes)
+    t_eval = time.perf_counter()
+    res = evaluate(planner, task, cfg, scale=state_scale(data), method_id=a.method, progress=_log)
+    eval_s = time.perf_counter() - t_eval
+
+    record = {
+        "kind": "dexbench.run",
+        "format_version": 1,
+        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "command_line": " ".join(["python", "-m", "bench.run", *a.argv]),
+        "method": a.method,
+        "task": task.id,
+        "preset": preset.as_dict(),
+        "planner_config": to_jsonable(planner.config),
+        "predicts_states": bool(getattr(planner, "predicts_states", True)),
+        "checkpoint": {"key": meta.key(), **train_info},
+        "dataset": {"id": data.dataset_id, "hash": data.dataset_hash, "episodes": len(data),
+                    "source": a.data_source, "root": a.data_root},
+        "problem": {"obs_dim": problem.obs_dim, "action_dim": problem.action_dim, "goal_dim": problem.goal_dim,
+                    "cond_dim": problem.cond_dim, "guidance_scale": problem.guidance_scale,
+                    "in_hand": problem.in_hand, "max_episode_steps": problem.max_episode_steps},
+        "eval_config": res.config,
+        "summary": res.summary,
+        "per_try": res.per_try,
+        "timing": res.timing,
+        "episodes": res.records,
+        "git": git_commit(),
+        "machine": machine(a.device),
+        "versions": versions(),
+        "wall_s": {"train_or_load": train_info["wall_s"], "evaluate": eval_s,
+                   "total": time.perf_counter() - t_start},
+    }
+    out_dir = Path(a.out).expanduser() if a.out else dexbench_home() / "runs"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    path = out_dir / f"{stamp}_{task.id}_{a.method}_{preset.name}_{os.getpid()}.json"
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(to_jsonable(record), indent=1, allow_nan=False))
+    os.replace(tmp, path)
+    record["record_path"] = str(path)
+    return record
+
+
+def format_summary(rec: dict) -> str:
+    s = rec["summary"]
+    g = "n/a" if s["ghost_l2"] is None else f"{s['ghost_l2']:.3f}"
+    hz = "n/a" if s.get("control_hz") is None else f"{s['control_hz']:.1f} Hz"
+    return (f"{rec['method']} on {rec['task']} ({rec['preset']['name']}): success {s['success_mean']:.3f} ± "
+            f"{s['success_std']:.3f} over {len(s['success_per_try'])} tries x "
+            f"{s['episodes'] // max(len(s['success_per_try']), 1)} seeds; ghost L2 {g}; plan "
+            f"{s['plan_ms_mean']:.1f} ms (batched); control {hz} (batch 1)\nrecord: {rec['record_path']}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv_list = list(sys.argv[1:] if argv is None else argv)
+    try:
+        a = _parser().parse_args(argv_list)
+        a.argv = argv_list
+        _validate(a)
+        from bench.data import DataError
+
+        try:
+            rec = run(a)
+        except DataError as e:
+            raise UserError(str(e)) from None
+        if a.json:
+            print(json.dumps(rec))
+        else:
+            print(format_summary(rec))
+        return 0
+    except UserError as e:
+        print(f"error: {str(e).splitlines()[0] if str(e) else e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted; training resumes from its last checkpoint when the same command is rerun",
+              file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

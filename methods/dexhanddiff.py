@@ -1,0 +1,383 @@
+"""DexHandDiff (CVPR 2025): joint state-action diffusion with a learned dynamics model and interaction-aware
+(dual-phase) composed guidance. One module; every registered variant is a configuration of it.
+
+Model
+-----
+* The transition is ``[a_t, s_t]`` (``joint=True``: transition dim ``A + S``, actions first as in the paper's
+  ``tau = [(a_0, s_0), ...]``; the paper-size U-Net at door is 3.97M parameters at dim 67) or ``s_t`` alone
+  (``joint=False``: the state-only ablations, actions from Decision Diffuser's inverse dynamics
+  ``a_t = f(s_t, s_{t+1})`` trained in the same loss). x0 prediction, K = 20, cosine schedule; the current state is
+  inpainted at ``t = 0`` in training (no loss on it) and sampling.
+* Dynamics model ``T(s, a) = s + f(s, a)`` (``methods.dynamics.DynamicsModel``: 3-layer MLP, BatchNorm, ReLU, 512),
+  trained *jointly* in the planner's loss. The paper: "a learned dynamics model trained on demonstration data,
+  constraining state-action generation via additional loss in diffusion training and serving as a guide in
+  inference". We implement both readings of the training part:
+    - ``dynamics_loss_weight``: MSE of ``T(s_t, a_t)`` against the data's ``s_{t+1}`` (real transitions of the
+      training windows only: end padding is masked out);
+    - ``consistency_loss_weight`` (joint model only): ``|s'_{t+1} - T(s'_t, a'_t)|^2`` on the *predicted* x0
+      ``(a', s')`` of the denoiser, with ``T`` frozen for that term (detached weights, BatchNorm in eval mode) so the
+      term shapes the denoiser and does not pull ``T`` away from the data. Default 0.1.
+  At sampling ``T`` is the dynamics energy of the guide (``DynamicsTerm``; for ``joint=False`` through the inverse
+  dynamics actions).
+
+Guidance and the scale
+----------------------
+The composed guide (``methods.guidance``) is a reward on the *unnormalised* plan; the backbone takes its gradient
+w.r.t. the normalised x0 (through the differentiable ``Normalizer.unnormalize``) and applies
+``x0 += alpha * clip(g)`` (``Guidance(target="x0")``) with ``alpha = problem.guidance_scale`` (the paper's
+{500, 1000, 2000}; ``guidance_scale`` overrides). A raw step of alpha ~ 1000 times a gradient of order 1 would throw
+x0 to the clip boundary of the data range at every step, so the gradient is clipped element-wise at
+``guide_max_step / alpha`` *before* scaling: no entry of the normalised plan moves more than ``guide_max_step``
+(default 0.1, i.e. 5% of the [-1, 1] data range) per denoising step, at most ``K * guide_max_step`` over a plan.
+Alpha sets the gain of small gradients, ``guide_max_step`` the saturation (with the adaptive term scales the
+gradients are large and the cap is what binds). ``scale_by_variance=True`` multiplies the step by the posterior
+variance ``Sigma_i`` of the paper's Eq. 5 (0.99 at the first of 20 steps, 0.006 at the last); it is off by default
+because on x0 guidance the late steps are the ones that persist (the scheduler's x0 coefficient grows to 1 while
+Sigma shrinks to ~0), so the Sigma-weighted step had no measurable effect on the toy task of the tests.
+``guide_max_step=None`` disables the clip (``guide_clip_grad_norm`` can then bound the per-item L2 norm).
+
+Variants (``guide`` and friends; see ``VARIANTS``, and ``methods.registry``)
+---------------------------------------------------------------------------
+``guide="interaction"`` the full dual-phase composition (``interaction_spec``), ``"goal"`` the task's goal energy
+as Diffuser's basic goal guidance, ``"naive"`` the goal energy with gradient on the object state only, ``"none"``
+unguided, ``"inpaint"`` the goal dims fixed at the final step (trained with the same inpainting, no guidance).
+``dynamics_guide`` adds the dynamics term. A user guidance file (``guide_file``, or ``plan(..., guide=...)``)
+replaces the composed guide.
+
+Adaptive scales are cached per planning episode: call ``reset()`` at the start of each episode (a change of batch
+size also resets them).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+from torch.nn import functional as F
+
+from methods.backbone import DiffusionConfig, GaussianDiffusion, Guidance, GuideContext, Normalizer, TemporalUnet
+from methods.backbone import make_loss_weights
+from methods.base import EpisodeBatch, Plan, PlanningProblem
+from methods.common import (
+    NamedWindows,
+    actions_from_states,
+    batch_inputs,
+    episode_rows,
+    fit_normalizer,
+    inverse_dynamics_loss,
+    model_device,
+    normalize_inpaint_values,
+    resolve_horizon,
+)
+from methods.dynamics import DynamicsModel, InverseDynamics
+from methods.guidance import ComposedGuide, TrajectoryView, UserGuide, goal_spec, interaction_spec, load_guide_file
+from methods.planner import Planner, PlannerConfig
+
+__all__ = ["DexHandDiff", "DexHandDiffConfig", "GUIDES", "VARIANTS"]
+
+GUIDES = ("interaction", "goal", "naive", "none", "inpaint")
+
+# id -> config overrides; methods.registry has one register(...) line per id with these values.
+# Paper ablation table (door, "same training checkpoint"): columns Goal / Dynamics guide / Joint S&A / Interact.
+VARIANTS: dict[str, dict[str, Any]] = {
+    "dexhanddiff": {},  # all four
+    "dexhanddiff_disc": {"guide": "inpaint", "dynamics_guide": False},  # door table "-disc."
+    "noguide": {"joint": False, "guide": "none", "dynamics_guide": False},  # row No-guide: none of the four
+    "dyn_guide": {"joint": False, "guide": "goal", "dynamics_guide": True},  # row Dyn-guide: goal + dynamics
+    "joint_sa": {"guide": "goal", "dynamics_guide": False},  # row Joint S&A: goal + joint
+    "dyn_joint": {"guide": "goal", "dynamics_guide": True},  # row Dyn+Joint: goal + dynamics + joint
+    "naive_guide": {"guide": "naive", "dynamics_guide": False},  # LLM table "Naive Guide"
+}
+
+
+@dataclass(frozen=True)
+class DexHandDiffConfig(PlannerConfig):
+    plan_horizon: int | None = None  # sampling horizon (None: training horizon); the paper: 8 door/block, 32 else
+    joint: bool = True  # diffuse [a, s]; False: states only + inverse dynamics
+    # ---- guidance
+    guide: str = "interaction"
+    dynamics_guide: bool = True
+    soft_goal: bool = False  # the paper's soft goals (interpolated targets) instead of problem.goal_energy
+    align_phase: str = "always"  # "pre": alignment only before contact (the paper's case equation)
+    phase_width: float = 0.02  # m, softness of the contact mask
+    object_delta: float = 0.0  # delta_2 of the object-change penalty
+    finger_delta: float = 0.01  # delta_3 of the active-finger term (rad per step)
+    adaptive_scale: bool = True  # the paper's per-term adaptive scaling factors (cached per episode)
+    term_weights: tuple[tuple[str, float], ...] = ()  # e.g. (("align", 2.0),)
+    guidance_scale: float | None = None  # alpha; None: problem.guidance_scale
+    scale_by_variance: bool = False  # the Sigma of Eq. 5 (see the module docstring for why it is off)
+    guide_max_step: float | None = 0.1  # per-entry cap of one guidance step, in normalised units
+    guide_clip_grad_norm: float | None = None
+    n_guide_steps: int = 1
+    stop_grad_timestep: int = 0
+    guide_file: str | None = None  # a user guidance file replacing the composed guide
+    # ---- training
+    action_weight: float = 10.0  # Diffuser's loss weight of the first action (joint only)
+    loss_discount: float = 1.0
+    dynamics_hidden: int = 512
+    dynamics_loss_weight: float = 1.0
+    consistency_loss_weight: float = 0.1
+    inv_dyn_hidden: int = 512
+    inv_dyn_weight: float = 1.0
+    clip_actions: bool = True  # clamp planned actions to the data range (limits normaliser)
+
+    def __post_init__(self):
+        if self.guide not in GUIDES:
+            raise ValueError(f"guide must be one of {', '.join(GUIDES)}, got {self.guide!r}")
+        if self.align_phase not in ("always", "pre"):
+            raise ValueError(f"align_phase must be 'always' or 'pre', got {self.align_phase!r}")
+        if self.plan_horizon is not None and self.plan_horizon < 2:
+            raise ValueError(f"plan_horizon must be >= 2, got {self.plan_horizon}")
+        if self.guide_max_step is not None and self.guide_max_step <= 0:
+            raise ValueError(f"guide_max_step must be positive or None, got {self.guide_max_step}")
+
+
+class DexHandDiff(Planner):
+    method_id = "dexhanddiff"
+    Config = DexHandDiffConfig
+    predicts_states = True
+
+    def __init__(self, config: DexHandDiffConfig, problem: PlanningProblem):
+        super().__init__(config, problem)
+        s_dim, a_dim = problem.obs_dim, problem.action_dim
+        self.state_dim, self.action_dim = s_dim, a_dim
+        self.transition_dim = a_dim + s_dim if config.joint else s_dim
+        self.state_slice = slice(a_dim, a_dim + s_dim) if config.joint else slice(0, s_dim)
+        self.state_normalizer = Normalizer(s_dim, config.normalizer)
+        self.action_normalizer = Normalizer(a_dim, config.normalizer)
+        unet = TemporalUnet(self.transition_dim, dim=config.dim, dim_mults=config.dim_mults)
+        unet.check_horizon(config.horizon)
+        self.diffusion = GaussianDiffusion(
+            unet,
+            DiffusionConfig(num_train_timesteps=config.n_diffusion_steps, beta_schedule=config.beta_schedule,
+                            prediction_type=config.prediction_type),
+            loss_weights=make_loss_weights(config.horizon, self.transition_dim,
+                                           action_dim=a_dim if config.joint else 0,
+                                           action_weight=config.action_weight, discount=config.loss_discount),
+        )
+        self.dynamics = DynamicsModel(s_dim, a_dim, config.dynamics_hidden)
+        self.inv_dyn = None if config.joint else InverseDynamics(s_dim, a_dim, config.inv_dyn_hidden)
+        self._last_pred_x0: torch.Tensor | None = None
+        if config.consistency_loss_weight and config.joint:
+            self.diffusion.extra_losses.append(self._capture_pred_x0)
+        self.goal_dims: list[int] = []
+        if config.guide == "inpaint":
+            dims, _ = problem.goal_inpaint(torch.zeros(1, problem.goal_dim))
+            self.goal_dims = [int(d) for d in dims]
+            if not self.goal_dims:
+                raise ValueError(f"task {problem.task_id}: goal_inpaint names no state dims to inpaint")
+        self.composed = self._build_composed()
+        self.user_guide: UserGuide | None = None
+        if config.guide_file:
+            self.set_guide(config.guide_file)
+        self._guide_batch: int | None = None
+
+    # ---- guides -----------------------------------------------------------------------------------------------
+    def _build_composed(self) -> ComposedGuide | None:
+        c = self.config
+        weights = dict(c.term_weights)
+        if c.guide == "interaction":
+            spec = interaction_spec(self.problem, dynamics=c.dynamics_guide, soft_goal=c.soft_goal,
+                                    align_phase=c.align_phase, object_delta=c.object_delta,
+                                    finger_delta=c.finger_delta, adaptive=c.adaptive_scale,
+                                    phase_width=c.phase_width, weights=weights)
+        elif c.guide in ("goal", "naive"):
+            spec = goal_spec(dynamics=c.dynamics_guide, object_only=c.guide == "naive", adaptive=c.adaptive_scale,
+                             weights=weights)
+        else:
+            return None
+        return ComposedGuide(spec, self.problem)
+
+    def set_guide(self, guide: str | Path | UserGuide | None) -> None:
+        """Replace the composed guidance by a user guidance file (checked, loaded, validated); None restores it."""
+        if guide is None:
+            self.user_guide = None
+            return
+        if not isinstance(guide, UserGuide):
+            guide = load_guide_file(guide)
+        self.user_guide = self._bind_user(guide)
+
+    def _bind_user(self, guide: UserGuide) -> UserGuide:
+        sn, an = self.state_normalizer, self.action_normalizer
+        guide.bind(self.problem, unnormalize_obs=sn.unnormalize, unnormalize_actions=an.unnormalize,
+                   normalize_obs=sn.normalize, normalize_actions=an.normalize)
+        if guide.validated_for != self.problem.task_id:
+            guide.validate(self.problem, horizon=8, dyn_model=self._dyn_fn)
+        return guide
+
+    def reset(self) -> None:
+        """A new planning episode: forget the adaptive scaling factors."""
+        if self.composed is not None:
+            self.composed.reset()
+        if self.user_guide is not None:
+            self.user_guide.reset()
+        self._guide_batch = None
+
+    def _dyn_fn(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return self.dynamics(s, a)
+
+    # ---- training ---------------------------------------------------------------------------------------------
+    def fit_normalizers(self, data: EpisodeBatch) -> None:
+        mode = self.config.normalizer
+        self.state_normalizer.load_state_dict(fit_normalizer(data.observations, mode).state_dict())
+        self.action_normalizer.load_state_dict(fit_normalizer(data.actions, mode).state_dict())
+
+    def training_data(self, data: EpisodeBatch, device="cpu") -> NamedWindows:
+        rows = episode_rows(data)
+        cols = {
+            "s": [self.state_normalizer.normalize(torch.as_tensor(s, dtype=torch.float32)) for s in rows["s"]],
+            "a": [self.action_normalizer.normalize(torch.as_tensor(a, dtype=torch.float32)) for a in rows["a"]],
+            "valid": rows["valid"],
+        }
+        return NamedWindows(cols, self.config.horizon, device=device)
+
+    def _x(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return torch.cat([a, s], dim=-1) if self.config.joint else s
+
+    def _split(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        if self.config.joint:
+            return x[..., self.state_slice], x[..., : self.action_dim]
+        return x, None
+
+    def _frozen_dynamics(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        was = self.dynamics.training
+        self.dynamics.eval()
+        try:
+            params = {k: v.detach() for k, v in self.dynamics.named_parameters()}
+            return torch.func.functional_call(self.dynamics, params, (s, a))
+        finally:
+            self.dynamics.train(was)
+
+    def loss(self, batch):
+        c = self.config
+        s, a, valid = batch["s"], batch["a"], batch["valid"]
+        x = self._x(s, a)
+        inpaint = {0: (self.state_slice, s[:, 0])}
+        if self.goal_dims:  # "-disc.": the model learns p(tau | s_0, goal dims of the last state)
+            inpaint[-1] = ([self.state_slice.start + d for d in self.goal_dims], s[:, -1, self.goal_dims])
+        total, logs = self.diffusion.compute_loss(x, None, inpaint, batch=batch)
+        logs = dict(logs)
+        mask = valid[:, :-1].to(s.dtype)
+        denom = (mask.sum() * s.shape[-1]).clamp_min(1.0)
+        pred = self.dynamics(s[:, :-1], a[:, :-1])
+        dyn = (((pred - s[:, 1:]) ** 2) * mask).sum() / denom
+        total = total + c.dynamics_loss_weight * dyn
+        logs["dynamics_loss"] = dyn.detach()
+        if self.inv_dyn is not None:
+            inv = inverse_dynamics_loss(self.inv_dyn, s, a, valid)
+            total = total + c.inv_dyn_weight * inv
+            logs["inverse_dynamics_loss"] = inv.detach()
+        if c.consistency_loss_weight and c.joint:
+            px0, self._last_pred_x0 = self._last_pred_x0, None  # the denoiser's x0 prediction of this batch
+            ps, pa = self._split(px0)
+            cons = (((self._frozen_dynamics(ps[:, :-1], pa[:, :-1]) - ps[:, 1:]) ** 2) * mask).sum() / denom
+            total = total + c.consistency_loss_weight * cons
+            logs["consistency_loss"] = cons.detach()
+        logs["loss"] = total.detach()
+        return total, logs
+
+    def _capture_pred_x0(self, ctx) -> dict:
+        """``extra_losses`` hook of the diffusion loss: keeps the denoiser's x0 prediction for the consistency
+        term (adds no loss itself)."""
+        self._last_pred_x0 = ctx.pred_x0
+        return {}
+
+    # ---- inference --------------------------------------------------------------------------------------------
+    def _view(self, x: torch.Tensor, goal: torch.Tensor) -> TrajectoryView:
+        s_n, a_n = self._split(x)
+        inferred = False
+        if a_n is None and self.inv_dyn is not None and x.shape[1] >= 2:
+            a_n, inferred = actions_from_states(self.inv_dyn, s_n), True
+        return TrajectoryView(
+            problem=self.problem,
+            states=self.state_normalizer.unnormalize(s_n),
+            actions=None if a_n is None else self.action_normalizer.unnormalize(a_n),
+            states_n=s_n, actions_n=a_n, goal=goal, dynamics=self._dyn_fn, actions_inferred=inferred,
+        )
+
+    def _guide_fn(self, goal: torch.Tensor, user: UserGuide | None) -> Callable:
+        gd, gv = self.problem.goal_inpaint(goal)
+        gv_n = normalize_inpaint_values(self.state_normalizer, list(gd), gv.to(goal))
+
+        def fn(x: torch.Tensor, ctx: GuideContext) -> torch.Tensor:
+            view = self._view(x, goal)
+            if user is not None:
+                return user.call(view.states_n, view.actions_n, self._dyn_fn, goal=goal, goal_normed_dims=list(gd),
+                                 goal_normed=gv_n, step=ctx.step, num_steps=ctx.num_steps)
+            return self.composed(view)
+
+        return fn
+
+    def make_guidance(self, goal: torch.Tensor, user: UserGuide | None = None) -> Guidance | None:
+        """The backbone ``Guidance`` for a batch of goals (None when this configuration does not guide)."""
+        if user is None and self.composed is None:
+            return None
+        c = self.config
+        alpha = float(self.problem.guidance_scale if c.guidance_scale is None else c.guidance_scale)
+        return Guidance(
+            fn=self._guide_fn(goal, user), scale=alpha, target="x0", n_steps=c.n_guide_steps,
+            scale_by_variance=c.scale_by_variance,
+            clip_grad_value=None if c.guide_max_step is None else c.guide_max_step / alpha,
+            clip_grad_norm=c.guide_clip_grad_norm, stop_grad_timestep=c.stop_grad_timestep,
+        )
+
+    @torch.no_grad()
+    def plan(self, obs, goal, *, history=None, sampler: str = "ddpm", steps: int | None = None,
+             generator: torch.Generator | None = None, horizon: int | None = None,
+             guide: str | Path | UserGuide | None = None) -> Plan:
+        c = self.config
+        dev = model_device(self)
+        obs, goal = batch_inputs(obs, goal, self.problem, dev)
+        b = obs.shape[0]
+        h = resolve_horizon(horizon, c.plan_horizon, c.horizon, self.diffusion.model)
+        user = self.user_guide
+        if guide is not None:
+            user = self._bind_user(guide if isinstance(guide, UserGuide) else load_guide_file(guide))
+        if self._guide_batch is not None and self._guide_batch != b:
+            self.reset()
+        self._guide_batch = b
+        was_training = self.training
+        self.eval()
+        try:
+            s0 = self.state_normalizer.normalize(obs)
+            inpaint: dict = {0: (self.state_slice, s0)}
+            exact = [(0, list(range(self.state_dim)), obs)]
+            if c.guide == "inpaint":
+                dims, values = self.problem.goal_inpaint(goal)
+                dims = [int(d) for d in dims]
+                values = values.to(obs)
+                inpaint[h - 1] = ([self.state_slice.start + d for d in dims],
+                                  normalize_inpaint_values(self.state_normalizer, dims, values))
+                exact.append((h - 1, dims, values))
+            guidance = None if c.guide == "inpaint" and user is None else self.make_guidance(goal, user)
+            out = self.diffusion.sample(b, h, sampler=sampler, num_inference_steps=steps, generator=generator,
+                                        inpaint=inpaint, guide=guidance, device=dev)
+            traj = out.trajectory
+            s_n, a_n = self._split(traj)
+            if a_n is None:
+                a_n = actions_from_states(self.inv_dyn, s_n)
+            if c.clip_actions and self.action_normalizer.mode_name == "limits":
+                a_n = a_n.clamp(-1.0, 1.0)
+            actions = self.action_normalizer.unnormalize(a_n)
+            states = self.state_normalizer.unnormalize(s_n).clone()
+            for t, dims, values in exact:  # inpainted entries hold exactly in physical units
+                states[:, t, dims] = values.to(states.dtype)
+            info: dict[str, Any] = {
+                "method_id": self.method_id, "sampler": sampler,
+                "steps": c.n_diffusion_steps if steps is None else int(steps), "horizon": h,
+                "n_action_steps": None, "n_valid_actions": h if c.joint else h - 1,
+                "guide": "file:" + user.filename if user is not None else c.guide,
+                "goal_reward": self.problem.goal_energy(states, goal).detach(),
+                "guide_values": torch.stack(out.guide_values) if out.guide_values else None,
+            }
+            if user is None and self.composed is not None:
+                view = self._view(traj, goal)
+                info["phase_mask"] = self.composed.mask(view)
+                info["guide_terms"] = dict(self.composed.last_terms)
+                info["scaling_factors"] = {k: v.clone() for k, v in self.composed.scaling_factors.items()}
+            elif user is not None:
+                info["scaling_factors"] = dict(user.self_obj.scaling_factors)
+        finally:
+            self.train(was_training)
+        return Plan(actions=actions, states=states, info=info)

@@ -1,0 +1,93 @@
+"""bench.data: training episodes from tiny DAPG-built door / relocate sets; identity; clear errors."""
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench.data import DIGEST_CACHE, DataError, state_scale, training_episodes
+from bench.tasks import get_task
+
+REPO = Path(__file__).resolve().parent.parent
+DAPG_DIR = Path(os.environ.get("HAND_DAPG_DIR") or (REPO / ".." / "shared" / "data" / "hand_dapg")).resolve()
+needs_dapg = pytest.mark.skipif(not (DAPG_DIR / "policies").is_dir(), reason=f"hand_dapg files not at {DAPG_DIR}")
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    if not (DAPG_DIR / "policies").is_dir():
+        pytest.skip(f"hand_dapg files not found at {DAPG_DIR}")
+    from data_collection import adroit
+
+    root = tmp_path_factory.mktemp("bench_data")
+    for task in ("door", "relocate"):
+        adroit.build_dapg(task, episodes=8, seed=0, root=root, dapg_dir=DAPG_DIR, workers=1, chunk_size=8,
+                          progress=False)
+    return root
+
+
+@needs_dapg
+def test_door_episodes(root):
+    b = training_episodes("door_open30", root=root)
+    assert len(b) == 8 and b.dataset_id == "dexbench/door/dapg-expert-v0"
+    assert all(o.shape == (201, 39) and o.dtype == np.float32 for o in b.observations)
+    assert all(a.shape == (200, 28) and a.dtype == np.float32 for a in b.actions)
+    # door data is labelled with the goal it pursued (open 90 deg), whatever door task trains on it
+    assert all(np.allclose(g, [np.pi / 2], atol=1e-3) for g in b.goals)
+    b2 = training_episodes("door_close", root=root)
+    assert b2.dataset_id == b.dataset_id and b2.dataset_hash == b.dataset_hash  # one model serves all door tasks
+    assert len(b.dataset_hash) == 16 and (Path(root) / b.dataset_id / "data" / DIGEST_CACHE).is_file()
+    assert training_episodes("door_open90", root=root, source="dapg").dataset_hash == b.dataset_hash
+    cut = training_episodes("door_open90", root=root, max_episodes=3)
+    assert len(cut) == 3 and cut.dataset_id.endswith("[:3]") and cut.dataset_hash != b.dataset_hash
+    scale = state_scale(b)
+    assert scale.shape == (39,) and (scale > 0).all()
+
+
+@needs_dapg
+def test_relocate_half_keeps_right_side_targets(root):
+    full = training_episodes("relocate_full", root=root)
+    half = training_episodes("relocate_half", root=root)
+    assert len(full) == 8 and 0 < len(half) < 8
+    assert all(g[0] > 0 for g in half.goals), "only right-half (x > 0) targets train relocate_half"
+    assert sum(g[0] > 0 for g in full.goals) == len(half)
+    assert half.dataset_id == full.dataset_id + "#relocate_target_x" and half.dataset_hash != full.dataset_hash
+    assert all(o.shape[1] == 39 and a.shape[1] == 30 for o, a in zip(half.observations, half.actions))
+
+
+def test_missing_dataset_says_how_to_build_it(tmp_path):
+    with pytest.raises(DataError) as e:
+        training_episodes("hammer_full", root=tmp_path)
+    msg = str(e.value)
+    assert "\n" not in msg and "python -m data_collection.adroit --task hammer --source dapg" in msg
+    assert str(tmp_path) in msg
+    with pytest.raises(DataError, match="--task pen --source dapg"):
+        training_episodes("pen_full", source="dapg", root=tmp_path)
+    with pytest.raises(DataError, match="block-rotate-z"):
+        training_episodes("block_full", root=tmp_path)
+
+
+@needs_dapg
+def test_dimension_mismatch_names_dataset_and_expectation(root, monkeypatch):
+    task = get_task("door_open90")
+    wrong = dataclasses.replace(task, layout=dataclasses.replace(task.layout, obs_dim=41))
+    with pytest.raises(DataError, match=r"dexbench/door/dapg-expert-v0 .*\(T\+1, 41\)"):
+        training_episodes(wrong, root=root)
+    import bench.data as data
+
+    monkeypatch.setattr(data, "_expected_action_dim", lambda t: 30)
+    with pytest.raises(DataError, match=r"actions of shape \(200, 28\), expected \(T, 30\)"):
+        training_episodes(task, root=root)
+
+
+@needs_dapg
+def test_empty_after_filter(root, monkeypatch):
+    from bench.tasks.base import HalfSplit
+
+    task = get_task("relocate_half")
+    never = HalfSplit(name="never", quantity="x", value=lambda g: -1.0)
+    with pytest.raises(DataError, match="no training episodes .* after the never filter"):
+        training_episodes(dataclasses.replace(task, split=never), root=root)

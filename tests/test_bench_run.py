@@ -1,0 +1,98 @@
+"""python -m bench.run end to end (subprocess, smoke preset on a tiny door set) and its one-line user errors."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+DAPG_DIR = Path(os.environ.get("HAND_DAPG_DIR") or (REPO / ".." / "shared" / "data" / "hand_dapg")).resolve()
+
+
+def _run(args, home, timeout=300):
+    env = {**os.environ, "DEXBENCH_HOME": str(home), "OMP_NUM_THREADS": "1", "DEXBENCH_OFFLINE": "1"}
+    return subprocess.run([sys.executable, "-m", "bench.run", *args], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    if not (DAPG_DIR / "policies").is_dir():
+        pytest.skip(f"hand_dapg files not found at {DAPG_DIR}")
+    from data_collection import adroit
+
+    root = tmp_path_factory.mktemp("bench_run_data")
+    adroit.build_dapg("door", episodes=4, seed=0, root=root, dapg_dir=DAPG_DIR, workers=1, chunk_size=4,
+                      progress=False)
+    return root
+
+
+def _error_line(proc):
+    lines = [l for l in proc.stderr.splitlines() if l.strip() and "reward" not in l.lower()]
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr and len(lines) == 1, proc.stderr
+    return lines[0]
+
+
+@pytest.mark.parametrize("method", ["diffuser", "diffusion_policy"])
+def test_smoke_run_writes_record_and_reuses_checkpoint(data_root, tmp_path, method):
+    pytest.importorskip("methods.registry")
+    home, out, ckpt = tmp_path / "home", tmp_path / "out", tmp_path / "ckpt"
+    args = ["--method", method, "--task", "door_open30", "--preset", "smoke", "--data-root", str(data_root),
+            "--ckpt-dir", str(ckpt), "--out", str(out), "--json"]
+    p1 = _run(args, home)
+    assert p1.returncode == 0, p1.stderr
+    rec = json.loads(p1.stdout)
+    assert rec["checkpoint"]["trained"] is True and "trained model" in p1.stderr
+    files = list(out.glob("*.json"))
+    assert len(files) == 1 and json.loads(files[0].read_text())["summary"] == rec["summary"]
+    assert rec["method"] == method and rec["task"] == "door_open30" and rec["preset"]["name"] == "smoke"
+    assert len(rec["episodes"]) == 2 and {e["seed"] for e in rec["episodes"]} == {1_000_000, 1_000_001}
+    assert rec["git"]["commit"] and rec["machine"]["nproc"] and rec["versions"]["torch"]
+    assert (rec["summary"]["ghost_l2"] is None) == (method == "diffusion_policy")
+    assert rec["summary"]["control_hz"] > 0 and rec["wall_s"]["total"] > 0
+    assert (ckpt / rec["checkpoint"]["key"] / "TRAINED.json").is_file()
+
+    p2 = _run(args, home)
+    assert p2.returncode == 0, p2.stderr
+    rec2 = json.loads(p2.stdout)
+    assert rec2["checkpoint"]["trained"] is False and rec2["checkpoint"]["key"] == rec["checkpoint"]["key"]
+    assert "reused model" in p2.stderr
+    strip = lambda eps: [{k: v for k, v in e.items() if not k.startswith("plan_ms")} for e in eps]  # noqa: E731
+    assert strip(rec2["episodes"]) == strip(rec["episodes"]), "reloaded model, same seeds -> same episodes"
+    assert not (home / "runs").exists(), "--out is honoured (nothing in the default place)"
+
+
+def test_default_dirs_under_dexbench_home(data_root, tmp_path):
+    pytest.importorskip("methods.registry")
+    p = _run(["--method", "diffuser", "--task", "door_close", "--data-root", str(data_root), "--seeds", "1",
+              "--max-episode-steps", "8"], tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert "success" in p.stdout and "record:" in p.stdout
+    assert len(list((tmp_path / "runs").glob("*.json"))) == 1
+    assert len(list((tmp_path / "checkpoints").glob("*/TRAINED.json"))) == 1
+
+
+@pytest.mark.parametrize("args,expect", [
+    (["--method", "nope", "--task", "door_open30"], "valid methods: diffuser"),
+    (["--method", "diffuser", "--task", "nope"], "valid ids: door_open30"),
+    (["--method", "diffuser", "--task", "door_open30", "--preset", "huge"], "valid presets: smoke, quick, paper"),
+    (["--method", "diffuser", "--task", "door_open30", "--sampler", "euler"], "valid samplers: ddpm, ddim"),
+    (["--method", "diffuser", "--task", "door_open30", "--tries", "0"], "--tries must be positive"),
+    (["--method", "diffuser", "--task", "door_open30", "--steps", "-1"], "--steps must be positive"),
+])
+def test_user_errors_one_line_exit_2(tmp_path, args, expect):
+    pytest.importorskip("methods.registry")
+    line = _error_line(_run(args, tmp_path))
+    assert line.startswith("error:") and expect in line
+
+
+def test_missing_dataset_names_the_build_command(tmp_path):
+    pytest.importorskip("methods.registry")
+    line = _error_line(_run(["--method", "diffuser", "--task", "hammer_full", "--data-source", "dapg",
+                             "--data-root", str(tmp_path / "none")], tmp_path))
+    assert "python -m data_collection.adroit --task hammer --source dapg" in line
