@@ -3,7 +3,7 @@ PIP ?= .venv/bin/pip
 HAND_DAPG_DIR ?= $(abspath ../shared/data/hand_dapg)
 export HAND_DAPG_DIR
 
-.PHONY: install test test-fast tasks data-door clean
+.PHONY: install test test-fast tasks data-door quick clean
 
 # One command installs everything into .venv (torch first, so no CUDA build is pulled in).
 install:
@@ -22,9 +22,13 @@ test-fast:
 tasks:
 	$(PY) -m bench.tasks
 
-# Quick preset of the main job so far: a small DAPG-regenerated door expert set.
+# A small DAPG-regenerated door expert set (what `make quick` trains on).
 data-door:
 	$(PY) -m data_collection.adroit --task door --source dapg --episodes 100
+
+# The main job on the quick preset: train and evaluate DexHandDiff on the 30-degree door goal.
+quick:
+	$(PY) -m bench.run --method dexhanddiff --task door_open30 --preset quick --data-source dapg
 
 clean:
 	rm -rf .pytest_cache build *.egg-info

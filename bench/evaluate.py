@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 EVAL_SEED_BASE = {"test": 1_000_000, "tune": 2_000_000}  # far from data seeds (episode i of a dataset: seed i)
 SEEDS_PER_TRY = 1000  # seed_index < SEEDS_PER_TRY
@@ -88,6 +89,7 @@ class EvalConfig:
     device: str = "cpu"
     timing_episodes: int = 1
     rule: str | None = None
+    progress: bool = True  # tqdm bar over the env steps of each batch (stderr)
 
     def __post_init__(self):
         for name in ("tries", "seeds", "plan_horizon", "replan_every"):
@@ -127,6 +129,10 @@ def run_batch(planner, task, seeds: list[int], cfg: EvalConfig, *, scale: np.nda
     device = torch.device(cfg.device)
     kw = {} if cfg.max_episode_steps is None else {"max_episode_steps": int(cfg.max_episode_steps)}
     envs = [task.make_env(rule=cfg.rule, **kw) for _ in seeds]
+    if hasattr(planner, "reset"):  # per-episode planner state (e.g. DexHandDiff's adaptive guidance scales)
+        planner.reset()
+    bar = tqdm(total=envs[0].spec.max_episode_steps if envs[0].spec else None, desc=f"{task.id} x{len(seeds)}",
+               unit="step", leave=False, disable=not cfg.progress)
     try:
         B = len(seeds)
         obs_list, goal_vecs = [], []
@@ -175,6 +181,7 @@ def run_batch(planner, task, seeds: list[int], cfg: EvalConfig, *, scale: np.nda
                         done[b] = True
                         successes[b] = bool(info.get("task_success", env.episode_success()))
                 history.append(cur.copy())
+                bar.update(1)
                 if done.all():
                     break
             if pred is not None:
@@ -188,6 +195,7 @@ def run_batch(planner, task, seeds: list[int], cfg: EvalConfig, *, scale: np.nda
                     ghost_per_ep[b].append(float(np.linalg.norm(diff, axis=-1).mean()))
         wall = time.perf_counter() - t0
     finally:
+        bar.close()
         for env in envs:
             env.close()
     meta = meta or {}
