@@ -63,19 +63,25 @@ def dir_size_bytes(path: str | os.PathLike) -> int:
         return sum(p.stat().st_size for p in Path(path).rglob("*") if p.is_file())
 
 
-def episode_buffer(episode: dict, index: int, seed: int | None, rewards: np.ndarray):
-    """A minari EpisodeBuffer from one episode in the chunk layout (state/<key> entries become infos['state'])."""
+def episode_buffer(episode: dict, index: int, seed: int | None, rewards: np.ndarray, success_key: str = "success"):
+    """A minari EpisodeBuffer from one episode in the chunk layout (state/<key> entries become infos['state']).
+
+    `episode["observations"]` is an array, or a dict of arrays for dict-observation envs (the block env);
+    `episode[success_key]` becomes `infos[success_key]` (Adroit: "success", block: "is_success").
+    """
     from minari.data_collector.episode_buffer import EpisodeBuffer
 
     T = len(episode["actions"])
     truncations = np.zeros(T, dtype=bool)
     truncations[-1] = True
     state = {k.split("/", 1)[1]: np.asarray(v) for k, v in episode.items() if k.startswith("state/")}
+    obs = episode["observations"]
+    obs = {k: np.asarray(v) for k, v in obs.items()} if isinstance(obs, dict) else np.asarray(obs)
     return EpisodeBuffer(
-        id=index, seed=seed, observations=np.asarray(episode["observations"]),
+        id=index, seed=seed, observations=obs,
         actions=np.asarray(episode["actions"]), rewards=np.asarray(rewards, dtype=np.float64),
         terminations=np.zeros(T, dtype=bool), truncations=truncations,
-        infos={"success": np.asarray(episode["success"], dtype=bool), "state": state},
+        infos={success_key: np.asarray(episode[success_key], dtype=bool), "state": state},
     )
 
 

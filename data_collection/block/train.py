@@ -1,0 +1,287 @@
+"""TQC + HER ('future' goals) on HandManipulateBlockRotateZ-v1, with evaluation, checkpoints and exact resume.
+
+Run folder (`--run-dir`, default `$DEXBENCH_HOME/block_expert`, else `~/.cache/dexbench/block_expert`):
+
+    run.json                 what defines the run (config + hyperparameters, seed, eval protocol); a resume must match
+    LATEST                   name of the newest complete checkpoint (written last, temp name + os.replace)
+    ckpt_<steps>/            model.zip, replay_buffer.pkl, state.pkl (RNGs, env states, history), info.json
+    eval.jsonl               one line per evaluation: steps, wall_s, success, n_episodes
+    curve.jsonl              the learning curve: steps, wall_s, episodes, train success (last 100 episodes), fps
+    best_actor.{safetensors,json}   the actor of the best evaluation so far
+    actor.{safetensors,json}        the best actor whose evaluation reached --target (the expert candidate)
+
+A checkpoint folder is written under a temporary name and renamed; older ones are removed after LATEST points to
+the new one. Resume restores the model, optimisers, replay buffer, python/numpy/torch RNGs, the action-space RNG
+and each training env's exact MuJoCo integration state, goal, RNG and wrapper counters, so a resumed run continues
+the very episode it stopped in and is bit-identical to an uninterrupted one (same machine, same thread count).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import pickle
+import random
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from data_collection.block import env as benv
+from data_collection.block.config import BlockTrainConfig
+from data_collection.block.expert import export_actor
+from bench.tasks.block import BLOCK_FULL, ENV_ID, MAX_STEPS
+
+
+class TrainError(RuntimeError):
+    """A user-facing training problem (incompatible run folder, bad settings)."""
+
+
+def default_run_dir() -> Path:
+    home = os.environ.get("DEXBENCH_HOME")
+    return (Path(home).expanduser() if home else Path.home() / ".cache" / "dexbench") / "block_expert"
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _jsonl(rows: list[dict]) -> str:
+    return "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows)
+
+
+def make_vec_env(cfg: BlockTrainConfig):
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    return DummyVecEnv([lambda: Monitor(benv.make_env()) for _ in range(cfg.n_envs)])
+
+
+# ----- evaluation ------------------------------------------------------------------------------------------------
+def evaluate(predict, n_episodes: int, env=None, seed0: int = 0) -> dict:
+    """Deterministic success on episodes seeded seed0 .. seed0+n-1 (the task's rule: is_success at the final step)."""
+    own = env is None
+    env = env or benv.make_env()
+    rule = BLOCK_FULL.rule
+    wins, flag_mismatch = [], 0
+    try:
+        for i in range(n_episodes):
+            obs, _ = env.reset(seed=seed0 + i)
+            for _ in range(MAX_STEPS):
+                obs, _, terminated, truncated, info = env.step(predict(obs))
+                if terminated or truncated:
+                    break
+            ok = rule.evaluate({k: v[None] for k, v in obs.items()}, {"quat": obs["desired_goal"][3:7]})
+            flag_mismatch += int(ok != bool(info["is_success"]))
+            wins.append(bool(ok))
+    finally:
+        if own:
+            env.close()
+    return {"success": float(np.mean(wins)), "n_episodes": n_episodes, "seeds": [seed0, seed0 + n_episodes - 1],
+            "n_success": int(sum(wins)), "rule_vs_info_flag_mismatches": flag_mismatch}
+
+
+# ----- checkpoints -----------------------------------------------------------------------------------------------
+def _rng_state(model) -> dict:
+    import torch
+
+    out = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
+           "action_space": model.action_space.np_random.bit_generator.state}
+    if torch.cuda.is_available():
+        out["torch_cuda"] = torch.cuda.get_rng_state_all()
+    return out
+
+
+def _set_rng_state(model, s: dict) -> None:
+    import torch
+
+    random.setstate(s["python"])
+    np.random.set_state(s["numpy"])
+    torch.set_rng_state(s["torch"])
+    if "torch_cuda" in s and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(s["torch_cuda"])
+    model.action_space.np_random.bit_generator.state = s["action_space"]
+
+
+def save_checkpoint(model, run_dir: Path, history: dict) -> Path:
+    steps = int(model.num_timesteps)
+    name = f"ckpt_{steps:09d}"
+    final, tmp = run_dir / name, run_dir / f".tmp_{name}_{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    model.save(tmp / "model.zip")
+    model.save_replay_buffer(tmp / "replay_buffer.pkl")
+    state = {"steps": steps, "rng": _rng_state(model), "history": history,
+             "envs": [benv.full_env_state(e) for e in model.get_env().envs],
+             "last_obs": model._last_obs, "last_episode_starts": model._last_episode_starts,
+             "episode_num": model._episode_num,
+             "ep_info_buffer": list(model.ep_info_buffer or []), "ep_success_buffer": list(model.ep_success_buffer or [])}
+    with open(tmp / "state.pkl", "wb") as f:
+        pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL)
+    (tmp / "info.json").write_text(json.dumps({"steps": steps, "wall_s": history["wall_s"],
+                                               "evals": history["evals"]}, indent=1))
+    if final.exists():
+        shutil.rmtree(final)
+    os.rename(tmp, final)
+    _atomic_text(run_dir / "LATEST", name + "\n")
+    for old in run_dir.glob("ckpt_*"):
+        if old.name != name and old.is_dir():
+            shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    latest = run_dir / "LATEST"
+    if not latest.is_file():
+        return None
+    path = run_dir / latest.read_text().strip()
+    if not (path / "state.pkl").is_file():
+        raise TrainError(f"{latest} points to {path}, which is incomplete; remove LATEST to start over")
+    return path
+
+
+def load_checkpoint(path: Path, cfg: BlockTrainConfig, device: str):
+    from collections import deque
+
+    from sb3_contrib import TQC
+
+    vec_env = make_vec_env(cfg)
+    model = TQC.load(path / "model.zip", env=vec_env, device=device, force_reset=False)
+    model.load_replay_buffer(path / "replay_buffer.pkl", truncate_last_traj=False)  # we continue the episode
+    with open(path / "state.pkl", "rb") as f:
+        state = pickle.load(f)
+    for e, s in zip(vec_env.envs, state["envs"]):
+        benv.set_full_env_state(e, s)
+    vec_env._reset_seeds()  # load() re-seeded the vec env; the restored env RNGs carry on instead
+    model._last_obs = state["last_obs"]
+    model._last_episode_starts = state["last_episode_starts"]
+    model._episode_num = state["episode_num"]
+    model.ep_info_buffer = deque(state["ep_info_buffer"], maxlen=model._stats_window_size)
+    model.ep_success_buffer = deque(state["ep_success_buffer"], maxlen=model._stats_window_size)
+    _set_rng_state(model, state["rng"])
+    if model.num_timesteps != state["steps"]:
+        raise TrainError(f"{path}: model at {model.num_timesteps} steps, state at {state['steps']}")
+    return model, state["history"]
+
+
+# ----- the run ---------------------------------------------------------------------------------------------------
+def _identity(cfg: BlockTrainConfig, seed: int, eval_episodes: int) -> dict:
+    return {"env_id": ENV_ID, "algorithm": "TQC (sb3-contrib) + HerReplayBuffer (SB3)", "config": cfg.name,
+            "hyperparameters": {k: v for k, v in cfg.hyperparameters().items() if k != "torch_threads"}, "seed": seed, "eval_episodes": eval_episodes,
+            "eval_seeds": f"0..{eval_episodes - 1} on a separate env, deterministic actions"}
+
+
+def _round_up(x: int, m: int) -> int:
+    return max(m, int(math.ceil(x / m)) * m)
+
+
+def train(cfg: BlockTrainConfig, steps: int, run_dir=None, *, eval_every: int = 25_000, eval_episodes: int = 100,
+          checkpoint_every: int = 25_000, log_every: int = 2_000, seed: int = 0, device: str = "auto",
+          max_minutes: float | None = None, target: float = 0.9, stop_at_target: bool = False,
+          progress: bool = True, argv: list[str] | None = None) -> dict:
+    import torch
+    from sb3_contrib import TQC
+
+    run_dir = Path(run_dir) if run_dir is not None else default_run_dir()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.learning_starts < MAX_STEPS * cfg.n_envs:
+        raise TrainError(f"learning_starts {cfg.learning_starts} must be at least one episode "
+                         f"({MAX_STEPS} steps x {cfg.n_envs} envs) so HER can sample")
+    n = cfg.n_envs
+    eval_every, checkpoint_every, log_every = (_round_up(v, n) for v in (eval_every, checkpoint_every, log_every))
+    steps = _round_up(steps, n)
+    identity = _identity(cfg, seed, eval_episodes)
+    run_file = run_dir / "run.json"
+    if run_file.is_file():
+        old = json.loads(run_file.read_text())
+        if old.get("identity") != identity:
+            raise TrainError(f"{run_dir} holds a run with other settings ({old.get('identity', {}).get('config')}, "
+                             f"seed {old.get('identity', {}).get('seed')}); use another --run-dir or remove it")
+    else:
+        _atomic_text(run_file, json.dumps({"identity": identity, "sources": cfg.sources}, indent=1, sort_keys=True))
+
+    resolved = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
+                            ("cpu" if device == "auto" else device))
+    if resolved.type == "cpu":
+        torch.set_num_threads(cfg.torch_threads)
+    log = (lambda msg: print(msg, file=sys.stderr, flush=True)) if progress else (lambda msg: None)
+
+    ckpt = latest_checkpoint(run_dir)
+    if ckpt is not None:
+        model, history = load_checkpoint(ckpt, cfg, str(resolved))
+        log(f"[block train] resumed from {ckpt.name} ({model.num_timesteps} steps, {history['wall_s']:.0f} s)")
+    else:
+        model = TQC("MultiInputPolicy", make_vec_env(cfg), seed=seed, device=str(resolved), verbose=0,
+                    **cfg.sb3_kwargs())
+        history = {"wall_s": 0.0, "evals": [], "curve": [], "best": None}
+        log(f"[block train] new run in {run_dir}: config {cfg.name}, {n} env(s), device {resolved}")
+    _atomic_text(run_dir / "eval.jsonl", _jsonl(history["evals"]))
+    _atomic_text(run_dir / "curve.jsonl", _jsonl(history["curve"]))
+
+    eval_env = benv.make_env()
+    t_session, steps_session0 = time.perf_counter(), model.num_timesteps
+    wall0 = history["wall_s"]
+    stopped = "steps"
+    predict = lambda obs: model.predict(obs, deterministic=True)[0]  # noqa: E731
+
+    def export_info(ev: dict) -> dict:
+        return {"env_id": ENV_ID, "config": cfg.name, "hyperparameters": cfg.hyperparameters(),
+                "hyperparameter_sources": cfg.sources, "seed": seed, "steps": int(model.num_timesteps),
+                "wall_s": round(history["wall_s"], 1), "eval": ev, "versions": benv.versions(),
+                "device": str(resolved), "run_dir": str(run_dir),
+                "command_line": " ".join(argv) if argv else None}
+
+    try:
+        while model.num_timesteps < steps:
+            now = model.num_timesteps
+            nxt = min(steps, *(((now // k) + 1) * k for k in (eval_every, checkpoint_every, log_every)))
+            model.learn(total_timesteps=nxt - now, reset_num_timesteps=False, progress_bar=False)
+            now = model.num_timesteps
+            elapsed = time.perf_counter() - t_session
+            history["wall_s"] = wall0 + elapsed
+            sps = (now - steps_session0) / max(elapsed, 1e-9)
+            succ = [float(x) for x in (model.ep_success_buffer or [])]
+            row = {"steps": now, "wall_s": round(history["wall_s"], 2), "episodes": int(model._episode_num),
+                   "train_success_last100": float(np.mean(succ)) if succ else None, "env_steps_per_s": round(sps, 2)}
+            if now % log_every == 0 or now >= steps:
+                history["curve"].append(row)
+                _atomic_text(run_dir / "curve.jsonl", _jsonl(history["curve"]))
+                log(f"[block train] {now}/{steps} steps, {sps:.1f} env-steps/s, episodes {row['episodes']}, "
+                    f"train success {row['train_success_last100']}")
+            if now % eval_every == 0 or now >= steps:
+                t_ev = time.perf_counter()
+                ev = evaluate(predict, eval_episodes, eval_env)
+                ev.update(steps=now, wall_s=round(history["wall_s"], 2), eval_s=round(time.perf_counter() - t_ev, 1))
+                history["evals"].append(ev)
+                _atomic_text(run_dir / "eval.jsonl", _jsonl(history["evals"]))
+                best = history["best"]
+                if best is None or ev["success"] > best["success"]:
+                    history["best"] = {"success": ev["success"], "steps": now}
+                    export_actor(model, run_dir / "best_actor.safetensors", export_info(ev))
+                    if ev["success"] >= target:
+                        export_actor(model, run_dir / "actor.safetensors", export_info(ev))
+                log(f"[block train] eval at {now} steps: success {ev['success']:.3f} over {eval_episodes} episodes "
+                    f"(best {history['best']['success']:.3f} at {history['best']['steps']})")
+                if stop_at_target and ev["success"] >= target:
+                    stopped = "target"
+            out_of_time = max_minutes is not None and elapsed >= max_minutes * 60
+            if now % checkpoint_every == 0 or now >= steps or out_of_time or stopped == "target":
+                save_checkpoint(model, run_dir, history)
+            if out_of_time and now < steps:
+                stopped = "max_minutes"
+                log(f"[block train] --max-minutes reached at {now} steps; checkpointed, rerun the same command "
+                    "to continue")
+            if stopped != "steps":
+                break
+    finally:
+        eval_env.close()
+        model.get_env().close()
+    elapsed = time.perf_counter() - t_session
+    return {"run_dir": str(run_dir), "steps": int(model.num_timesteps), "stopped": stopped,
+            "wall_s": history["wall_s"], "session_s": elapsed,
+            "session_env_steps_per_s": (model.num_timesteps - steps_session0) / max(elapsed, 1e-9),
+            "evals": history["evals"], "best": history["best"], "model": model}

@@ -1,0 +1,185 @@
+"""data_collection.block: TQC+HER training with exact resume, actor export, and the successful-episode collector."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("sb3_contrib")
+pytest.importorskip("safetensors")
+
+from bench.tasks.block import BLOCK_FULL, BLOCK_HALF, DATASET_ID, quat_yaw  # noqa: E402
+from data_collection import minari_io  # noqa: E402
+from data_collection.block import collect as bcollect  # noqa: E402
+from data_collection.block import env as benv  # noqa: E402
+from data_collection.block.config import CONFIGS, get_config  # noqa: E402
+from data_collection.block.expert import BlockExpert, export_actor  # noqa: E402
+from data_collection.block.train import train  # noqa: E402
+
+KW = dict(eval_every=300, eval_episodes=2, checkpoint_every=300, log_every=300, progress=False)
+
+
+def _weights(model):
+    return {k: v.detach().clone() for k, v in model.policy.state_dict().items()}
+
+
+def test_configs_name_their_sources():
+    fast, zoo = CONFIGS["fast"], CONFIGS["zoo"]
+    assert (fast.batch_size, fast.net_arch, fast.n_envs, fast.learning_rate, fast.gamma, fast.tau,
+            fast.n_sampled_goal, fast.goal_selection_strategy) == (256, (256,) * 3, 2, 1e-3, 0.95, 0.05, 4, "future")
+    assert (zoo.batch_size, zoo.net_arch) == (2048, (512,) * 3)
+    for cfg in (fast, zoo):
+        assert cfg.learning_starts > 100 * cfg.n_envs
+        assert set(cfg.hyperparameters()) - {"name"} <= set(cfg.sources), "every hyperparameter has a source"
+    with pytest.raises(KeyError):
+        get_config("nope")
+
+
+@pytest.mark.parametrize("n_envs,learning_starts", [(1, 150), (2, 250)], ids=["1env-episode-boundary",
+                                                                            "2envs-mid-episode"])
+def test_resume_is_bit_exact(tmp_path, n_envs, learning_starts):
+    """300 steps, checkpoint, resume to 600 == 600 uninterrupted (with 2 envs 300 steps is mid-episode)."""
+    cfg = get_config("tiny").with_changes(n_envs=n_envs, learning_starts=learning_starts)
+    a = train(cfg, 600, tmp_path / "a", **KW)
+    b300 = train(cfg, 300, tmp_path / "b", **KW)
+    w300 = _weights(b300["model"])
+    assert (tmp_path / "b" / "LATEST").read_text().strip() == "ckpt_000000300"
+    ck = tmp_path / "b" / "ckpt_000000300"
+    assert {p.name for p in ck.iterdir()} == {"model.zip", "replay_buffer.pkl", "state.pkl", "info.json"}
+    b = train(cfg, 600, tmp_path / "b", **KW)
+    wa, wb = _weights(a["model"]), _weights(b["model"])
+    assert wa.keys() == wb.keys()
+    assert all(np.array_equal(wa[k].numpy(), wb[k].numpy()) for k in wa), "resumed run differs"
+    assert any(not np.array_equal(wa[k].numpy(), w300[k].numpy()) for k in wa), "training changed nothing"
+    assert a["model"].num_timesteps == b["model"].num_timesteps == 600
+    assert a["model"]._n_updates == b["model"]._n_updates > 0
+    for run in ("a", "b"):
+        evals = [json.loads(l) for l in (tmp_path / run / "eval.jsonl").read_text().splitlines()]
+        assert [e["steps"] for e in evals] == [300, 600] and all(0 <= e["success"] <= 1 for e in evals)
+        curve = [json.loads(l) for l in (tmp_path / run / "curve.jsonl").read_text().splitlines()]
+        assert [c["steps"] for c in curve] == [300, 600]
+        assert (tmp_path / run / "best_actor.safetensors").is_file()
+        assert [p.name for p in (tmp_path / run).glob("ckpt_*")] == ["ckpt_000000600"], "old checkpoints pruned"
+    assert [e["success"] for e in a["evals"]] == [e["success"] for e in b["evals"]]
+
+
+def test_run_dir_mismatch_and_max_minutes(tmp_path):
+    from data_collection.block.train import TrainError
+
+    cfg = get_config("tiny")
+    out = train(cfg, 600, tmp_path, max_minutes=0.0, **KW)
+    assert out["stopped"] == "max_minutes" and out["steps"] == 300
+    assert (tmp_path / "ckpt_000000300" / "state.pkl").is_file()
+    with pytest.raises(TrainError, match="other settings"):
+        train(cfg.with_changes(batch_size=64), 600, tmp_path, **KW)
+
+
+def test_actor_export_matches_sb3_predict(tmp_path):
+    out = train(get_config("tiny"), 300, tmp_path / "run", target=0.0, **KW)
+    model = out["model"]
+    assert (tmp_path / "run" / "actor.safetensors").is_file(), "target 0 -> expert candidate exported"
+    path = export_actor(model, tmp_path / "x" / "actor.safetensors", {"steps": 300})
+    expert = BlockExpert(path)
+    meta = json.loads((tmp_path / "x" / "actor.json").read_text())
+    assert meta["architecture"]["hidden"] == [32, 32] and meta["obs_normalisation"] is None
+    env = benv.make_env()
+    obs, _ = env.reset(seed=3)
+    rows = []
+    for _ in range(20):
+        rows.append(obs)
+        obs, *_ = env.step(env.action_space.sample())
+    env.close()
+    for o in rows:
+        ref = model.predict(o, deterministic=True)[0]
+        np.testing.assert_allclose(expert.act(o), ref, rtol=0, atol=1e-6)
+    batch = {k: np.stack([o[k] for o in rows]) for k in rows[0]}
+    np.testing.assert_allclose(expert.act_batch(batch), model.predict(batch, deterministic=True)[0], atol=1e-6)
+
+
+# ----- collector -------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def random_set(tmp_path_factory):
+    """6 keep-all random-policy episodes, written under the tqc-expert id in a tmp root (bench reads that id)."""
+    root = tmp_path_factory.mktemp("block_data")
+    out = bcollect.collect(episodes=6, out=root, policy="random", keep_all=True, chunk_size=4,
+                           dataset_id=DATASET_ID, progress=False, argv=["test"])
+    return root, out
+
+
+def test_collector_writes_loadable_replayable_dataset(random_set):
+    root, out = random_set
+    ds = minari_io.load_local(DATASET_ID, root)
+    assert ds.total_episodes == 6 and ds.total_steps == 600
+    prov = ds.storage.metadata["dexbench_provenance"]
+    assert prov["source"] == "random" and "SMOKE TESTS ONLY" in prov["policy"] and prov["keep_all"] is True
+    assert prov["tries"] == 6 and prov["versions"]["mujoco"] and prov["rule_vs_info_flag_mismatches"] == 0
+    env = benv.make_env()
+    for i in range(ds.total_episodes):
+        ep = ds[i]
+        assert set(ep.observations) == {"observation", "achieved_goal", "desired_goal"}
+        assert ep.observations["observation"].shape == (101, 61) and ep.actions.shape == (100, 20)
+        assert ep.infos["is_success"].shape == (100,) and ep.infos["state"]["qpos"].shape == (101, 38)
+    ep = ds[1]
+    st = ep.infos["state"]
+    obs = benv.set_replay_state(env, {k: st[k][0] for k in benv.REPLAY_KEYS})
+    np.testing.assert_allclose(obs["observation"], ep.observations["observation"][0], atol=1e-12)
+    for t in range(100):
+        obs, *_ , info = env.step(ep.actions[t])
+        assert bool(info["is_success"]) == bool(ep.infos["is_success"][t])
+    np.testing.assert_allclose(obs["observation"], ep.observations["observation"][100], atol=1e-9)
+    # and mid-episode: restore the state at t=50 and step once
+    obs = benv.set_replay_state(env, {k: st[k][50] for k in benv.REPLAY_KEYS})
+    obs, *_ = env.step(ep.actions[50])
+    np.testing.assert_allclose(obs["observation"], ep.observations["observation"][51], atol=1e-9)
+    env.close()
+
+
+def test_keep_successful_filter_on_known_verdicts(tmp_path, random_set):
+    """Even seeds get the goal set (as bench's BlockGoalSpace.apply does) to the block's final orientation of the
+    same (goal-independent, random-action) rollout, so the env itself scores them successful; odd seeds keep
+    the env's random goal and fail. The collector must keep exactly the even ones, in order."""
+    root, _ = random_set
+    ds = minari_io.load_local(DATASET_ID, root)
+    final_quat = {int(ds[i].id): ds[i].observations["achieved_goal"][-1, 3:7] for i in range(6)}
+    seeds = {int(s) for s in range(6)}
+    assert {int(ds[i].id) for i in range(6)} == seeds
+
+    def final_orientation_goal(seed):
+        return final_quat[seed] if seed % 2 == 0 else None
+
+    assert bcollect.keep_successful([False, True, True, False, True], 2) == [1, 2]
+    out = bcollect.collect(episodes=2, out=tmp_path, policy="random", chunk_size=2, max_tries=6, progress=False,
+                           goal_hook=final_orientation_goal)
+    assert out["tries"] == 4 and out["kept"] == 2, "stops once 2 are kept (after tries 0..3)"
+    got = minari_io.load_local(bcollect.RANDOM_DATASET_ID, tmp_path)
+    prov = got.storage.metadata["dexbench_provenance"]
+    assert prov["n_successful_tries"] == 2 and prov["success_rate"] == 0.5 and prov["goal_hook"]
+    for ep in got:
+        assert bool(ep.infos["is_success"][-1]) and BLOCK_FULL.score_episode(ep)
+    kept_goals = [got[i].observations["desired_goal"][0, 3:7] for i in range(2)]
+    np.testing.assert_allclose(kept_goals, [final_quat[0], final_quat[2]])
+    with pytest.raises(bcollect.CollectError, match="only 0 successful"):
+        bcollect.collect(episodes=1, out=tmp_path / "none", policy="random", max_tries=2, progress=False)
+
+
+def test_half_split_on_collected_data(random_set):
+    from bench.data import training_episodes
+
+    root, _ = random_set
+    ds = minari_io.load_local(DATASET_ID, root)
+    yaws = [quat_yaw(ds[i].observations["desired_goal"][0, 3:7]) for i in range(6)]
+    pos = [y > 0 for y in yaws]
+    assert 0 < sum(pos) < 6, f"seeds 0..5 should give both signs: {yaws}"
+    assert [BLOCK_HALF.episode_filter(ds[i]) for i in range(6)] == pos
+    full, half = training_episodes("block_full", root=root), training_episodes("block_half", root=root)
+    assert len(full) == 6 and len(half) == sum(pos)
+    for g in half.goals:
+        assert quat_yaw(np.asarray(g, dtype=np.float64)) > 0, "block_half trains on positive goal yaw only"
+    rng = np.random.default_rng(0)
+    assert all(BLOCK_HALF.sample_goal(rng)["yaw"] < 0 for _ in range(20)), "and tests on negative yaw"
+
+
+def test_missing_policy_names_the_train_command(tmp_path):
+    with pytest.raises(bcollect.CollectError, match="data_collection.block train"):
+        bcollect.collect(episodes=1, out=tmp_path, policy=tmp_path / "nope.safetensors", progress=False)
