@@ -17,8 +17,8 @@ User errors print one line (`error: ...`) and exit 2.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import datetime as _dt
+import hashlib
 import json
 import os
 import platform
@@ -32,7 +32,6 @@ SAMPLERS = ("ddpm", "ddim", "dpmsolver++")
 DATA_SOURCES = ("auto", "dapg", "minari")
 DEVICES = ("cpu", "cuda")
 TRAINED_MARKER = "TRAINED.json"
-GUIDE_FIELDS = ("guide", "guide_file", "guide_path")  # the planner config field a --guide FILE goes to
 REPO = Path(__file__).resolve().parent.parent
 
 
@@ -116,8 +115,14 @@ def _validate(a) -> None:
             raise UserError(f"--{name.replace('_', '-')} must be positive (got {v})")
     if a.seeds is not None and a.seeds > 998:
         raise UserError(f"--seeds must be at most 998 (got {a.seeds})")
-    if a.guide is not None and not Path(a.guide).is_file():
-        raise UserError(f"--guide {a.guide}: no such file")
+    if a.guide is not None:
+        if not Path(a.guide).is_file():
+            raise UserError(f"--guide {a.guide}: no such file")
+        from methods.guidance import check_guidance_source  # untrusted code: checked before anything runs
+
+        problems = check_guidance_source(Path(a.guide).read_text(errors="replace"), filename=a.guide)
+        if problems:
+            raise UserError(f"guidance file {a.guide} refused: " + "; ".join(p.format(a.guide) for p in problems))
     if a.device == "cuda":
         import torch
 
@@ -197,6 +202,7 @@ def run(a) -> dict:
     from bench.tasks import get_task
     from methods import registry
     from methods.checkpoint import CheckpointMeta, to_jsonable
+    from methods.guidance import GuideFileError
 
     t_start = time.perf_counter()
     preset = get_preset(a.preset)
@@ -204,20 +210,16 @@ def run(a) -> dict:
     task = get_task(a.task)
     max_steps = a.max_episode_steps or proto.max_episode_steps
     problem = planning_problem(task, max_episode_steps=max_steps)
-    data = training_episodes(task, source=a.data_source, root=a.data_root, max_episodes=a.max_episodes)
-    _log(f"{task.id}: {len(data)} training episodes from {data.dataset_id} (hash {data.dataset_hash})")
 
     overrides = dict(preset.planner)
     try:
         entry = registry.get_method(a.method).resolve(problem)
-        config_fields = {f.name for f in dataclasses.fields(entry.planner_class().Config)}
     except (ImportError, ValueError) as e:
         raise UserError(f"method {a.method} is not available: {e}") from None
-    if a.guide is not None:
-        field = next((f for f in GUIDE_FIELDS if f in config_fields), None)
-        if field is None:
-            raise UserError(f"method {a.method} takes no guide file (--guide is for guided DexHandDiff variants)")
-        overrides[field] = str(Path(a.guide).resolve())
+    if a.guide is not None and not hasattr(entry.planner_class(), "set_guide"):
+        raise UserError(f"method {a.method} takes no guide file (--guide is for the DexHandDiff family)")
+    data = training_episodes(task, source=a.data_source, root=a.data_root, max_episodes=a.max_episodes)
+    _log(f"{task.id}: {len(data)} training episodes from {data.dataset_id} (hash {data.dataset_hash})")
     torch.manual_seed(preset.train.seed)
     try:
         planner = registry.build_planner(a.method, problem, **overrides)
@@ -228,6 +230,14 @@ def run(a) -> dict:
     run_dir = ckpt_dir / meta.key()
     train_info = train_or_load(planner, data, preset, meta, run_dir, a.device, a.retrain)
     _log(("trained" if train_info["trained"] else "reused") + f" model in {run_dir} ({train_info['wall_s']:.1f} s)")
+    guide_info = None
+    if a.guide is not None:  # a sampling-time choice: the trained model (and its checkpoint key) stay the same
+        guide_path = Path(a.guide).resolve()
+        try:
+            planner.set_guide(guide_path)
+        except GuideFileError as e:
+            raise UserError(" ".join(line.strip() for line in str(e).splitlines())) from None
+        guide_info = {"file": str(guide_path), "sha256": hashlib.sha256(guide_path.read_bytes()).hexdigest()}
 
     hz = horizons_for(task, train_horizon=getattr(planner.config, "horizon", None),
                       plan_horizon=a.plan_horizon, replan_every=a.replan_every)
@@ -248,6 +258,7 @@ def run(a) -> dict:
         "task": task.id,
         "preset": preset.as_dict(),
         "planner_config": to_jsonable(planner.config),
+        "guide_file": guide_info,
         "predicts_states": bool(getattr(planner, "predicts_states", True)),
         "checkpoint": {"key": meta.key(), **train_info},
         "dataset": {"id": data.dataset_id, "hash": data.dataset_hash, "episodes": len(data),

@@ -54,7 +54,6 @@ from pathlib import Path
 from typing import Any, Callable
 
 import torch
-from torch.nn import functional as F
 
 from methods.backbone import DiffusionConfig, GaussianDiffusion, Guidance, GuideContext, Normalizer, TemporalUnet
 from methods.backbone import make_loss_weights

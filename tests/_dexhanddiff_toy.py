@@ -6,7 +6,7 @@ the object follows the palm's x motion. Goal: the object coordinate (G = 1)."""
 from __future__ import annotations
 
 import numpy as np
-import torch
+
 
 from methods.base import EpisodeBatch, PlanningProblem
 

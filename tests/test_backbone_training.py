@@ -131,6 +131,8 @@ def test_training_loop_lowers_loss(tmp_path):
     assert {"diffusion_loss", "steps_per_s", "lr"} <= set(rows[0])
     assert res.step == 200 and latest_checkpoint(tmp_path / "run") == res.checkpoint
     assert res.checkpoint.name == "step_00000200"
+    # TensorBoard event files beside metrics.jsonl (tensorboard is a pinned dependency)
+    assert list((tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*"))
     # the EMA weights are a usable model too
     ema_model = res.ema.averaged_model()
     out = ema_model.sample(2, H, generator=torch.Generator().manual_seed(0))

@@ -96,3 +96,39 @@ def test_missing_dataset_names_the_build_command(tmp_path):
     line = _error_line(_run(["--method", "diffuser", "--task", "hammer_full", "--data-source", "dapg",
                              "--data-root", str(tmp_path / "none")], tmp_path))
     assert "python -m data_collection.adroit --task hammer --source dapg" in line
+
+
+GOOD_GUIDE = '''import torch
+
+
+def guidance_fn(self, normed_obs, normed_actions, dyn_model=None, without_normalizer=False, **kwargs):
+    hinge = self.unnormalize_obs(normed_obs)[:, :, 28]
+    return -torch.mean(torch.abs(hinge - 0.5236), dim=1)
+'''
+
+
+def test_guide_file_is_a_sampling_choice_and_hostile_files_are_refused(data_root, tmp_path):
+    pytest.importorskip("methods.registry")
+    base = ["--method", "dexhanddiff", "--task", "door_open30", "--preset", "smoke", "--data-root", str(data_root),
+            "--ckpt-dir", str(tmp_path / "ckpt"), "--out", str(tmp_path / "out"), "--json"]
+    plain = _run(base, tmp_path / "home")
+    assert plain.returncode == 0, plain.stderr
+    good = tmp_path / "guide.py"
+    good.write_text(GOOD_GUIDE)
+    guided = _run(base + ["--guide", str(good)], tmp_path / "home")
+    assert guided.returncode == 0, guided.stderr
+    rec, rec_plain = json.loads(guided.stdout), json.loads(plain.stdout)
+    # same trained model: a guide file changes sampling only, never the checkpoint
+    assert rec["checkpoint"]["key"] == rec_plain["checkpoint"]["key"] and rec["checkpoint"]["trained"] is False
+    assert rec["guide_file"]["file"] == str(good.resolve()) and len(rec["guide_file"]["sha256"]) == 64
+    assert rec_plain["guide_file"] is None
+
+    marker = tmp_path / "pwned"
+    bad = tmp_path / "bad.py"
+    bad.write_text(f"import os\nos.system('touch {marker}')\n\n"
+                   "def guidance_fn(self, normed_obs, normed_actions, dyn_model=None, without_normalizer=False):\n"
+                   "    return normed_obs.sum()\n")
+    line = _error_line(_run(base + ["--guide", str(bad)], tmp_path / "home"))
+    assert "import of 'os' is not allowed" in line and not marker.exists()
+    line = _error_line(_run(["--method", "diffuser"] + base[2:] + ["--guide", str(good)], tmp_path / "home"))
+    assert "takes no guide file" in line
