@@ -65,6 +65,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None)
     p.add_argument("--json", action="store_true", help="print the result record as JSON on stdout")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: torch's choice; use 1 when other jobs share the cores: "
+                        "2 threads competing with another busy process ran ~20x slower here)")
     p.add_argument("--retrain", action="store_true", help="discard a cached model and train from scratch")
     p.add_argument("--plan-horizon", type=int, default=None)
     p.add_argument("--replan-every", type=int, default=None)
@@ -109,7 +112,8 @@ def _validate(a) -> None:
         raise UserError(f"unknown device {a.device!r}; valid: {', '.join(DEVICES)}")
     if a.split not in ("test", "tune"):
         raise UserError(f"unknown split {a.split!r}; valid: test, tune")
-    for name in ("tries", "seeds", "steps", "plan_horizon", "replan_every", "max_episode_steps", "max_episodes"):
+    for name in ("tries", "seeds", "steps", "plan_horizon", "replan_every", "max_episode_steps", "max_episodes",
+                 "threads"):
         v = getattr(a, name)
         if v is not None and v <= 0:
             raise UserError(f"--{name.replace('_', '-')} must be positive (got {v})")
@@ -304,6 +308,10 @@ def main(argv: list[str] | None = None) -> int:
         a = _parser().parse_args(argv_list)
         a.argv = argv_list
         _validate(a)
+        if a.threads is not None:
+            import torch
+
+            torch.set_num_threads(a.threads)
         from bench.data import DataError
 
         try:
