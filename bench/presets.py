@@ -3,12 +3,15 @@
 | preset | model (dim, dim_mults) | train horizon | K | train steps | batch | tries x seeds | episodes |
 |---|---|---|---|---|---|---|---|
 | smoke | 8, (1, 2) | 8 | 5 | 20 | 32 | 1 x 2 | `max_episode_steps` 24 (3 plans) |
-| quick | 16, (1, 2, 4) | 32 | 20 | 2000 | 64 | 1 x 5 | full length |
+| quick | 32, (1, 2, 4, 8) | 32 | 20 | 2000 | 64 | 1 x 5 | full length |
 | paper | 32, (1, 2, 4, 8) | 32 | 20 | 500 000 | 256 | 3 x 10 | full length |
 
 `smoke` checks the mechanics only (well under a minute per method on a door task, 2 CPU cores); `quick` is a
-sanity run of minutes on this CPU (2000 Adam steps of a 2x narrower U-Net, about 8 steps/s on
-2 cores for Diffuser on the door: ~4 min training); `paper` is the appendix
+run of minutes on this CPU: the paper's architecture, only fewer steps at a smaller batch; it is far from trained
+and its success rates mean little. It keeps the paper's width on purpose: the U-Net's first level maps the
+transition (28-67 dims here) onto `dim` channels, and a dim-16 net could not even learn to copy its input (an
+identity fit on 28-dim windows reached mean error 0.19 against 0.22 for predicting the mean; dim 64: 0.08);
+`paper` is the appendix
 (Adam 2e-4, batch 256, 5e5 steps, K = 20, train horizon 32, 3 tries x 10 seeds).
 The planning horizon and replanning period are per task (`bench.evaluate.TASK_HORIZONS`), capped at the preset's
 training horizon (a smoke model trained on 8-step windows plans 8 steps).
@@ -70,10 +73,11 @@ PRESETS: dict[str, Preset] = {
     ),
     "quick": Preset(
         name="quick",
-        description="minutes on a CPU: dim 16 (1,2,4), train horizon 32, 2000 steps, batch 64, 1 try x 5 seeds",
+        description="minutes on a CPU: paper architecture (dim 32, (1,2,4,8)), train horizon 32, 2000 steps, "
+                    "batch 64, 1 try x 5 seeds",
         train=TrainConfig(steps=2000, batch_size=64, lr=2e-4, ema_start_step=500, log_every=100,
                           checkpoint_every=500, keep_checkpoints=2, seed=0, progress=True),
-        planner={"dim": 16, "dim_mults": (1, 2, 4), "horizon": 32, "n_diffusion_steps": 20},
+        planner={"dim": 32, "dim_mults": (1, 2, 4, 8), "horizon": 32, "n_diffusion_steps": 20},
         protocol=Protocol(tries=1, seeds=5, timing_episodes=1),
     ),
     "paper": Preset(

@@ -22,15 +22,6 @@ D = 4  # transition dim of the toy problems
 H = 8
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny models are dominated by per-op overhead: one thread is faster and does not fight for shared cores."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def tiny_unet(transition_dim: int = D, cond_dim: int | None = None, seed: int = 0) -> TemporalUnet:
     torch.manual_seed(seed)
     return TemporalUnet(transition_dim, dim=8, dim_mults=(1, 2), cond_dim=cond_dim)

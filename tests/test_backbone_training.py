@@ -26,14 +26,6 @@ from methods.training import BatchSampler, NonFiniteLossError, TrainConfig, Wind
 H, D = 8, 4
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @dataclass
 class ToyConfig:
     horizon: int = H

@@ -20,14 +20,6 @@ DAPG_DIR = Path(os.environ.get("HAND_DAPG_DIR") or (REPO / ".." / "shared" / "da
 TIMING_KEYS = {"plan_ms", "plan_ms_mean"}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 class StubPlanner(nn.Module):
     """Random actions from the generator; `states` = the current state held (or None)."""
 

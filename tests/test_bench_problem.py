@@ -13,14 +13,6 @@ from bench.tasks import TASK_IDS, get_task
 ALL_TASKS = (*TASK_IDS, "door_open@45")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _goals(task, n=3):
     return torch.tensor(np.stack([task.goal_vector(task.sample_goal_for_seed(s)) for s in range(n)]))
 

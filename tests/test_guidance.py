@@ -18,14 +18,6 @@ from methods.backbone import GuideContext
 from tests import _dexhanddiff_toy as toy
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def _planner(**kw):
     torch.manual_seed(0)
     pl = DexHandDiff(DexHandDiffConfig(horizon=8, dim=8, dim_mults=(1, 2), dynamics_hidden=32, **kw), toy.problem())

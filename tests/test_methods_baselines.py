@@ -34,14 +34,6 @@ TINY_DP = dict(horizon=8, dim=8, dim_mults=(1, 2), n_action_steps=4)
 BASELINES = ("diffuser", "diffuser_inpaint", "decision_diffuser", "diffusion_policy")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 # ----------------------------------------------------------------------------------------------------------------
 # A point mass: s = (p, v), a = velocity command: v' = a, p' = p + DT a; goal: reach position g.
 # ----------------------------------------------------------------------------------------------------------------

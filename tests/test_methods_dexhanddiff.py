@@ -16,14 +16,6 @@ from tests import _dexhanddiff_toy as toy
 TINY = dict(horizon=8, dim=8, dim_mults=(1, 2), dynamics_hidden=64, inv_dyn_hidden=64)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def _tc(steps):
     return TrainConfig(steps=steps, batch_size=32, log_every=50, checkpoint_every=10**6, progress=False,
                        ema_start_step=10**6)

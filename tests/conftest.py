@@ -1,0 +1,13 @@
+"""Suite-wide settings."""
+import pytest
+import torch
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _one_torch_thread():
+    """The tests' models are tiny and dominated by per-op overhead: one thread is faster, and two threads competing
+    with another process for the 2 cores ran up to 10x slower (see docs/protocol.md, CPU threads)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
