@@ -1,0 +1,110 @@
+"""Sampling hooks of the diffusion process: inpainting (fixed entries) and classifier guidance (reward gradients).
+
+`methods.backbone.diffusion.GaussianDiffusion.sample` applies them; the order of operations is in its module
+docstring. Both act in normalised trajectory space, ``(batch, horizon, transition_dim)``.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Union
+
+import torch
+
+# ---------------------------------------------------------------------------------------------------------------
+# Inpainting
+# ---------------------------------------------------------------------------------------------------------------
+@dataclass
+class Inpaint:
+    """Entries fixed during sampling: ``x = where(mask, values, x)``; mask/values broadcast to (B, H, D)."""
+
+    mask: torch.Tensor  # bool
+    values: torch.Tensor
+
+    def apply(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.where(self.mask, self.values.to(x.dtype), x)
+
+
+InpaintSpec = Union[Inpaint, tuple, Mapping, None]
+
+
+def make_inpaint(spec: InpaintSpec, shape: tuple[int, int, int], device, dtype=torch.float32) -> Inpaint | None:
+    """Build an ``Inpaint`` for trajectories of ``shape = (B, H, D)``.
+
+    ``spec`` is one of
+      * ``None``;
+      * an ``Inpaint`` or a ``(mask, values)`` pair of tensors broadcastable to ``(B, H, D)``;
+      * a dict ``{time_index: values}`` fixing the whole row (``values`` of shape ``(D,)`` or ``(B, D)``), or
+        ``{time_index: (dims, values)}`` fixing only ``dims`` (a slice, list or index tensor; ``values`` of shape
+        ``(len(dims),)`` or ``(B, len(dims))``). Negative time indices count from the end (``-1`` = last step),
+        e.g. ``{0: (slice(action_dim, None), s0), -1: (slice(action_dim, None), goal)}``.
+    """
+    if spec is None:
+        return None
+    b, h, d = shape
+    if isinstance(spec, Inpaint):
+        mask, values = spec.mask, spec.values
+    elif isinstance(spec, tuple) and len(spec) == 2 and isinstance(spec[0], torch.Tensor):
+        mask, values = spec
+    elif isinstance(spec, Mapping):
+        mask = torch.zeros(b, h, d, dtype=torch.bool, device=device)
+        values = torch.zeros(b, h, d, dtype=dtype, device=device)
+        for t, item in spec.items():
+            t = int(t)
+            if not -h <= t < h:
+                raise IndexError(f"inpaint time index {t} out of range for horizon {h}")
+            if isinstance(item, tuple):
+                dims, vals = item
+            else:
+                dims, vals = slice(None), item
+            vals = torch.as_tensor(vals, device=device, dtype=dtype)
+            idx = torch.arange(d, device=device)[dims]
+            if vals.ndim == 1:
+                vals = vals.expand(b, -1)
+            if vals.shape != (b, idx.numel()):
+                raise ValueError(
+                    f"inpaint values at t={t} have shape {tuple(vals.shape)}, expected ({idx.numel()},) "
+                    f"or ({b}, {idx.numel()})"
+                )
+            mask[:, t, idx] = True
+            values[:, t, idx] = vals
+    else:
+        raise TypeError(f"unsupported inpaint spec of type {type(spec).__name__}")
+    mask = torch.as_tensor(mask, device=device).bool()
+    values = torch.as_tensor(values, device=device, dtype=dtype)
+    try:
+        torch.broadcast_shapes(mask.shape, (b, h, d))
+        torch.broadcast_shapes(values.shape, (b, h, d))
+    except RuntimeError as e:
+        raise ValueError(f"inpaint mask/values do not broadcast to {shape}: {e}") from None
+    return Inpaint(mask, values)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Guidance
+# ---------------------------------------------------------------------------------------------------------------
+@dataclass
+class GuideContext:
+    step: int  # 0 = first (noisiest) sampling step
+    num_steps: int
+    timestep: int  # diffusion timestep of this step (training-schedule index, K-1 ... 0)
+    x_t: torch.Tensor  # current noisy sample (detached)
+    x0: torch.Tensor | None  # current x0 prediction (detached); None when guiding on x_t before the network call
+    target: str  # "x0" or "x_t": what the guide's first argument is
+
+
+@dataclass
+class Guidance:
+    fn: Callable[[torch.Tensor, GuideContext], torch.Tensor]  # reward per batch item, to maximise
+    scale: float = 1.0
+    target: str = "x0"  # "x0": gradient at the predicted x0, added to it; "x_t": at the noisy sample (Diffuser)
+    n_steps: int = 1
+    scale_by_variance: bool = False
+    clip_grad_value: float | None = None
+    clip_grad_norm: float | None = None  # per batch item, L2 over the whole trajectory
+    stop_grad_timestep: int = 0  # no guidance at diffusion timesteps t < this
+    grad_mask: torch.Tensor | None = None  # bool/0-1, broadcastable to (B, H, D): entries the guide may move
+
+    def __post_init__(self):
+        if self.target not in ("x0", "x_t"):
+            raise ValueError(f"guidance target must be 'x0' or 'x_t', got {self.target!r}")
