@@ -156,15 +156,10 @@ def machine(device: str) -> dict:
 
 
 def versions() -> dict:
-    import importlib.metadata as md
+    from methods.provenance import package_versions
 
-    out = {"python": platform.python_version()}
-    for pkg in ("torch", "numpy", "diffusers", "mujoco", "gymnasium", "gymnasium-robotics", "minari", "dexbench"):
-        try:
-            out[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            pass
-    return out
+    return package_versions(("torch", "numpy", "diffusers", "mujoco", "gymnasium", "gymnasium-robotics", "minari",
+                             "dexbench"))
 
 
 def _log(msg: str) -> None:

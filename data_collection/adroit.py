@@ -27,6 +27,7 @@ from data_collection.adroit_specs import ADROIT_TASKS, adroit_spec
 from data_collection.dapg import DapgLoadError, load_demos, load_policy
 from data_collection.minari_io import DatasetError
 from data_collection.rollout import RolloutConfig, collect_chunks, load_chunk, make_env, remove_partial_dir
+from methods.provenance import package_versions
 
 SOURCES = ("dapg", "human", "minari")
 SPLITS = ("expert", "human", "cloned")
@@ -58,15 +59,8 @@ HUMAN_DATASET_ID = "dexbench/door/human-v0"
 
 
 def _versions() -> dict:
-    import importlib.metadata as md
-
-    out = {"python": platform.python_version()}
-    for pkg in ("mujoco", "gymnasium", "gymnasium-robotics", "minari", "numpy", "torch", "h5py"):
-        try:
-            out[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            out[pkg] = None
-    return out
+    return package_versions(("mujoco", "gymnasium", "gymnasium-robotics", "minari", "numpy", "torch", "h5py"),
+                            missing_as_none=True)
 
 
 def _requirements(versions: dict) -> list[str]:

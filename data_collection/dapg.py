@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from data_collection.adroit_specs import ADROIT_TASKS, adroit_spec
+from methods.provenance import file_sha256
 from data_collection.safe_pickle import (  # noqa: F401  (re-exported: the loader's public names)
     _NUMPY_GLOBALS,
     _POLICY_GLOBALS,
@@ -157,12 +158,7 @@ def policy_from_object(obj, task: str, source: str) -> DapgPolicy:
     return policy
 
 
-def sha256_of(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+sha256_of = file_sha256
 
 
 def _read_checked(path: Path, rel: str) -> tuple[bytes, str]:

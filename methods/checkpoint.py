@@ -37,7 +37,6 @@ import hashlib
 import json
 import math
 import os
-import platform
 import shutil
 import uuid
 from collections.abc import Mapping
@@ -47,6 +46,8 @@ from typing import Any
 
 import torch
 from torch import nn
+
+from methods.provenance import file_sha256, package_versions
 
 __all__ = [
     "FORMAT_VERSION",
@@ -156,23 +157,8 @@ def checkpoint_key(
 
 
 def library_versions() -> dict[str, str]:
-    import importlib.metadata as md
-
-    out = {"python": platform.python_version(), "torch": torch.__version__}
-    for pkg in ("diffusers", "safetensors", "numpy", "dexbench"):
-        try:
-            out[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            pass
-    return out
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    out = package_versions(("diffusers", "safetensors", "numpy", "dexbench"))
+    return {"python": out.pop("python"), "torch": torch.__version__, **out}
 
 
 def _state_of(obj: Any) -> Mapping[str, torch.Tensor]:
@@ -248,7 +234,7 @@ def save_checkpoint(
         for name in (WEIGHTS_FILE, OPTIMIZER_FILE, TRAINING_STATE_FILE):
             p = tmp / name
             if p.exists():
-                files[name] = {"sha256": _sha256(p), "bytes": p.stat().st_size}
+                files[name] = {"sha256": file_sha256(p), "bytes": p.stat().st_size}
         config = {
             "format_version": FORMAT_VERSION,
             "key": meta.key(),
@@ -386,7 +372,7 @@ def load_checkpoint(
             if not p.exists():
                 raise CheckpointError(f"checkpoint file {p} is missing")
             size = p.stat().st_size
-            if size != info["bytes"] or _sha256(p) != info["sha256"]:
+            if size != info["bytes"] or file_sha256(p) != info["sha256"]:
                 raise CheckpointError(
                     f"corrupt checkpoint file {p}: {size} bytes, expected {info['bytes']}; sha256 does not match "
                     "config.json (truncated or modified)"

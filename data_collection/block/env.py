@@ -1,12 +1,12 @@
 """The block env, its MuJoCo state (to replay recorded episodes and to resume training exactly) and versions."""
 from __future__ import annotations
 
-import platform
 import warnings
 
 import numpy as np
 
 from bench.tasks.block import ENV_ID, MAX_STEPS
+from methods.provenance import package_versions
 
 # Per-step state recorded in datasets: what FACTS.md says reproduces a Shadow Hand trajectory (to ~1e-13).
 REPLAY_KEYS = ("qpos", "qvel", "time", "ctrl", "goal")
@@ -120,13 +120,5 @@ def set_full_env_state(env, state: dict) -> None:
 
 
 def versions() -> dict:
-    import importlib.metadata as md
-
-    out = {"python": platform.python_version()}
-    for pkg in ("mujoco", "gymnasium", "gymnasium-robotics", "minari", "numpy", "torch", "h5py",
-                "stable-baselines3", "sb3-contrib", "safetensors"):
-        try:
-            out[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            out[pkg] = None
-    return out
+    return package_versions(("mujoco", "gymnasium", "gymnasium-robotics", "minari", "numpy", "torch", "h5py",
+                             "stable-baselines3", "sb3-contrib", "safetensors"), missing_as_none=True)
