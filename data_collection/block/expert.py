@@ -22,9 +22,6 @@ def json_path(weights: str | os.PathLike) -> Path:
     return Path(weights).with_suffix(".json")
 
 
-
-
-
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     tmp.write_bytes(data)
