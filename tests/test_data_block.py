@@ -25,22 +25,23 @@ def _weights(model):
 
 
 def test_configs_name_their_sources():
-    fast, zoo = CONFIGS["fast"], CONFIGS["zoo"]
+    fast, zoo, norm = CONFIGS["fast"], CONFIGS["zoo"], CONFIGS["fast_norm"]
+    assert norm == fast.with_changes(name="fast_norm", normalize_obs=True), "fast_norm changes one factor"
     assert (fast.batch_size, fast.net_arch, fast.n_envs, fast.learning_rate, fast.gamma, fast.tau,
             fast.n_sampled_goal, fast.goal_selection_strategy) == (256, (256,) * 3, 2, 1e-3, 0.95, 0.05, 4, "future")
     assert (zoo.batch_size, zoo.net_arch) == (2048, (512,) * 3)
-    for cfg in (fast, zoo):
+    for cfg in (fast, zoo, norm):
         assert cfg.learning_starts > 100 * cfg.n_envs
         assert set(cfg.hyperparameters()) - {"name"} <= set(cfg.sources), "every hyperparameter has a source"
     with pytest.raises(KeyError):
         get_config("nope")
 
 
-@pytest.mark.parametrize("n_envs,learning_starts", [(1, 150), (2, 250)], ids=["1env-episode-boundary",
-                                                                            "2envs-mid-episode"])
-def test_resume_is_bit_exact(tmp_path, n_envs, learning_starts):
+@pytest.mark.parametrize("n_envs,learning_starts,norm", [(1, 150, False), (2, 250, False), (2, 250, True)],
+                         ids=["1env-episode-boundary", "2envs-mid-episode", "2envs-obs-normalised"])
+def test_resume_is_bit_exact(tmp_path, n_envs, learning_starts, norm):
     """300 steps, checkpoint, resume to 600 == 600 uninterrupted (with 2 envs 300 steps is mid-episode)."""
-    cfg = get_config("tiny").with_changes(n_envs=n_envs, learning_starts=learning_starts)
+    cfg = get_config("tiny").with_changes(n_envs=n_envs, learning_starts=learning_starts, normalize_obs=norm)
     a = train(cfg, 600, tmp_path / "a", **KW)
     b300 = train(cfg, 300, tmp_path / "b", **KW)
     w300 = _weights(b300["model"])
@@ -62,6 +63,9 @@ def test_resume_is_bit_exact(tmp_path, n_envs, learning_starts):
         assert (tmp_path / run / "best_actor.safetensors").is_file()
         assert [p.name for p in (tmp_path / run).glob("ckpt_*")] == ["ckpt_000000600"], "old checkpoints pruned"
     assert [e["success"] for e in a["evals"]] == [e["success"] for e in b["evals"]]
+    if norm:
+        ra, rb = a["model"].get_vec_normalize_env().obs_rms, b["model"].get_vec_normalize_env().obs_rms
+        assert all(np.array_equal(ra[k].mean, rb[k].mean) and ra[k].count == rb[k].count for k in ra)
 
 
 def test_run_dir_mismatch_and_max_minutes(tmp_path):
@@ -75,14 +79,17 @@ def test_run_dir_mismatch_and_max_minutes(tmp_path):
         train(cfg.with_changes(batch_size=64), 600, tmp_path, **KW)
 
 
-def test_actor_export_matches_sb3_predict(tmp_path):
-    out = train(get_config("tiny"), 300, tmp_path / "run", target=0.0, **KW)
+@pytest.mark.parametrize("norm", [False, True], ids=["raw", "obs-normalised"])
+def test_actor_export_matches_sb3_predict(tmp_path, norm):
+    out = train(get_config("tiny").with_changes(normalize_obs=norm), 300, tmp_path / "run", target=0.0, **KW)
     model = out["model"]
+    vn = model.get_vec_normalize_env()
+    prep = vn.normalize_obs if norm else (lambda o: o)
     assert (tmp_path / "run" / "actor.safetensors").is_file(), "target 0 -> expert candidate exported"
     path = export_actor(model, tmp_path / "x" / "actor.safetensors", {"steps": 300})
     expert = BlockExpert(path)
     meta = json.loads((tmp_path / "x" / "actor.json").read_text())
-    assert meta["architecture"]["hidden"] == [32, 32] and meta["obs_normalisation"] is None
+    assert meta["architecture"]["hidden"] == [32, 32] and (meta["obs_normalisation"] is None) == (not norm)
     env = benv.make_env()
     obs, _ = env.reset(seed=3)
     rows = []
@@ -91,10 +98,10 @@ def test_actor_export_matches_sb3_predict(tmp_path):
         obs, *_ = env.step(env.action_space.sample())
     env.close()
     for o in rows:
-        ref = model.predict(o, deterministic=True)[0]
+        ref = model.predict(prep(o), deterministic=True)[0]
         np.testing.assert_allclose(expert.act(o), ref, rtol=0, atol=1e-6)
     batch = {k: np.stack([o[k] for o in rows]) for k in rows[0]}
-    np.testing.assert_allclose(expert.act_batch(batch), model.predict(batch, deterministic=True)[0], atol=1e-6)
+    np.testing.assert_allclose(expert.act_batch(batch), model.predict(prep(batch), deterministic=True)[0], atol=1e-6)
 
 
 # ----- collector -------------------------------------------------------------------------------------------------

@@ -32,6 +32,8 @@ class BlockTrainConfig:
     n_quantiles: int = 25
     top_quantiles_to_drop_per_net: int = 2
     torch_threads: int = 2  # CPU only; ignored on a GPU
+    normalize_obs: bool = False  # running mean/std of every observation key (SB3 VecNormalize), clipped
+    clip_obs: float = 5.0
     sources: dict = field(default_factory=dict, compare=False, hash=False)
 
     def sb3_kwargs(self) -> dict:
@@ -70,6 +72,8 @@ _COMMON_SOURCES = {
     "top_quantiles_to_drop_per_net": SB3_SRC,
     "train_freq": SB3_SRC + " (1 update per vec-env step, as in the FACTS.md measurement)",
     "gradient_steps": SB3_SRC + " (1 gradient step per vec-env step)",
+    "normalize_obs": "SB3 default (off); see fast_norm",
+    "clip_obs": "OpenAI baselines HER norm_clip (5), used only when normalize_obs is on",
 }
 
 CONFIGS: dict[str, BlockTrainConfig] = {
@@ -80,6 +84,16 @@ CONFIGS: dict[str, BlockTrainConfig] = {
                  "net_arch": "measured on this CPU (FACTS.md section 4): zoo's [512]*3 is too slow here",
                  "n_envs": "measured: DummyVecEnv x2 with 2 torch threads, 73 env-steps/s (SubprocVecEnv: 49)",
                  "torch_threads": "measured: 2 threads beat 1 on 2 cores (41 vs 31 env-steps/s, one env)"},
+    ),
+    # `fast` plateaued near 0.24 (100k-150k steps). The HER baselines that solve the hand tasks (Plappert et al.
+    # 2018) normalise observations and goals with running statistics; this is `fast` with only that changed, so
+    # the two learning curves compare one factor.
+    "fast_norm": BlockTrainConfig(
+        name="fast_norm", batch_size=256, net_arch=(256, 256, 256), n_envs=2, torch_threads=2, normalize_obs=True,
+        sources={**_COMMON_SOURCES,
+                 "batch_size": "as fast", "net_arch": "as fast", "n_envs": "as fast", "torch_threads": "as fast",
+                 "normalize_obs": "OpenAI baselines HER (running mean/std of obs and goals, clip 5); SB3 VecNormalize "
+                                  "with norm_reward off, the replay buffer keeps raw observations"},
     ),
     "zoo": BlockTrainConfig(
         name="zoo", batch_size=2048, net_arch=(512, 512, 512), n_envs=1, torch_threads=2,

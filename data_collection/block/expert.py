@@ -3,7 +3,8 @@
 TQC's actor (sb3-contrib 2.9.2, MultiInputPolicy): the dict observation is flattened by SB3's CombinedExtractor
 (each key flattened, concatenated in the observation space's key order, no normalisation for Box spaces), then
 `latent_pi` (Linear + ReLU per hidden layer), `mu` (Linear); the deterministic action is tanh(mu) rescaled from
-[-1, 1] to the action bounds (identity for this env). `log_std` is exported too (the stochastic head).
+[-1, 1] to the action bounds (identity for this env). `log_std` is exported too (the stochastic head). A run
+trained with observation normalisation exports its running mean/var, applied before flattening as VecNormalize does.
 """
 from __future__ import annotations
 
@@ -47,6 +48,16 @@ def export_actor(model, weights_path: str | os.PathLike, info: dict) -> Path:
     acts = sorted({type(m).__name__ for m in actor.latent_pi if not isinstance(m, torch.nn.Linear)})
     if acts not in ([], ["ReLU"]):
         raise ValueError(f"unsupported activation {acts}")
+    norm = model.get_vec_normalize_env()
+    obs_norm = None
+    if norm is not None:
+        for k in keys:
+            rms = norm.obs_rms[k]
+            tensors[f"obs_rms.{k}.mean"] = torch.as_tensor(rms.mean, dtype=torch.float64).reshape(-1).clone()
+            tensors[f"obs_rms.{k}.var"] = torch.as_tensor(rms.var, dtype=torch.float64).reshape(-1).clone()
+        obs_norm = {"rule": "clip((x - mean) / sqrt(var + epsilon), -clip, clip) per key (SB3 VecNormalize)",
+                    "keys": keys, "clip": float(norm.clip_obs), "epsilon": float(norm.epsilon),
+                    "tensors": "obs_rms.<key>.mean / obs_rms.<key>.var (float64)"}
     weights = save(tensors)
     _atomic_write_bytes(weights_path, weights)
     meta = {
@@ -59,7 +70,7 @@ def export_actor(model, weights_path: str | os.PathLike, info: dict) -> Path:
             "action_low": model.action_space.low.tolist(), "action_high": model.action_space.high.tolist(),
             "tensors": {k: list(v.shape) for k, v in tensors.items()},
         },
-        "obs_normalisation": None,  # no VecNormalize: raw env observations
+        "obs_normalisation": obs_norm,  # None: raw env observations
         "exported_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         **info,
     }
@@ -97,6 +108,12 @@ class BlockExpert:
         self.high = torch.tensor(arch["action_high"], dtype=torch.float32, device=device)
         self.device = device
         self.torch = torch
+        self.norm = None
+        spec = self.meta.get("obs_normalisation")
+        if spec is not None:
+            self.norm = {k: (t[f"obs_rms.{k}.mean"].double().cpu().numpy(), t[f"obs_rms.{k}.var"].double().cpu().numpy())
+                         for k in spec["keys"]}
+            self.norm_clip, self.norm_eps = float(spec["clip"]), float(spec["epsilon"])
 
     @property
     def action_dim(self) -> int:
@@ -105,6 +122,8 @@ class BlockExpert:
     def act_batch(self, obs: dict, noise: np.ndarray | None = None) -> np.ndarray:
         """Deterministic tanh(mu); with `noise` (N, A) ~ N(0,1): tanh(mu + exp(log_std) * noise), as SB3 samples."""
         torch = self.torch
+        if self.norm is not None:
+            obs = {k: self._normalise(k, obs[k]) for k in self.keys}
         with torch.no_grad():
             x = torch.cat([torch.as_tensor(np.asarray(obs[k]), dtype=torch.float32, device=self.device)
                            .reshape(len(np.asarray(obs[k])), -1) for k in self.keys], dim=1)
@@ -117,6 +136,13 @@ class BlockExpert:
             a = torch.tanh(a)
             a = self.low + 0.5 * (a + 1.0) * (self.high - self.low)
         return a.cpu().numpy().astype(np.float32)
+
+    def _normalise(self, key: str, x) -> np.ndarray:
+        if key not in self.norm:
+            return np.asarray(x)
+        mean, var = self.norm[key]
+        return np.clip((np.asarray(x, dtype=np.float64) - mean) / np.sqrt(var + self.norm_eps),
+                       -self.norm_clip, self.norm_clip)
 
     def act(self, obs: dict) -> np.ndarray:
         return self.act_batch({k: np.asarray(obs[k])[None] for k in self.keys})[0]

@@ -56,9 +56,17 @@ def _jsonl(rows: list[dict]) -> str:
 
 def make_vec_env(cfg: BlockTrainConfig):
     from stable_baselines3.common.monitor import Monitor
-    from stable_baselines3.common.vec_env import DummyVecEnv
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-    return DummyVecEnv([lambda: Monitor(benv.make_env()) for _ in range(cfg.n_envs)])
+    vec = DummyVecEnv([lambda: Monitor(benv.make_env()) for _ in range(cfg.n_envs)])
+    if cfg.normalize_obs:  # SB3 stores raw observations in the replay buffer and normalises them when sampling
+        vec = VecNormalize(vec, norm_obs=True, norm_reward=False, clip_obs=cfg.clip_obs, gamma=cfg.gamma)
+    return vec
+
+
+def base_vec_env(vec):
+    """The DummyVecEnv under an optional VecNormalize."""
+    return getattr(vec, "venv", vec)
 
 
 # ----- evaluation ------------------------------------------------------------------------------------------------
@@ -116,10 +124,14 @@ def save_checkpoint(model, run_dir: Path, history: dict) -> Path:
     model.save(tmp / "model.zip")
     model.save_replay_buffer(tmp / "replay_buffer.pkl")
     state = {"steps": steps, "rng": _rng_state(model), "history": history,
-             "envs": [benv.full_env_state(e) for e in model.get_env().envs],
+             "envs": [benv.full_env_state(e) for e in base_vec_env(model.get_env()).envs],
              "last_obs": model._last_obs, "last_episode_starts": model._last_episode_starts,
              "episode_num": model._episode_num,
              "ep_info_buffer": list(model.ep_info_buffer or []), "ep_success_buffer": list(model.ep_success_buffer or [])}
+    norm = model.get_vec_normalize_env()
+    if norm is not None:
+        state["vec_normalize"] = {"obs_rms": norm.obs_rms, "old_obs": norm.old_obs, "old_reward": norm.old_reward,
+                                  "last_original_obs": model._last_original_obs}
     with open(tmp / "state.pkl", "wb") as f:
         pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL)
     (tmp / "info.json").write_text(json.dumps({"steps": steps, "wall_s": history["wall_s"],
@@ -154,9 +166,17 @@ def load_checkpoint(path: Path, cfg: BlockTrainConfig, device: str):
     model.load_replay_buffer(path / "replay_buffer.pkl", truncate_last_traj=False)  # we continue the episode
     with open(path / "state.pkl", "rb") as f:
         state = pickle.load(f)
-    for e, s in zip(vec_env.envs, state["envs"]):
+    base = base_vec_env(vec_env)
+    for e, s in zip(base.envs, state["envs"]):
         benv.set_full_env_state(e, s)
-    vec_env._reset_seeds()  # load() re-seeded the vec env; the restored env RNGs carry on instead
+    base._reset_seeds()  # load() re-seeded the vec env; the restored env RNGs carry on instead
+    norm = model.get_vec_normalize_env()
+    if (norm is None) != ("vec_normalize" not in state):
+        raise TrainError(f"{path}: checkpoint and config disagree on observation normalisation")
+    if norm is not None:
+        vn = state["vec_normalize"]
+        norm.obs_rms, norm.old_obs, norm.old_reward = vn["obs_rms"], vn["old_obs"], vn["old_reward"]
+        model._last_original_obs = vn["last_original_obs"]
     model._last_obs = state["last_obs"]
     model._last_episode_starts = state["last_episode_starts"]
     model._episode_num = state["episode_num"]
@@ -226,7 +246,10 @@ def train(cfg: BlockTrainConfig, steps: int, run_dir=None, *, eval_every: int = 
     t_session, steps_session0 = time.perf_counter(), model.num_timesteps
     wall0 = history["wall_s"]
     stopped = "steps"
-    predict = lambda obs: model.predict(obs, deterministic=True)[0]  # noqa: E731
+    norm = model.get_vec_normalize_env()
+
+    def predict(obs):
+        return model.predict(norm.normalize_obs(obs) if norm is not None else obs, deterministic=True)[0]
 
     def export_info(ev: dict) -> dict:
         return {"env_id": ENV_ID, "config": cfg.name, "hyperparameters": cfg.hyperparameters(),
