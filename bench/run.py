@@ -22,26 +22,21 @@ import hashlib
 import json
 import os
 import platform
-import shutil
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from bench.cell import TRAINED_MARKER, dexbench_home, train_or_load  # noqa: F401  (re-exported)
+
 SAMPLERS = ("ddpm", "ddim", "dpmsolver++")
 DATA_SOURCES = ("auto", "dapg", "minari")
 DEVICES = ("cpu", "cuda")
-TRAINED_MARKER = "TRAINED.json"
 REPO = Path(__file__).resolve().parent.parent
 
 
 class UserError(Exception):
     """A mistake in the command line or a missing input: printed as one line, no traceback."""
-
-
-def dexbench_home() -> Path:
-    env = os.environ.get("DEXBENCH_HOME")
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "dexbench"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -166,69 +161,32 @@ def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def train_or_load(planner, data, preset, meta, run_dir: Path, device: str, retrain: bool = False) -> dict:
-    """Reuse a finished model in `run_dir`, else train (resuming from its checkpoints); returns what happened."""
-    if retrain and run_dir.exists():
-        shutil.rmtree(run_dir)
-    marker = run_dir / TRAINED_MARKER
-    t0 = time.perf_counter()
-    if marker.is_file():
-        done = json.loads(marker.read_text())
-        if int(done.get("step", -1)) >= preset.train.steps:
-            planner.fit_normalizers(data)
-            planner.to(device)
-            step = planner.load_trained(run_dir, meta)
-            return {"trained": False, "loaded_step": step, "run_dir": str(run_dir),
-                    "wall_s": time.perf_counter() - t0}
-    result = planner.fit(data, preset.train, run_dir, meta, device=device, resume=True)
-    info = {"trained": True, "step": result.step, "resumed_from": result.resumed_from, "run_dir": str(run_dir),
-            "last_logs": result.last_logs, "wall_s": time.perf_counter() - t0}
-    run_dir.mkdir(parents=True, exist_ok=True)
-    tmp = marker.with_name(marker.name + ".tmp")
-    tmp.write_text(json.dumps({"step": result.step, "meta": meta.as_dict(),
-                               "finished_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}))
-    os.replace(tmp, marker)
-    return info
-
-
 def run(a) -> dict:
-    import torch
-
-    from bench.data import state_scale, training_episodes
-    from bench.evaluate import EvalConfig, evaluate, horizons_for
-    from bench.presets import get_preset
+    from bench.cell import MethodUnavailable, prepare
+    from bench.data import state_scale
+    from bench.evaluate import evaluate
+    from methods.checkpoint import to_jsonable
+    from methods.guidance import GuideFileError
     from bench.problem import planning_problem
     from bench.tasks import get_task
     from methods import registry
-    from methods.checkpoint import CheckpointMeta, to_jsonable
-    from methods.guidance import GuideFileError
 
     t_start = time.perf_counter()
-    preset = get_preset(a.preset)
-    proto = preset.protocol
-    task = get_task(a.task)
-    max_steps = a.max_episode_steps or proto.max_episode_steps
-    problem = planning_problem(task, max_episode_steps=max_steps)
-
-    overrides = dict(preset.planner)
+    if a.guide is not None:
+        try:
+            cls = registry.get_method(a.method).resolve(planning_problem(get_task(a.task))).planner_class()
+        except (ImportError, ValueError, TypeError) as e:
+            raise UserError(f"method {a.method} is not available: {e}") from None
+        if not hasattr(cls, "set_guide"):
+            raise UserError(f"method {a.method} takes no guide file (--guide is for the DexHandDiff family)")
     try:
-        entry = registry.get_method(a.method).resolve(problem)
-    except (ImportError, ValueError) as e:
-        raise UserError(f"method {a.method} is not available: {e}") from None
-    if a.guide is not None and not hasattr(entry.planner_class(), "set_guide"):
-        raise UserError(f"method {a.method} takes no guide file (--guide is for the DexHandDiff family)")
-    data = training_episodes(task, source=a.data_source, root=a.data_root, max_episodes=a.max_episodes)
-    _log(f"{task.id}: {len(data)} training episodes from {data.dataset_id} (hash {data.dataset_hash})")
-    torch.manual_seed(preset.train.seed)
-    try:
-        planner = registry.build_planner(a.method, problem, **overrides)
-    except TypeError as e:
-        raise UserError(f"method {a.method} does not take these settings ({e})") from None
-    meta = CheckpointMeta(a.method, planner.config, data.dataset_id, data.dataset_hash, preset.key())
-    ckpt_dir = Path(a.ckpt_dir).expanduser() if a.ckpt_dir else dexbench_home() / "checkpoints"
-    run_dir = ckpt_dir / meta.key()
-    train_info = train_or_load(planner, data, preset, meta, run_dir, a.device, a.retrain)
-    _log(("trained" if train_info["trained"] else "reused") + f" model in {run_dir} ({train_info['wall_s']:.1f} s)")
+        prep = prepare(a.method, a.task, a.preset, data_source=a.data_source, data_root=a.data_root,
+                       max_episodes=a.max_episodes, ckpt_dir=a.ckpt_dir, device=a.device,
+                       max_episode_steps=a.max_episode_steps, train=False, log=_log)
+    except MethodUnavailable as e:
+        raise UserError(str(e)) from None
+    train_info = prep.ensure_trained(a.device, a.retrain, _log)
+    task, preset, planner, data, problem, meta = prep.task, prep.preset, prep.planner, prep.data, prep.problem, prep.meta
     guide_info = None
     if a.guide is not None:  # a sampling-time choice: the trained model (and its checkpoint key) stay the same
         guide_path = Path(a.guide).resolve()
@@ -238,12 +196,9 @@ def run(a) -> dict:
             raise UserError(" ".join(line.strip() for line in str(e).splitlines())) from None
         guide_info = {"file": str(guide_path), "sha256": hashlib.sha256(guide_path.read_bytes()).hexdigest()}
 
-    hz = horizons_for(task, train_horizon=getattr(planner.config, "horizon", None),
-                      plan_horizon=a.plan_horizon, replan_every=a.replan_every)
-    cfg = EvalConfig(tries=a.tries or proto.tries, seeds=a.seeds or proto.seeds,
-                     sampler=a.sampler or proto.sampler, steps=a.steps or proto.steps,
-                     plan_horizon=hz.plan_horizon, replan_every=hz.replan_every, max_episode_steps=max_steps,
-                     split=a.split, device=a.device, timing_episodes=proto.timing_episodes)
+    cfg = prep.eval_config(tries=a.tries, seeds=a.seeds, sampler=a.sampler, steps=a.steps,
+                           plan_horizon=a.plan_horizon, replan_every=a.replan_every,
+                           max_episode_steps=a.max_episode_steps, split=a.split, device=a.device)
     t_eval = time.perf_counter()
     res = evaluate(planner, task, cfg, scale=state_scale(data), method_id=a.method, progress=_log)
     eval_s = time.perf_counter() - t_eval

@@ -1,0 +1,164 @@
+"""One (method, task, preset) made ready to evaluate: data, planner, trained-or-reused model, eval config.
+
+Shared by `bench.run` (one cell from the command line), `bench.sweep` (many cells) and `bench.render` (films).
+Training is serialised per model folder with an exclusive `flock`, so two processes that need the same model
+(a resumed sweep beside a straggler, two sweeps sharing a checkpoint dir) never write one checkpoint together: the
+second waits, then reuses what the first trained.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import fcntl
+import json
+import os
+import shutil
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+TRAINED_MARKER = "TRAINED.json"
+
+
+def dexbench_home() -> Path:
+    env = os.environ.get("DEXBENCH_HOME")
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "dexbench"
+
+
+def default_ckpt_dir(ckpt_dir=None) -> Path:
+    return Path(ckpt_dir).expanduser() if ckpt_dir else dexbench_home() / "checkpoints"
+
+
+class MethodUnavailable(ValueError):
+    """The method cannot be built for this task (or with these settings)."""
+
+
+@contextmanager
+def model_lock(run_dir: Path):
+    """Exclusive lock on one model folder (released when the holder exits or dies)."""
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    lock_path = run_dir.parent / f".{run_dir.name}.lock"
+    with open(lock_path, "a+") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def is_trained(run_dir: Path, steps: int) -> bool:
+    marker = run_dir / TRAINED_MARKER
+    if not marker.is_file():
+        return False
+    try:
+        return int(json.loads(marker.read_text()).get("step", -1)) >= steps
+    except (ValueError, OSError):
+        return False
+
+
+def train_or_load(planner, data, preset, meta, run_dir: Path, device: str, retrain: bool = False) -> dict:
+    """Reuse a finished model in `run_dir`, else train (resuming from its checkpoints); returns what happened."""
+    t0 = time.perf_counter()
+    with model_lock(run_dir):
+        if retrain and run_dir.exists():
+            shutil.rmtree(run_dir)
+        if is_trained(run_dir, preset.train.steps):
+            planner.fit_normalizers(data)
+            planner.to(device)
+            step = planner.load_trained(run_dir, meta)
+            return {"trained": False, "loaded_step": step, "run_dir": str(run_dir),
+                    "wall_s": time.perf_counter() - t0}
+        result = planner.fit(data, preset.train, run_dir, meta, device=device, resume=True)
+        info = {"trained": True, "step": result.step, "resumed_from": result.resumed_from, "run_dir": str(run_dir),
+                "last_logs": result.last_logs, "wall_s": time.perf_counter() - t0}
+        run_dir.mkdir(parents=True, exist_ok=True)
+        marker = run_dir / TRAINED_MARKER
+        tmp = marker.with_name(marker.name + ".tmp")
+        tmp.write_text(json.dumps({"step": result.step, "meta": meta.as_dict(), "train_wall_s": info["wall_s"],
+                                   "finished_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}))
+        os.replace(tmp, marker)
+        return info
+
+
+@dataclass
+class Prepared:
+    """Everything between the command line and `evaluate`: what a cell runs, and what identifies its model."""
+
+    method: str
+    task: Any
+    preset: Any
+    problem: Any
+    planner: Any
+    data: Any
+    meta: Any
+    run_dir: Path
+    train_info: dict = field(default_factory=dict)
+
+    @property
+    def model_key(self) -> str:
+        return self.meta.key()
+
+    def ensure_trained(self, device: str = "cpu", retrain: bool = False, log=None) -> dict:
+        self.train_info = train_or_load(self.planner, self.data, self.preset, self.meta, self.run_dir, device,
+                                        retrain)
+        if log:
+            log(("trained" if self.train_info["trained"] else "reused")
+                + f" model in {self.run_dir} ({self.train_info['wall_s']:.1f} s)")
+        return self.train_info
+
+    def eval_config(self, *, tries=None, seeds=None, sampler=None, steps=None, plan_horizon=None,
+                    replan_every=None, max_episode_steps=None, split="test", device="cpu", timing_episodes=None,
+                    progress=True):
+        from bench.evaluate import EvalConfig, horizons_for
+
+        proto = self.preset.protocol
+        hz = horizons_for(self.task, train_horizon=getattr(self.planner.config, "horizon", None),
+                          plan_horizon=plan_horizon, replan_every=replan_every)
+        return EvalConfig(tries=tries or proto.tries, seeds=seeds or proto.seeds, sampler=sampler or proto.sampler,
+                          steps=steps or proto.steps, plan_horizon=hz.plan_horizon, replan_every=hz.replan_every,
+                          max_episode_steps=max_episode_steps or proto.max_episode_steps, split=split,
+                          device=device, progress=progress,
+                          timing_episodes=proto.timing_episodes if timing_episodes is None else timing_episodes)
+
+
+def prepare(method: str, task, preset, *, data_source: str = "auto", data_root=None, max_episodes=None,
+            ckpt_dir=None, device: str = "cpu", retrain: bool = False, train: bool = True,
+            max_episode_steps: int | None = None, data=None, log=None) -> Prepared:
+    """Load data, build the planner and (if `train`) train or reuse its model. Raises DataError or
+    MethodUnavailable for user-facing problems. `data` may pass an already loaded `EpisodeBatch`."""
+    import torch
+
+    from bench.data import training_episodes
+    from bench.presets import get_preset
+    from bench.problem import planning_problem
+    from bench.tasks import get_task
+    from methods import registry
+    from methods.checkpoint import CheckpointMeta
+
+    task = get_task(task) if isinstance(task, str) else task
+    preset = get_preset(preset) if isinstance(preset, str) else preset
+    problem = planning_problem(task, max_episode_steps=max_episode_steps or preset.protocol.max_episode_steps)
+    try:
+        registry.get_method(method).resolve(problem)
+    except (ImportError, ValueError, KeyError) as e:
+        raise MethodUnavailable(f"method {method} is not available: {e}") from None
+    if data is None:
+        data = training_episodes(task, source=data_source, root=data_root, max_episodes=max_episodes)
+        if log:
+            log(f"{task.id}: {len(data)} training episodes from {data.dataset_id} (hash {data.dataset_hash})")
+    torch.manual_seed(preset.train.seed)
+    try:
+        planner = registry.build_planner(method, problem, **dict(preset.planner))
+    except TypeError as e:
+        raise MethodUnavailable(f"method {method} does not take these settings ({e})") from None
+    meta = CheckpointMeta(method, planner.config, data.dataset_id, data.dataset_hash, preset.key())
+    run_dir = default_ckpt_dir(ckpt_dir) / meta.key()
+    prep = Prepared(method, task, preset, problem, planner, data, meta, run_dir)
+    if train:
+        prep.ensure_trained(device, retrain, log)
+    return prep
+
+
+__all__ = ["MethodUnavailable", "Prepared", "TRAINED_MARKER", "default_ckpt_dir", "dexbench_home", "is_trained",
+           "model_lock", "prepare", "train_or_load"]
