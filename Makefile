@@ -3,14 +3,27 @@ PIP ?= .venv/bin/pip
 HAND_DAPG_DIR ?= $(abspath ../shared/data/hand_dapg)
 export HAND_DAPG_DIR
 
-.PHONY: install test test-fast tasks data-door quick clean
+PRESET ?= smoke
+EXECUTOR ?= local
+WORKERS ?= 2
+DEXBENCH_HOME ?= $(HOME)/.cache/dexbench
+SMOKE_DATA ?= $(DEXBENCH_HOME)/smoke-data
+# The smoke preset trains on tiny DAPG sets of its own (never the full datasets a real run uses).
+ifeq ($(PRESET),smoke)
+DATA_ARGS ?= --data-root $(SMOKE_DATA)
+TABLE_DEPS = data-smoke
+endif
+SWEEP = $(PY) -m bench.sweep --preset $(PRESET) --executor $(EXECUTOR) --workers $(WORKERS) $(DATA_ARGS)
+
+.PHONY: install test test-fast tasks data-door data-smoke quick clean table1 table2 table3 table4 ablation \
+	efficiency door-curve tables
 
 # One command installs everything into .venv (torch first, so no CUDA build is pulled in).
 install:
 	test -x $(PY) || python3 -m venv .venv
 	$(PIP) install -q --upgrade pip
 	$(PIP) install -q torch==2.13.0
-	$(PIP) install -q -e ".[block,dev]"
+	$(PIP) install -q -e ".[block,ray,dev]"
 
 # The whole test suite (about 10 minutes on 2 cores at most).
 test:
@@ -29,6 +42,23 @@ data-door:
 # The main job on the quick preset: train and evaluate DexHandDiff on the 30-degree door goal.
 quick:
 	$(PY) -m bench.run --method dexhanddiff --task door_open30 --preset quick --data-source dapg
+
+# 10-episode DAPG sets per Adroit task for the smoke preset (seconds); block needs the TQC expert's set.
+data-smoke:
+	@for t in door pen hammer relocate; do \
+	  test -f $(SMOKE_DATA)/dexbench/$$t/dapg-expert-v0/metadata.json || \
+	  $(PY) -m data_collection.adroit --task $$t --source dapg --episodes 10 --workers 1 --chunk-size 10 \
+	    --out $(SMOKE_DATA) --no-progress || exit 1; done
+
+# The paper's tables (PRESET=smoke|quick|paper, EXECUTOR=local|ray, WORKERS=N); reruns resume from the store.
+table1 table2 table3 table4 ablation door-curve: $(TABLE_DEPS)
+	$(SWEEP) $(subst door-curve,door_curve,$@)
+
+# Timing table: one worker, so no two cells share the cores while they are timed.
+efficiency: $(TABLE_DEPS)
+	$(PY) -m bench.sweep efficiency --preset $(PRESET) --executor $(EXECUTOR) --workers 1 $(DATA_ARGS)
+
+tables: table1 table2 table3 table4 ablation efficiency
 
 clean:
 	rm -rf .pytest_cache build *.egg-info

@@ -81,6 +81,22 @@ def train_or_load(planner, data, preset, meta, run_dir: Path, device: str, retra
         return info
 
 
+def eval_config_for(task, preset, planner_config, *, tries=None, seeds=None, sampler=None, steps=None,
+                    plan_horizon=None, replan_every=None, max_episode_steps=None, split="test", device="cpu",
+                    timing_episodes=None, progress=True):
+    """The preset's protocol with explicit overrides; horizons per task, capped at the model's train horizon."""
+    from bench.evaluate import EvalConfig, horizons_for
+
+    proto = preset.protocol
+    hz = horizons_for(task, train_horizon=getattr(planner_config, "horizon", None), plan_horizon=plan_horizon,
+                      replan_every=replan_every)
+    return EvalConfig(tries=tries or proto.tries, seeds=seeds or proto.seeds, sampler=sampler or proto.sampler,
+                      steps=steps or proto.steps, plan_horizon=hz.plan_horizon, replan_every=hz.replan_every,
+                      max_episode_steps=max_episode_steps or proto.max_episode_steps, split=split, device=device,
+                      progress=progress,
+                      timing_episodes=proto.timing_episodes if timing_episodes is None else timing_episodes)
+
+
 @dataclass
 class Prepared:
     """Everything between the command line and `evaluate`: what a cell runs, and what identifies its model."""
@@ -107,19 +123,8 @@ class Prepared:
                 + f" model in {self.run_dir} ({self.train_info['wall_s']:.1f} s)")
         return self.train_info
 
-    def eval_config(self, *, tries=None, seeds=None, sampler=None, steps=None, plan_horizon=None,
-                    replan_every=None, max_episode_steps=None, split="test", device="cpu", timing_episodes=None,
-                    progress=True):
-        from bench.evaluate import EvalConfig, horizons_for
-
-        proto = self.preset.protocol
-        hz = horizons_for(self.task, train_horizon=getattr(self.planner.config, "horizon", None),
-                          plan_horizon=plan_horizon, replan_every=replan_every)
-        return EvalConfig(tries=tries or proto.tries, seeds=seeds or proto.seeds, sampler=sampler or proto.sampler,
-                          steps=steps or proto.steps, plan_horizon=hz.plan_horizon, replan_every=hz.replan_every,
-                          max_episode_steps=max_episode_steps or proto.max_episode_steps, split=split,
-                          device=device, progress=progress,
-                          timing_episodes=proto.timing_episodes if timing_episodes is None else timing_episodes)
+    def eval_config(self, **overrides):
+        return eval_config_for(self.task, self.preset, self.planner.config, **overrides)
 
 
 def prepare(method: str, task, preset, *, data_source: str = "auto", data_root=None, max_episodes=None,
@@ -134,7 +139,7 @@ def prepare(method: str, task, preset, *, data_source: str = "auto", data_root=N
     from bench.problem import planning_problem
     from bench.tasks import get_task
     from methods import registry
-    from methods.checkpoint import CheckpointMeta
+    from methods.planner import checkpoint_meta
 
     task = get_task(task) if isinstance(task, str) else task
     preset = get_preset(preset) if isinstance(preset, str) else preset
@@ -152,7 +157,7 @@ def prepare(method: str, task, preset, *, data_source: str = "auto", data_root=N
         planner = registry.build_planner(method, problem, **dict(preset.planner))
     except TypeError as e:
         raise MethodUnavailable(f"method {method} does not take these settings ({e})") from None
-    meta = CheckpointMeta(method, planner.config, data.dataset_id, data.dataset_hash, preset.key())
+    meta = checkpoint_meta(type(planner), planner.config, data.dataset_id, data.dataset_hash, preset.key())
     run_dir = default_ckpt_dir(ckpt_dir) / meta.key()
     prep = Prepared(method, task, preset, problem, planner, data, meta, run_dir)
     if train:
@@ -160,5 +165,5 @@ def prepare(method: str, task, preset, *, data_source: str = "auto", data_root=N
     return prep
 
 
-__all__ = ["MethodUnavailable", "Prepared", "TRAINED_MARKER", "default_ckpt_dir", "dexbench_home", "is_trained",
-           "model_lock", "prepare", "train_or_load"]
+__all__ = ["MethodUnavailable", "Prepared", "TRAINED_MARKER", "default_ckpt_dir", "dexbench_home", "eval_config_for",
+           "is_trained", "model_lock", "prepare", "train_or_load"]

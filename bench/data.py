@@ -167,11 +167,7 @@ def training_episodes(task, source: str = "auto", root=None, max_episodes: int |
                if task.split is not None else "")
         raise DataError(f"{task.id}: no training episodes in {dataset_id} ({n_total} episodes){why}")
 
-    selection = ""
-    if task.split is not None:
-        selection += f"#{task.split.name}"
-    if max_episodes is not None:
-        selection += f"[:{max_episodes}]"
+    selection = _selection(task, max_episodes)
     data_dir = Path(ds.storage.data_path)
     return EpisodeBatch(
         observations=observations,
@@ -182,6 +178,26 @@ def training_episodes(task, source: str = "auto", root=None, max_episodes: int |
     )
 
 
+def _selection(task, max_episodes: int | None) -> str:
+    selection = ""
+    if task.split is not None:
+        selection += f"#{task.split.name}"
+    if max_episodes is not None:
+        selection += f"[:{max_episodes}]"
+    return selection
+
+
+def dataset_identity(task, source: str = "auto", root=None, max_episodes: int | None = None) -> tuple[str, str]:
+    """(dataset_id, dataset_hash) exactly as `training_episodes` would report them, without reading episodes."""
+    if isinstance(task, str):
+        from bench.tasks import get_task
+
+        task = get_task(task)
+    ds = _load_dataset(task, source, root)
+    selection = _selection(task, max_episodes)
+    return ds.spec.dataset_id + selection, dataset_digest(Path(ds.storage.data_path), selection)
+
+
 def state_scale(data: EpisodeBatch, floor: float = 1e-3) -> np.ndarray:
     """Per-dimension std of the training observations, floored (constant dims get 1): the ghost-L2 normaliser."""
     rows = np.concatenate(data.observations, axis=0).astype(np.float64)
@@ -189,4 +205,4 @@ def state_scale(data: EpisodeBatch, floor: float = 1e-3) -> np.ndarray:
     return np.where(std < floor, 1.0, std)
 
 
-__all__ = ["DATA_TASKS", "DataError", "data_task", "dataset_digest", "state_scale", "training_episodes"]
+__all__ = ["DATA_TASKS", "DataError", "data_task", "dataset_digest", "dataset_identity", "state_scale", "training_episodes"]

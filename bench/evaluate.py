@@ -123,8 +123,13 @@ def _call_plan(planner, obs, goal, history, cfg: EvalConfig, generator):
 
 
 def run_batch(planner, task, seeds: list[int], cfg: EvalConfig, *, scale: np.ndarray | None = None,
-              generator: torch.Generator | None = None, meta: dict | None = None) -> BatchResult:
-    """Run one episode per seed in lock-step, one batched plan call per replanning step; per-episode records."""
+              generator: torch.Generator | None = None, meta: dict | None = None, on_step=None) -> BatchResult:
+    """Run one episode per seed in lock-step, one batched plan call per replanning step; per-episode records.
+
+    `on_step` (optional, e.g. `bench.render` filming an episode) is called with keywords `step` (lock-steps
+    executed so far), `k` (actions of the current plan executed so far: 0 right after the plan call, then 1, 2,
+    ...), `envs`, `plan`, `states` (the (B, S) current states) and `done` (B flags); it must not change them.
+    """
     device = torch.device(cfg.device)
     kw = {} if cfg.max_episode_steps is None else {"max_episode_steps": int(cfg.max_episode_steps)}
     envs = [task.make_env(rule=cfg.rule, **kw) for _ in seeds]
@@ -150,6 +155,7 @@ def run_batch(planner, task, seeds: list[int], cfg: EvalConfig, *, scale: np.nda
         ghost_per_ep: list[list[float]] = [[] for _ in range(B)]
         plan_ms: list[float] = []
         plan_calls = 0
+        lock_steps = 0
         t0 = time.perf_counter()
         while not done.all():
             obs_t = torch.as_tensor(cur, device=device)
@@ -165,6 +171,8 @@ def run_batch(planner, task, seeds: list[int], cfg: EvalConfig, *, scale: np.nda
                 raise RuntimeError(f"planner returned actions of shape {tuple(actions.shape)} for a batch of {B}")
             pred = None if plan.states is None else plan.states.detach().to("cpu", torch.float64).numpy()
             n_exec = min(cfg.replan_every, actions.shape[1])
+            if on_step is not None:
+                on_step(step=lock_steps, k=0, envs=envs, plan=plan, states=cur, done=done)
             reached: list[list[np.ndarray]] = [[] for _ in range(B)]
             for k in range(n_exec):
                 for b, env in enumerate(envs):
@@ -181,6 +189,9 @@ def run_batch(planner, task, seeds: list[int], cfg: EvalConfig, *, scale: np.nda
                         successes[b] = bool(info.get("task_success", env.episode_success()))
                 history.append(cur.copy())
                 bar.update(1)
+                lock_steps += 1
+                if on_step is not None:
+                    on_step(step=lock_steps, k=k + 1, envs=envs, plan=plan, states=cur, done=done)
                 if done.all():
                     break
             if pred is not None:

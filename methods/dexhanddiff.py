@@ -51,7 +51,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, ClassVar
 
 import torch
 
@@ -120,6 +120,16 @@ class DexHandDiffConfig(PlannerConfig):
     inv_dyn_hidden: int = 512
     inv_dyn_weight: float = 1.0
     clip_actions: bool = True  # clamp planned actions to the data range (limits normaliser)
+
+    SAMPLING_FIELDS: ClassVar[tuple[str, ...]] = (
+        "plan_horizon", "guide", "dynamics_guide", "soft_goal", "align_phase", "phase_width", "object_delta",
+        "finger_delta", "adaptive_scale", "term_weights", "guidance_scale", "scale_by_variance", "guide_max_step",
+        "guide_clip_grad_norm", "n_guide_steps", "stop_grad_timestep", "guide_file", "clip_actions")
+
+    def training_identity(self) -> dict:
+        d = super().training_identity()
+        d["goal_inpaint_training"] = self.guide == "inpaint"  # "-disc." learns with the goal dims inpainted
+        return d
 
     def __post_init__(self):
         if self.guide not in GUIDES:

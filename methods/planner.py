@@ -37,8 +37,27 @@ class PlannerConfig:
     beta_schedule: str = "squaredcos_cap_v2"
     normalizer: str = "limits"
 
+    # Fields that change only how a trained model samples, never what is trained. They are left out of the
+    # checkpoint identity, so registered variants that differ only in them share one trained model (the paper's
+    # ablations use one checkpoint "for fair comparison").
+    SAMPLING_FIELDS: ClassVar[tuple[str, ...]] = ()
+
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    def training_identity(self) -> dict:
+        """What decides the trained weights: the config minus `SAMPLING_FIELDS`."""
+        d = self.to_dict()
+        for f in self.SAMPLING_FIELDS:
+            d.pop(f, None)
+        return d
+
+
+def checkpoint_meta(planner_cls: type, config: PlannerConfig, dataset_id: str, dataset_hash: str,
+                    preset: Any = None) -> CheckpointMeta:
+    """The checkpoint identity of a model: the planner class's family id (not the registry id, so variants of one
+    class can share) and the config's training identity."""
+    return CheckpointMeta(planner_cls.method_id, config.training_identity(), dataset_id, dataset_hash, preset)
 
 
 class Planner(nn.Module):

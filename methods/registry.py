@@ -9,11 +9,14 @@ What the bench calls::
 
     planner = build_planner("diffuser", problem, dim=8)      # overrides are config fields; seed torch first
     config = method_config("diffuser", problem, dim=8)       # the config it would get (e.g. for CheckpointMeta)
-    planner.fit(data, train_config, run_dir, CheckpointMeta(planner.method_id, planner.config, ...))
+    meta = checkpoint_meta(type(planner), planner.config, dataset_id, dataset_hash, preset)  # methods.planner
+    planner.fit(data, train_config, run_dir, meta)
     plan = planner.plan(obs, goal, history=..., sampler="ddpm", steps=None, generator=g, horizon=None)
 
 ``planner.method_id`` is the id it was built as (``cond_dp`` stays ``cond_dp``; ``planner.resolved_method_id`` says
-which entry built it, e.g. ``decision_diffuser``).
+which entry built it, e.g. ``decision_diffuser``). The checkpoint identity uses the planner class's family id and
+the config minus its sampling-only fields, so ``cond_dp`` on the door reuses ``decision_diffuser``'s model and the
+DexHandDiff ablation variants that differ only in guidance share one model.
 """
 from __future__ import annotations
 

@@ -53,6 +53,9 @@ class BlockTrainConfig:
         """Everything that defines the learner (what a resumed run must match), JSON-ready."""
         d = dataclasses.asdict(self)
         d.pop("sources")
+        if not self.normalize_obs:  # off: identical to a run from before the option existed (same identity)
+            d.pop("normalize_obs")
+            d.pop("clip_obs")
         d["net_arch"] = list(self.net_arch)
         return d
 

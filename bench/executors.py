@@ -1,0 +1,158 @@
+"""Where sweep jobs run: this process, local worker processes, or a Ray cluster.
+
+Every executor takes a list of (kind, job) pairs and yields `(index, result, error)` as jobs finish, calling
+`poll()` about once a second while it waits (the sweep refreshes its progress bar there). A failing job does not
+stop the others; its error comes back as a string with the job's description.
+
+* `local` with 1 worker: jobs run one after the other in this process.
+* `local` with N > 1 workers: a spawn-context process pool; each worker uses `threads` torch threads (default 1:
+  on a CPU two busy processes with two threads each thrash) and is killed by the kernel if the sweep dies.
+* `ray`: `ray.init(address=...)` joins an existing cluster (`auto`, `ray://host:10001` or `host:6379`), or starts a
+  local one with `workers` CPUs when no address is given; each job asks for `num_cpus=threads` and
+  `num_gpus=gpus_per_job` (set it to use the cluster's GPUs; `--device cuda` then runs models there).
+"""
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing as mp
+import traceback
+from typing import Callable, Iterator
+
+EXECUTORS = ("local", "ray")
+
+
+class ExecutorError(RuntimeError):
+    """A user-facing executor problem (Ray missing, cluster unreachable)."""
+
+
+def _describe(job: dict) -> str:
+    return f"{job.get('method')} on {job.get('task')}"
+
+
+def _call(kind: str, job: dict, threads: int):
+    from bench.sweep_worker import init_worker, run_job
+
+    init_worker(threads)
+    return run_job(kind, job)
+
+
+def _format_error(e: BaseException) -> str:
+    last = traceback.format_exception_only(type(e), e)[-1].strip()
+    return last
+
+
+class LocalExecutor:
+    name = "local"
+
+    def __init__(self, workers: int = 1, threads: int = 1):
+        if workers <= 0 or threads <= 0:
+            raise ExecutorError("workers and threads must be positive")
+        self.workers, self.threads = workers, threads
+
+    def run(self, jobs: list[tuple[str, dict]], poll: Callable[[], None] = lambda: None) -> Iterator:
+        if self.workers == 1:
+            import torch
+
+            from bench.sweep_worker import run_job
+
+            before = torch.get_num_threads()
+            torch.set_num_threads(self.threads)
+            try:
+                for i, (kind, job) in enumerate(jobs):
+                    try:
+                        res = run_job(kind, job)
+                    except Exception as e:  # noqa: BLE001  (reported per job; the sweep goes on)
+                        yield i, None, f"{_describe(job)}: {_format_error(e)}"
+                    else:
+                        yield i, res, None
+                    poll()
+            finally:
+                torch.set_num_threads(before)
+            return
+        ctx = mp.get_context("spawn")
+        with cf.ProcessPoolExecutor(max_workers=min(self.workers, max(len(jobs), 1)), mp_context=ctx) as pool:
+            futs = {pool.submit(_call, kind, job, self.threads): i for i, (kind, job) in enumerate(jobs)}
+            pending = set(futs)
+            while pending:
+                done, pending = cf.wait(pending, timeout=1.0, return_when=cf.FIRST_COMPLETED)
+                poll()
+                for f in done:
+                    i = futs[f]
+                    try:
+                        yield i, f.result(), None
+                    except Exception as e:  # noqa: BLE001
+                        yield i, None, f"{_describe(jobs[i][1])}: {_format_error(e)}"
+
+    def close(self) -> None:
+        pass
+
+
+def _check_reachable(address: str, timeout: float = 5.0) -> None:
+    """Fail fast on a host:port nobody listens on (ray.init would retry for minutes)."""
+    import socket
+
+    hostport = address.split("://", 1)[-1]
+    if address == "auto" or ":" not in hostport:
+        return
+    host, _, port = hostport.rpartition(":")
+    try:
+        with socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout):
+            pass
+    except (OSError, ValueError) as e:
+        raise ExecutorError(f"cannot start or reach a Ray cluster at {address}: {e}") from None
+
+
+class RayExecutor:
+    name = "ray"
+
+    def __init__(self, address: str | None = None, workers: int = 1, threads: int = 1, gpus_per_job: float = 0.0):
+        try:
+            import ray
+        except ImportError:
+            raise ExecutorError("the Ray executor needs Ray: pip install -e '.[ray]'") from None
+        self.ray, self.threads, self.gpus = ray, threads, gpus_per_job
+        self.started = False
+        try:
+            if not ray.is_initialized():
+                if address:
+                    _check_reachable(address)
+                    ray.init(address=address, log_to_driver=False, logging_level="ERROR")
+                else:
+                    ray.init(num_cpus=max(workers * threads, 1), include_dashboard=False, log_to_driver=False,
+                             logging_level="ERROR")
+                self.started = True
+        except (ConnectionError, RuntimeError, ValueError) as e:
+            where = f"at {address}" if address else "locally"
+            raise ExecutorError(f"cannot start or reach a Ray cluster {where}: {str(e).splitlines()[0]}") from None
+
+    def run(self, jobs: list[tuple[str, dict]], poll: Callable[[], None] = lambda: None) -> Iterator:
+        ray = self.ray
+        remote = ray.remote(num_cpus=self.threads, num_gpus=self.gpus, max_retries=0)(_call)
+        refs = {remote.remote(kind, job, self.threads): i for i, (kind, job) in enumerate(jobs)}
+        pending = list(refs)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1, timeout=1.0)
+            poll()
+            for ref in done:
+                i = refs[ref]
+                try:
+                    yield i, ray.get(ref), None
+                except Exception as e:  # noqa: BLE001  (RayTaskError wraps the worker's exception)
+                    cause = getattr(e, "cause", None) or e
+                    yield i, None, f"{_describe(jobs[i][1])}: {_format_error(cause)}"
+
+    def close(self) -> None:
+        if self.started:
+            self.ray.shutdown()
+
+
+def make_executor(name: str, *, workers: int = 1, threads: int = 1, address: str | None = None,
+                  gpus_per_job: float = 0.0):
+    if name == "local":
+        return LocalExecutor(workers, threads)
+    if name == "ray":
+        return RayExecutor(address, workers, threads, gpus_per_job)
+    raise ExecutorError(f"unknown executor {name!r}; valid executors: {', '.join(EXECUTORS)}")
+
+
+__all__ = ["EXECUTORS", "ExecutorError", "LocalExecutor", "RayExecutor", "make_executor"]

@@ -1,0 +1,255 @@
+"""Render tables from the results store: Markdown, LaTeX, CSV, a bar chart, and the statistics beside them.
+
+    python -m bench.report TABLE [TABLE ...] [--preset P] [--store DIR] [--out DIR] [--data-root DIR]
+
+For each table it writes `<out>/<table>.md`, `.tex`, `.csv` (tidy: one line per cell with mean, std over tries,
+bootstrap CI, counts, status and the paper's numbers) and `<table>.png`; the door curve also gets
+`door_curve_angles.png`. Ours and the paper's numbers sit in alternating rows of the same layout. A cell is
+`done` when all its tries are in the store, `partial (k/n tries)` when some are (its numbers use those tries only),
+`not run` when none are, and `skipped` (with the reason in the notes) when it could not be planned (no data, no
+guide file). Averages are computed only over done cells and are marked `*` when some are missing.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+SCALE = {"success": 100.0, "ghost_l2": 1.0, "control_hz": 1.0}
+DIGITS = {"success": 1, "ghost_l2": 2, "control_hz": 1}
+
+
+def _atomic_write(path: Path, text: str) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path
+
+
+def collect(table, store, plan) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """(episodes frame: one row per stored episode, cells frame: one row per table entry with its status)."""
+    eps, cells = [], []
+    for e in table.entries:
+        ident = (e.method, e.task, e.guide, e.eval)
+        keys = plan.entry_cells.get((table.name, e.row, e.col))
+        base = {"row": e.row, "col": e.col, "method": e.method, "task": e.task}
+        paper_mean, paper_std = (e.paper if e.paper is not None else (None, None))
+        if keys is None:
+            cells.append({**base, "status": "skipped", "reason": plan.skipped.get(ident, ""), "tries_done": 0,
+                          "tries": 0, "paper_mean": paper_mean, "paper_std": paper_std, "control_hz": None})
+            continue
+        recs = [r for r in (store.get(k) for k in keys) if r is not None]
+        hz = [r["timing"].get("control_hz") for r in recs if r.get("timing")]
+        status = "done" if len(recs) == len(keys) else ("not run" if not recs else
+                                                         f"partial ({len(recs)}/{len(keys)} tries)")
+        cells.append({**base, "status": status, "reason": "", "tries_done": len(recs), "tries": len(keys),
+                      "paper_mean": paper_mean, "paper_std": paper_std,
+                      "control_hz": float(np.mean(hz)) if hz else None})
+        for r in recs:
+            for ep in r["episodes"]:
+                g = ep.get("ghost_l2")
+                eps.append({**base, "try": int(r["try"]), "seed": int(ep["seed"]), "success": bool(ep["success"]),
+                            "ghost_l2": float(g) if g is not None else math.nan})
+    cols = ["row", "col", "method", "task", "try", "seed", "success", "ghost_l2"]
+    return pd.DataFrame(eps, columns=cols), pd.DataFrame(cells)
+
+
+def summarise(table, episodes: pd.DataFrame, cells: pd.DataFrame, n_boot: int = 2000) -> pd.DataFrame:
+    """One row per entry: status, mean, std, ci_low, ci_high (metric units as printed), counts, paper numbers."""
+    from bench.stats import cell_ci
+
+    k = SCALE[table.metric]
+    out = cells.set_index(["row", "col"]).copy()
+    for c in ("mean", "std", "ci_low", "ci_high", "n_tries", "n_episodes"):
+        out[c] = np.nan
+    if table.metric == "control_hz":
+        out["mean"] = out["control_hz"]
+    elif len(episodes):
+        value = table.metric
+        frame = episodes if value == "success" else episodes[episodes[value].notna()]
+        if len(frame):
+            ci = cell_ci(frame, value=value, n_boot=n_boot)
+            for c in ("mean", "std", "ci_low", "ci_high"):
+                out.loc[ci.index, c] = ci[c] * k
+            for c in ("n_tries", "n_episodes"):
+                out.loc[ci.index, c] = ci[c]
+    return out.reset_index()
+
+
+def _fmt(mean, std, digits: int, status: str = "done") -> str:
+    if mean is None or (isinstance(mean, float) and math.isnan(mean)):
+        return "—" if status != "skipped" else "skipped"
+    s = f"{mean:.{digits}f}"
+    if std is not None and not (isinstance(std, float) and math.isnan(std)):
+        s += f" ± {std:.{digits}f}"
+    if status.startswith("partial"):
+        s += " †"
+    return s
+
+
+def _average(summary: pd.DataFrame, by: str, other: str, labels, digits: int, paper: dict) -> tuple[dict, dict]:
+    ours, theirs = {}, {}
+    for lab in labels:
+        part = summary[summary[by] == lab]
+        vals = part.loc[part["status"] == "done", "mean"].dropna()
+        if len(vals):
+            mark = "" if len(vals) == len(part) else " *"
+            ours[lab] = f"{vals.mean():.{digits}f}{mark}"
+        else:
+            ours[lab] = "—"
+        theirs[lab] = f"{paper[lab]:.{digits}f}" if lab in paper else ""
+    return ours, theirs
+
+
+def layout(table, summary: pd.DataFrame) -> pd.DataFrame:
+    """The paper's layout, ours and the paper's numbers in alternating rows (strings)."""
+    digits = DIGITS[table.metric]
+    cols = list(table.cols)
+    idx = summary.set_index(["row", "col"])
+    rows = []
+    for r in table.rows:
+        ours, paper = {"": r}, {"": f"{r} (paper)"}
+        for c in cols:
+            if (r, c) not in idx.index:
+                ours[c], paper[c] = "", ""
+                continue
+            x = idx.loc[(r, c)]
+            ours[c] = _fmt(x["mean"], x["std"], digits, x["status"])
+            paper[c] = _fmt(x["paper_mean"], x["paper_std"], digits) if pd.notna(x["paper_mean"]) else "n/a"
+        rows += [ours, paper]
+    frame = pd.DataFrame(rows, columns=[""] + cols)
+    if table.average == "col":
+        ours, theirs = _average(summary, "row", "col", table.rows, digits, table.paper_average)
+        frame[table.average_label] = [v for r in table.rows for v in (ours[r], theirs[r])]
+    elif table.average == "row":
+        ours, theirs = _average(summary, "col", "row", table.cols, digits, table.paper_average)
+        frame.loc[len(frame)] = {"": table.average_label, **ours}
+        frame.loc[len(frame)] = {"": f"{table.average_label} (paper)", **theirs}
+    return frame
+
+
+def markdown(frame: pd.DataFrame) -> str:
+    cols = [str(c) for c in frame.columns]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    for _, row in frame.iterrows():
+        lines.append("| " + " | ".join("" if pd.isna(v) else str(v) for v in row.values) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _significance(table, episodes: pd.DataFrame) -> pd.DataFrame | None:
+    from bench.stats import comparison_table
+
+    if table.ours_row is None or table.metric != "success" or episodes.empty:
+        return None
+    if table.ours_row not in set(episodes["row"]):
+        return None
+    return comparison_table(episodes, table.ours_row, list(table.cols))
+
+
+def render_table(table, preset, store, out: Path, plan, n_boot: int = 2000) -> list[Path]:
+    from bench.figures import bar_chart, goal_curve
+    from bench.tables import METRICS
+
+    out = Path(out)
+    episodes, cells = collect(table, store, plan)
+    summary = summarise(table, episodes, cells, n_boot=n_boot)
+    frame = layout(table, summary)
+    done = int((summary["status"] == "done").sum())
+    header = [f"# {table.name}: {table.title}", "",
+              f"Preset `{preset.name}` ({preset.description}). Metric: {METRICS[table.metric]}. "
+              f"{done}/{len(summary)} cells done. Rows `(paper)` are the paper's numbers.", ""]
+    if preset.name == "smoke":
+        header += ["**Smoke scale: a mechanics check with tiny, barely trained models. These numbers are not "
+                   "comparable to the paper's.**", ""]
+    notes = ["", "— not run; † partial (not all tries in the store); * average over the cells done so far."]
+    if table.note:
+        notes.append(f"Note: {table.note}.")
+    skipped = summary[summary["status"] == "skipped"]
+    for _, s in skipped.drop_duplicates(["method", "task"]).iterrows():
+        notes.append(f"Skipped {s['method']} on {s['task']}: {s['reason']}")
+    stats = []
+    if table.metric != "control_hz" and summary["ci_low"].notna().any():
+        ci = summary[summary["ci_low"].notna()]
+        d = DIGITS[table.metric]
+        stats += ["", "## 95% bootstrap confidence intervals (episodes resampled within tries)", "",
+                  markdown(pd.DataFrame([{"row": r["row"], "col": r["col"], "mean": f"{r['mean']:.{d}f}",
+                                          "95% CI": f"[{r['ci_low']:.{d}f}, {r['ci_high']:.{d}f}]",
+                                          "tries": int(r["n_tries"]), "episodes": int(r["n_episodes"])}
+                                         for _, r in ci.iterrows()]))]
+    sig = _significance(table, episodes)
+    if sig is not None and len(sig):
+        stats += ["", f"## Is {table.ours_row} better? Probability of improvement and mean difference", "",
+                  markdown(sig.reset_index() if sig.index.name or isinstance(sig.index, pd.MultiIndex) else sig)]
+    md = "\n".join(header) + markdown(frame) + "\n".join(notes) + "\n" + "\n".join(stats)
+    paths = [_atomic_write(out / f"{table.name}.md", md)]
+    try:
+        tex = frame.to_latex(index=False, escape=True, caption=f"{table.title} (preset {preset.name})",
+                             label=f"tab:{table.name}")
+    except ImportError:  # pandas' LaTeX writer needs jinja2
+        tex = None
+    if tex is not None:
+        paths.append(_atomic_write(out / f"{table.name}.tex", tex))
+    csv = summary.drop(columns=["control_hz"]).assign(table=table.name, metric=table.metric, preset=preset.name)
+    paths.append(_atomic_write(out / f"{table.name}.csv", csv.to_csv(index=False)))
+    plotted = summary.dropna(subset=["mean"]).set_index(["row", "col"])[["mean", "std"]]
+    paper = summary.dropna(subset=["paper_mean"]).set_index(["row", "col"])[["paper_mean"]].rename(
+        columns={"paper_mean": "mean"})
+    ylabel = {"success": "success (%)", "ghost_l2": "ghost-state L2", "control_hz": "control frequency (Hz)"}
+    paths.append(bar_chart(plotted, out / f"{table.name}.png", f"{table.name} ({preset.name})",
+                           ylabel=ylabel[table.metric], paper=paper if len(paper) else None))
+    if table.name == "door_curve" and len(episodes):
+        fr = episodes.assign(angle_deg=[float(t.split("@")[1]) for t in episodes["task"]])  # door_open@<deg>
+        paths.append(goal_curve(fr.assign(method=fr["row"]), out / "door_curve_angles.png",
+                                f"door success vs goal angle ({preset.name})"))
+    return paths
+
+
+def render_tables(tables, preset, store, out, *, data_source="auto", data_root=None, device="cpu", plan=None,
+                  n_boot: int = 2000) -> list[Path]:
+    from bench.sweep import plan_sweep
+
+    if plan is None:
+        plan = plan_sweep(tables, preset, data_source=data_source, data_root=data_root, device=device)
+    paths = []
+    for t in tables:
+        paths += render_table(t, preset, store, out, plan, n_boot=n_boot)
+    return paths
+
+
+def main(argv=None) -> int:
+    from bench.cell import dexbench_home
+    from bench.presets import UnknownPresetError, get_preset
+    from bench.store import Store
+    from bench.tables import UnknownTableError, get_table
+
+    p = argparse.ArgumentParser(prog="python -m bench.report", description="render tables from the store")
+    p.add_argument("tables", nargs="+")
+    p.add_argument("--preset", default="smoke")
+    p.add_argument("--store", default=None)
+    p.add_argument("--out", default=None)
+    p.add_argument("--data-root", default=None)
+    p.add_argument("--data-source", default="auto")
+    p.add_argument("--device", default="cpu")
+    a = p.parse_args(argv)
+    try:
+        tables = [get_table(t) for t in a.tables]
+        preset = get_preset(a.preset)
+    except (UnknownTableError, UnknownPresetError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    store = Store(a.store or dexbench_home() / "store")
+    out = Path(a.out) if a.out else Path(__file__).resolve().parent.parent / "results" / preset.name
+    for path in render_tables(tables, preset, store, out, data_source=a.data_source, data_root=a.data_root,
+                              device=a.device):
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

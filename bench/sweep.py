@@ -1,0 +1,339 @@
+"""Sweeps: expand tables into cells, train each needed model once, evaluate the cells, render the tables.
+
+    python -m bench.sweep TABLE [TABLE ...] [--preset smoke|quick|paper] [--executor local|ray] [--workers N]
+        [--threads N] [--ray-address ADDR] [--gpus-per-job G] [--store DIR] [--ckpt-dir DIR] [--data-root DIR]
+        [--data-source auto|dapg|minari] [--device cpu|cuda] [--out DIR] [--dry-run] [--no-render]
+
+A cell is one try of one method on one task (its `seeds` episodes run as one lock-step batch). Cells that share a
+trained model (same method config, dataset id + hash and preset: all door goals share the open-90 model,
+hammer_half shares hammer_full's) train it once: phase 1 trains every missing model (one job per model), phase 2
+evaluates the cells (one job per method x task x guide, split by tries when there are fewer jobs than workers).
+Finished cells are in the store (`bench.store`; default `$DEXBENCH_HOME/store`); a rerun of the same command skips
+them, retrains nothing that finished and resumes interrupted training from its last checkpoint. Tables render from
+the store to `--out` (default `results/<preset>/`), see `bench.report`.
+"""
+from __future__ import annotations
+
+import argparse
+import fcntl
+import hashlib
+import os
+import sys
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from bench.cell import dexbench_home
+
+
+class SweepError(Exception):
+    """A user-facing sweep problem: printed as one line."""
+
+
+@dataclass
+class PlannedCell:
+    key: str
+    spec: dict
+    method: str
+    task: str
+    try_idx: int
+    model_key: str
+    guide: str | None
+    eval: dict
+
+
+@dataclass
+class SweepPlan:
+    cells: list[PlannedCell] = field(default_factory=list)
+    skipped: dict = field(default_factory=dict)  # (method, task, guide) -> reason
+    model_of: dict = field(default_factory=dict)  # model key -> (method, task) that trains it
+    entry_cells: dict = field(default_factory=dict)  # (table, row, col) -> [cell keys]
+
+
+def _repo_path(p: str) -> Path:
+    from bench.tables import REPO
+
+    path = Path(p)
+    return path if path.is_absolute() else REPO / path
+
+
+def model_identity(method: str, task, preset, data_source: str, data_root, cache: dict) -> tuple[str, object]:
+    """(model key, planner config) of `method` on `task` under `preset`, without loading episodes or weights."""
+    from bench.data import dataset_identity
+    from bench.problem import planning_problem
+    from methods import registry
+    from methods.planner import checkpoint_meta
+
+    dkey = (task.train_data, task.split.name if task.split else None, data_source, str(data_root))
+    if dkey not in cache:
+        cache[dkey] = dataset_identity(task, data_source, data_root)
+    dataset_id, dataset_hash = cache[dkey]
+    problem = planning_problem(task, max_episode_steps=preset.protocol.max_episode_steps)
+    entry = registry.get_method(method).resolve(problem)
+    config = entry.make_config(**dict(preset.planner))
+    meta = checkpoint_meta(entry.planner_class(), config, dataset_id, dataset_hash, preset.key())
+    return meta.key(), config
+
+
+def plan_sweep(tables, preset, *, data_source="auto", data_root=None, device="cpu") -> SweepPlan:
+    import dataclasses
+
+    from bench.cell import eval_config_for
+    from bench.data import DataError
+    from bench.store import cell_key
+    from bench.tasks import get_task
+
+    plan = SweepPlan()
+    seen: dict = {}
+    cache: dict = {}
+    preset_spec = {k: v for k, v in preset.as_dict().items() if k != "description"}
+    for table in tables:
+        for e in table.entries:
+            ident = (e.method, e.task, e.guide, e.eval)
+            if ident in plan.skipped:
+                continue
+            if ident not in seen:
+                task = get_task(e.task)
+                guide_sha = None
+                if e.guide is not None:
+                    gp = _repo_path(e.guide)
+                    if not gp.is_file():
+                        plan.skipped[ident] = f"no guide file {e.guide}"
+                        continue
+                    guide_sha = hashlib.sha256(gp.read_bytes()).hexdigest()
+                try:
+                    mkey, config = model_identity(e.method, task, preset, data_source, data_root, cache)
+                except DataError as err:
+                    plan.skipped[ident] = str(err).splitlines()[0]
+                    continue
+                except (ValueError, ImportError, TypeError) as err:
+                    plan.skipped[ident] = f"method {e.method} is not available on {e.task}: {err}"
+                    continue
+                cfg = eval_config_for(task, preset, config, device=device, progress=False, **e.eval_overrides)
+                eval_spec = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("progress", "tries")}
+                keys = []
+                for t in range(cfg.tries):
+                    spec = {"method": e.method, "task": task.id, "try": t, "preset": preset_spec, "model_key": mkey,
+                            "eval": eval_spec, "guide_sha256": guide_sha, "device": device}
+                    c = PlannedCell(cell_key(spec), spec, e.method, task.id, t, mkey,
+                                    str(_repo_path(e.guide)) if e.guide else None, dict(e.eval_overrides))
+                    plan.cells.append(c)
+                    keys.append(c.key)
+                plan.model_of.setdefault(mkey, (e.method, task.id))
+                seen[ident] = keys
+            plan.entry_cells[(table.name, e.row, e.col)] = seen[ident]
+    return plan
+
+
+def restrict(table, methods=None, tasks=None):
+    """The table with only the entries of the given method and task ids (None: all)."""
+    import dataclasses
+
+    if not methods and not tasks:
+        return table
+    entries = tuple(e for e in table.entries if (not methods or e.method in methods) and (not tasks or e.task in tasks))
+    rows = tuple(r for r in table.rows if any(e.row == r for e in entries))
+    cols = tuple(c for c in table.cols if any(e.col == c for e in entries))
+    return dataclasses.replace(table, entries=entries, rows=rows, cols=cols)
+
+
+def make_jobs(plan: SweepPlan, store, preset, *, ckpt_dir, data_source, data_root, device, workers) -> tuple:
+    from bench.cell import default_ckpt_dir, is_trained
+
+    base = {"preset": preset.name, "data_source": data_source, "data_root": data_root,
+            "ckpt_dir": str(default_ckpt_dir(ckpt_dir)), "device": device, "store": str(store.root),
+            "workers": workers}
+    todo = [c for c in plan.cells if not store.has(c.key)]
+    needed = {c.model_key for c in todo}
+    train = []
+    for mkey in sorted(needed):
+        if not is_trained(default_ckpt_dir(ckpt_dir) / mkey, preset.train.steps):
+            method, task = plan.model_of[mkey]
+            train.append(("train", {**base, "method": method, "task": task, "model_key": mkey}))
+    groups: dict = {}
+    for c in todo:
+        groups.setdefault((c.method, c.task, c.guide, c.model_key), []).append(c)
+    lists = list(groups.items())
+    if len(lists) < workers:  # few groups: split each by tries so every worker has something to do
+        lists = [(g, [c]) for g, cs in lists for c in cs]
+    evals = [("eval", {**base, "method": m, "task": t, "guide": g, "model_key": mk,
+                       "cells": [{"key": c.key, "try": c.try_idx, "spec": c.spec, "eval": c.eval} for c in cs]})
+             for (m, t, g, mk), cs in lists]
+    return train, evals
+
+
+@contextmanager
+def store_lock(store):
+    store.root.mkdir(parents=True, exist_ok=True)
+    fh = open(store.root / ".sweep.lock", "a+")
+    try:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise SweepError(f"another sweep is running on the store {store.root}; wait for it or use --store") \
+                from None
+        yield
+    finally:
+        fh.close()
+
+
+def run_sweep(tables, preset, *, store, executor, ckpt_dir=None, data_source="auto", data_root=None, device="cpu",
+              workers=1, progress=True, log=None) -> dict:
+    from tqdm.auto import tqdm
+
+    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    t0 = time.perf_counter()
+    with store_lock(store):
+        store.clean_temporaries()
+        plan = plan_sweep(tables, preset, data_source=data_source, data_root=data_root, device=device)
+        for (method, task, guide, _), why in plan.skipped.items():
+            log(f"skip {method} on {task}{' with ' + guide if guide else ''}: {why}")
+        keys = {c.key for c in plan.cells}
+        done0 = sum(store.has(k) for k in keys)
+        train, evals = make_jobs(plan, store, preset, ckpt_dir=ckpt_dir, data_source=data_source,
+                                 data_root=data_root, device=device, workers=workers)
+        log(f"{len(plan.cells)} cells ({done0} already done), {len(plan.model_of)} models "
+            f"({len(train)} to train), {len(evals)} eval jobs on {executor.name} x{workers}")
+        bar = tqdm(total=len(keys), initial=done0, desc="cells", unit="cell", disable=not progress, dynamic_ncols=True)
+        state = {"last": 0.0}
+
+        def poll():
+            if time.perf_counter() - state["last"] >= 1.0:
+                state["last"] = time.perf_counter()
+                bar.n = sum(store.has(k) for k in keys)
+                bar.refresh()
+
+        errors = []
+        try:
+            for phase, jobs in (("train", train), ("eval", evals)):
+                for i, res, err in executor.run(jobs, poll):
+                    if err:
+                        errors.append(f"{phase} {err}")
+                        log(f"{phase} job failed: {err}")
+                    elif phase == "train":
+                        log(f"model {res['model_key']} ready ({res.get('wall_s', 0):.0f} s)")
+                poll()
+            bar.n = sum(store.has(k) for k in keys)
+            bar.refresh()
+        finally:
+            bar.close()
+        done = sum(store.has(k) for k in keys)
+    return {"cells": len(keys), "done": done, "done_before": done0, "skipped": len(plan.skipped),
+            "errors": errors, "models": len(plan.model_of), "trained": len(train), "wall_s": time.perf_counter() - t0,
+            "plan": plan}
+
+
+# ----- command line ---------------------------------------------------------------------------------------------
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise SweepError(message)
+
+
+def _parser():
+    from bench.executors import EXECUTORS
+
+    p = _Parser(prog="python -m bench.sweep", description=__doc__.split("\n\n")[0])
+    p.add_argument("tables", nargs="+", help="table names (bench.tables.TABLES)")
+    p.add_argument("--preset", default="smoke")
+    p.add_argument("--methods", default=None, help="comma-separated method ids: run only these entries")
+    p.add_argument("--tasks", default=None, help="comma-separated task ids: run only these entries")
+    p.add_argument("--executor", default="local", help=f"one of {', '.join(EXECUTORS)}")
+    p.add_argument("--workers", type=int, default=None, help="parallel jobs (default: the CPU count)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads per job (default 1)")
+    p.add_argument("--ray-address", default=None, help="join this Ray cluster (default: start a local one)")
+    p.add_argument("--gpus-per-job", type=float, default=0.0, help="Ray: GPUs each job asks for")
+    p.add_argument("--store", default=None, help="results store (default $DEXBENCH_HOME/store)")
+    p.add_argument("--ckpt-dir", default=None)
+    p.add_argument("--data-root", default=None)
+    p.add_argument("--data-source", default="auto")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--out", default=None, help="where tables go (default results/<preset>/)")
+    p.add_argument("--dry-run", action="store_true", help="print the plan (cells, models, skips) and stop")
+    p.add_argument("--no-render", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    return p
+
+
+def _check_ids(methods, tasks) -> None:
+    from bench.tasks import UnknownTaskError, get_task
+    from methods import registry
+
+    valid = [m.id for m in registry.list_methods()]
+    for m in sorted(methods or ()):
+        if m not in valid:
+            raise SweepError(f"unknown method {m!r}; valid methods: {', '.join(valid)}")
+    for t in sorted(tasks or ()):
+        try:
+            get_task(t)
+        except UnknownTaskError as e:
+            raise SweepError(str(e)) from None
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        a = _parser().parse_args(argv)
+        from bench.executors import ExecutorError, make_executor
+        from bench.presets import UnknownPresetError, get_preset
+        from bench.store import Store
+        from bench.tables import UnknownTableError, get_table
+
+        try:
+            tables = [get_table(t) for t in a.tables]
+            preset = get_preset(a.preset)
+        except (UnknownTableError, UnknownPresetError) as e:
+            raise SweepError(str(e)) from None
+        methods = set(a.methods.split(",")) if a.methods else None
+        tasks = set(a.tasks.split(",")) if a.tasks else None
+        _check_ids(methods, tasks)
+        tables = [restrict(t, methods, tasks) for t in tables]
+        if not any(t.entries for t in tables):
+            raise SweepError("--methods / --tasks leave no entries in the chosen tables")
+        if a.data_source not in ("auto", "dapg", "minari"):
+            raise SweepError(f"unknown data source {a.data_source!r}; valid: auto, dapg, minari")
+        if a.device not in ("cpu", "cuda"):
+            raise SweepError(f"unknown device {a.device!r}; valid: cpu, cuda")
+        workers = a.workers if a.workers is not None else (os.cpu_count() or 1)
+        if workers <= 0 or a.threads <= 0:
+            raise SweepError("--workers and --threads must be positive")
+        store = Store(a.store or dexbench_home() / "store")
+        out = Path(a.out) if a.out else Path(__file__).resolve().parent.parent / "results" / preset.name
+        if a.dry_run:
+            plan = plan_sweep(tables, preset, data_source=a.data_source, data_root=a.data_root, device=a.device)
+            done = sum(store.has(c.key) for c in plan.cells)
+            print(f"{len(plan.cells)} cells ({done} done), {len(plan.model_of)} models, {len(plan.skipped)} skipped")
+            for (m, t, g, _), why in plan.skipped.items():
+                print(f"  skip {m} on {t}: {why}")
+            return 0
+        try:
+            ex = make_executor(a.executor, workers=workers, threads=a.threads, address=a.ray_address,
+                               gpus_per_job=a.gpus_per_job)
+        except ExecutorError as e:
+            raise SweepError(str(e)) from None
+        try:
+            res = run_sweep(tables, preset, store=store, executor=ex, ckpt_dir=a.ckpt_dir,
+                            data_source=a.data_source, data_root=a.data_root, device=a.device, workers=workers,
+                            progress=not a.quiet)
+        finally:
+            ex.close()
+        print(f"{res['done']}/{res['cells']} cells done ({res['done'] - res['done_before']} this run, "
+              f"{res['trained']} models trained) in {res['wall_s']:.0f} s; {res['skipped']} skipped, "
+              f"{len(res['errors'])} failed jobs")
+        if not a.no_render:
+            from bench.report import render_tables
+
+            for path in render_tables(tables, preset, store, out, data_source=a.data_source, data_root=a.data_root,
+                                      device=a.device, plan=res["plan"]):
+                print(f"wrote {path}")
+        return 1 if res["errors"] else 0
+    except SweepError as e:
+        print(f"error: {str(e).splitlines()[0] if str(e) else e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted; finished cells are in the store, rerun the same command to continue", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

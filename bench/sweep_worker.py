@@ -1,0 +1,133 @@
+"""What a sweep worker runs: train one model, or evaluate a list of cells of one (method, task, guide).
+
+Jobs are plain dicts (picklable for process pools and Ray). An eval job writes each finished cell to the store as
+soon as it is done (atomically), so a killed sweep keeps every cell finished before the kill. A cell runs exactly
+what `bench.evaluate.evaluate` runs for that try (same seeds, same generator seed), so a sweep's numbers equal
+`bench.run`'s for the same method, task and preset.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import os
+import time
+from pathlib import Path
+
+
+def init_worker(threads: int = 1) -> None:
+    """Per-process setup: torch threads, and die with the parent (Linux) so a killed sweep leaves no stragglers."""
+    os.environ.setdefault("OMP_NUM_THREADS", str(threads))
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def _prepare(job: dict, train: bool = True):
+    from bench.cell import prepare
+
+    return prepare(job["method"], job["task"], job["preset"], data_source=job.get("data_source", "auto"),
+                   data_root=job.get("data_root"), ckpt_dir=job.get("ckpt_dir"), device=job.get("device", "cpu"),
+                   train=train)
+
+
+def train_job(job: dict) -> dict:
+    prep = _prepare(job, train=False)
+    if prep.model_key != job["model_key"]:
+        raise RuntimeError(f"model key mismatch for {job['method']} on {job['task']}: planned {job['model_key']}, "
+                           f"built {prep.model_key}")
+    info = prep.ensure_trained(job.get("device", "cpu"))
+    return {"model_key": prep.model_key, **{k: v for k, v in info.items() if k != "last_logs"}}
+
+
+def run_try(planner, task, cfg, try_idx: int, *, scale=None, method_id: str = "") -> dict:
+    """One try of the protocol: `cfg.seeds` lock-step episodes seeded as `evaluate` seeds try `try_idx`."""
+    import numpy as np
+    import torch
+
+    from bench.evaluate import episode_seed, generator_seed, run_batch
+
+    seeds = [episode_seed(try_idx, i, cfg.split) for i in range(cfg.seeds)]
+    gseed = generator_seed(try_idx, cfg.seeds, cfg.split)
+    gen = torch.Generator(device=torch.device(cfg.device)).manual_seed(gseed)
+    res = run_batch(planner, task, seeds, cfg, scale=scale, generator=gen,
+                    meta={"task": task.id, "method": method_id, "try": try_idx})
+    for i, r in enumerate(res.records):
+        r["seed_index"] = i
+        r["generator_seed"] = gseed
+    ghosts = [r["ghost_l2"] for r in res.records if r["ghost_l2"] is not None]
+    return {"episodes": res.records,
+            "summary": {"try": try_idx, "success_rate": float(np.mean([r["success"] for r in res.records])),
+                        "ghost_l2": float(np.mean(ghosts)) if ghosts else None, "plan_calls": res.plan_calls,
+                        "plan_ms_mean": float(np.mean(res.plan_ms)), "wall_s": res.wall_s,
+                        "env_steps_per_s": res.env_steps / res.wall_s if res.wall_s > 0 else None,
+                        "generator_seed": gseed}}
+
+
+def eval_job(job: dict) -> list[str]:
+    """Evaluate `job["cells"]` (dicts with key, try, spec); skips cells already in the store; returns keys written."""
+    from bench.cell import eval_config_for
+    from bench.data import state_scale
+    from bench.evaluate import measure_control_frequency
+    from bench.run import git_commit, machine, versions
+    from bench.store import Store
+    from methods.checkpoint import to_jsonable
+
+    store = Store(job["store"])
+    todo = [c for c in job["cells"] if not store.has(c["key"])]
+    if not todo:
+        return []
+    t0 = time.perf_counter()
+    prep = _prepare(job, train=False)
+    if prep.model_key != job["model_key"]:
+        raise RuntimeError(f"model key mismatch for {job['method']} on {job['task']}: planned {job['model_key']}, "
+                           f"built {prep.model_key}")
+    train_info = prep.ensure_trained(job.get("device", "cpu"))
+    guide = None
+    if job.get("guide"):
+        path = Path(job["guide"])
+        prep.planner.set_guide(path)
+        guide = {"file": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+    scale = state_scale(prep.data)
+    setup_s = time.perf_counter() - t0
+    written = []
+    for cell in todo:
+        if store.has(cell["key"]):  # another worker finished it meanwhile
+            continue
+        cfg = eval_config_for(prep.task, prep.preset, prep.planner.config, progress=False, **cell["eval"])
+        prep.planner.eval()
+        t1 = time.perf_counter()
+        out = run_try(prep.planner, prep.task, cfg, cell["try"], scale=scale, method_id=job["method"])
+        timing = measure_control_frequency(prep.planner, prep.task, cfg, try_idx=cell["try"]) \
+            if cell["try"] == 0 and cfg.timing_episodes > 0 else {}
+        record = {
+            "kind": "dexbench.cell", "format_version": 1,
+            "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "spec": cell["spec"], "method": job["method"], "task": prep.task.id, "try": cell["try"],
+            "model_key": prep.model_key, "eval_config": to_jsonable(cfg), "guide_file": guide,
+            "dataset": {"id": prep.data.dataset_id, "hash": prep.data.dataset_hash, "episodes": len(prep.data)},
+            "train": {k: v for k, v in train_info.items() if k != "last_logs"},
+            "summary": out["summary"], "episodes": out["episodes"], "timing": to_jsonable(timing),
+            "wall_s": {"setup": setup_s, "cell": time.perf_counter() - t1},
+            "concurrent_workers": job.get("workers", 1),
+            "git": git_commit(), "machine": machine(job.get("device", "cpu")), "versions": versions(),
+        }
+        store.put(cell["key"], to_jsonable(record))
+        written.append(cell["key"])
+    return written
+
+
+JOBS = {"train": train_job, "eval": eval_job}
+
+
+def run_job(kind: str, job: dict):
+    return JOBS[kind](job)
+
+
+__all__ = ["JOBS", "eval_job", "init_worker", "run_job", "run_try", "train_job"]

@@ -1,0 +1,212 @@
+"""bench.sweep / bench.store / bench.report: cells, shared models, crash-safe resume, executors, rendering."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from bench.executors import LocalExecutor
+from bench.presets import get_preset
+from bench.store import Store, cell_key
+from bench.sweep import plan_sweep, restrict, run_sweep
+from bench.tables import Entry, TableSpec, get_table
+
+REPO = Path(__file__).resolve().parent.parent
+DAPG_DIR = os.environ.get("HAND_DAPG_DIR", str(REPO.parent / "shared" / "data" / "hand_dapg"))
+SMOKE = get_preset("smoke")
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    from data_collection import adroit
+
+    root = tmp_path_factory.mktemp("sweep_data")
+    adroit.build_dapg("door", episodes=4, seed=0, root=root, dapg_dir=DAPG_DIR, workers=1, chunk_size=4,
+                      progress=False)
+    return root
+
+
+def _table(methods=("diffuser", "dexhanddiff"), tasks=("door_open30", "door_open90")) -> TableSpec:
+    entries = tuple(Entry(m, t, m, t, (50.0, 5.0)) for m in methods for t in tasks)
+    return TableSpec("mini", "mini table", "success", entries, tuple(methods), tuple(tasks), average="col",
+                     ours_row="dexhanddiff")
+
+
+def _run(table, tmp, data_root, preset=SMOKE, executor=None):
+    return run_sweep([table], preset, store=Store(tmp / "store"), executor=executor or LocalExecutor(1),
+                     ckpt_dir=tmp / "ckpt", data_root=data_root, progress=False, log=lambda m: None)
+
+
+def test_sweep_trains_each_model_once_and_resumes_without_redoing(data_root, tmp_path):
+    preset = SMOKE.with_protocol(tries=2)
+    table = _table()
+    res = _run(table, tmp_path, data_root, preset)
+    assert res["errors"] == [] and res["cells"] == 8 and res["done"] == 8 and res["done_before"] == 0
+    assert res["models"] == 2 and res["trained"] == 2, "all door goals share one model per method"
+    store = Store(tmp_path / "store")
+    assert len(store.keys()) == 8 and store.corrupt() == []
+    rec = store.get(store.keys()[0])
+    assert len(rec["episodes"]) == 2 and all("seed" in e and "seed_index" in e for e in rec["episodes"])
+    mtimes = {k: store.path(k).stat().st_mtime_ns for k in store.keys()}
+    again = _run(table, tmp_path, data_root, preset)
+    assert again["done_before"] == 8 and again["trained"] == 0
+    assert {k: store.path(k).stat().st_mtime_ns for k in store.keys()} == mtimes, "finished cells were redone"
+
+
+def test_cell_equals_bench_run_for_the_same_try(data_root, tmp_path):
+    table = _table(("dexhanddiff",), ("door_open30",))
+    _run(table, tmp_path, data_root)
+    store = Store(tmp_path / "store")
+    (key,) = store.keys()
+    cell = store.get(key)
+    out = subprocess.run([sys.executable, "-m", "bench.run", "--method", "dexhanddiff", "--task", "door_open30",
+                          "--preset", "smoke", "--data-root", str(data_root), "--ckpt-dir", str(tmp_path / "ckpt"),
+                          "--out", str(tmp_path / "runs"), "--json", "--threads", "1"],
+                         capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert out.returncode == 0, out.stderr
+    rec = json.loads(out.stdout)
+    assert rec["checkpoint"]["trained"] is False, "bench.run reused the sweep's model"
+    fields = ("seed", "success", "steps", "return", "ghost_l2", "goal")
+    assert [{f: e[f] for f in fields} for e in cell["episodes"]] == [{f: e[f] for f in fields}
+                                                                      for e in rec["episodes"]]
+
+
+def test_ablation_variants_share_one_model(data_root):
+    plan = plan_sweep([restrict(get_table("ablation"), tasks={"door_open30"})], SMOKE, data_root=data_root)
+    by_method = {c.method: c.model_key for c in plan.cells}
+    assert by_method["joint_sa"] == by_method["dyn_joint"] == by_method["dexhanddiff"]
+    assert by_method["noguide"] == by_method["dyn_guide"] != by_method["dexhanddiff"]
+    assert by_method["diffuser"] != by_method["dexhanddiff"]
+    t1 = plan_sweep([restrict(get_table("table1"), tasks={"door_open30"})], SMOKE, data_root=data_root)
+    m1 = {c.method: c.model_key for c in t1.cells}
+    assert m1["dexhanddiff_disc"] != m1["dexhanddiff"], "-disc. trains with the goal inpainted"
+    assert m1["diffuser_inpaint"] != m1["diffuser"]
+
+
+def _sweep_cmd(tmp, data_root, out):
+    return [sys.executable, "-m", "bench.sweep", "table1", "--preset", "smoke", "--methods", "diffuser,dexhanddiff",
+            "--tasks", "door_open30,door_open70,door_open90", "--workers", "1", "--store", str(tmp / "store"),
+            "--ckpt-dir", str(tmp / "ckpt"), "--data-root", str(data_root), "--out", str(out), "--quiet"]
+
+
+def _table_numbers(csv: Path) -> pd.DataFrame:
+    df = pd.read_csv(csv)
+    return df[["row", "col", "status", "mean", "std", "n_episodes"]].sort_values(["row", "col"]).reset_index(drop=True)
+
+
+def test_sigkill_at_random_points_then_resume_gives_the_same_table(data_root, tmp_path):
+    ref = subprocess.run(_sweep_cmd(tmp_path / "ref", data_root, tmp_path / "ref_out"), capture_output=True,
+                         text=True, timeout=600, cwd=REPO)
+    assert ref.returncode == 0, ref.stderr
+    rng = random.Random(0)
+    kills = 0
+    for attempt in range(12):
+        p = subprocess.Popen(_sweep_cmd(tmp_path / "k", data_root, tmp_path / "k_out"), cwd=REPO,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            p.wait(timeout=rng.uniform(2.0, 9.0))
+        except subprocess.TimeoutExpired:
+            p.send_signal(signal.SIGKILL)
+            p.wait()
+            kills += 1
+            continue
+        assert p.returncode == 0, p.stderr.read()
+        break
+    else:
+        final = subprocess.run(_sweep_cmd(tmp_path / "k", data_root, tmp_path / "k_out"), capture_output=True,
+                               text=True, timeout=600, cwd=REPO)
+        assert final.returncode == 0, final.stderr
+    assert kills >= 1, "the sweep was never interrupted"
+    store = Store(tmp_path / "k" / "store")
+    assert len(store.keys()) == 6 and store.corrupt() == [], "cells duplicated, missing or corrupt"
+    pd.testing.assert_frame_equal(_table_numbers(tmp_path / "ref_out" / "table1.csv"),
+                                  _table_numbers(tmp_path / "k_out" / "table1.csv"))
+
+
+def test_render_matches_a_hand_made_store(data_root, tmp_path):
+    """Three tries with 1/2, 2/2 and 0/2 successes -> 50.0 ± 40.8; a missing cell shows as not run."""
+    from bench.report import render_table
+
+    preset = SMOKE.with_protocol(tries=3)
+    table = _table(("dexhanddiff", "diffuser"), ("door_open30",))
+    plan = plan_sweep([table], preset, data_root=data_root)
+    store = Store(tmp_path / "store")
+    wins = {0: [True, False], 1: [True, True], 2: [False, False]}
+    for key in plan.entry_cells[("mini", "dexhanddiff", "door_open30")]:
+        cell = next(c for c in plan.cells if c.key == key)
+        store.put(key, {"try": cell.try_idx, "timing": {}, "episodes": [
+            {"seed": 1000 * cell.try_idx + i, "success": w, "ghost_l2": 1.0} for i, w in enumerate(wins[cell.try_idx])]})
+    paths = render_table(table, preset, store, tmp_path / "out", plan, n_boot=200)
+    md = (tmp_path / "out" / "mini.md").read_text()
+    assert "| dexhanddiff | 50.0 ± 40.8 |" in md
+    assert "| diffuser | — |" in md and "| dexhanddiff (paper) | 50.0 ± 5.0 |" in md
+    csv = pd.read_csv(tmp_path / "out" / "mini.csv").set_index("row")
+    assert csv.loc["dexhanddiff", "status"] == "done" and csv.loc["diffuser", "status"] == "not run"
+    assert csv.loc["dexhanddiff", "n_episodes"] == 6
+    assert 0.0 <= csv.loc["dexhanddiff", "ci_low"] <= 50.0 <= csv.loc["dexhanddiff", "ci_high"] <= 100.0
+    assert {p.suffix for p in paths} >= {".md", ".csv", ".png"}
+
+
+def test_store_ignores_corrupt_and_foreign_files(tmp_path):
+    store = Store(tmp_path)
+    k = cell_key({"a": 1})
+    store.put(k, {"x": 1})
+    assert store.get(k)["x"] == 1
+    store.path(k).write_text("{not json")
+    assert store.get(k) is None and store.corrupt() == [store.path(k)]
+    other = cell_key({"a": 2})
+    store.path(other).parent.mkdir(parents=True, exist_ok=True)
+    store.path(other).write_text(json.dumps({"key": k}))  # a record under the wrong name
+    assert store.get(other) is None
+
+
+def test_second_sweep_on_a_locked_store_is_refused(data_root, tmp_path):
+    from bench.sweep import SweepError, store_lock
+
+    store = Store(tmp_path / "store")
+    with store_lock(store):
+        with pytest.raises(SweepError, match="another sweep"):
+            _run(_table(("diffuser",), ("door_open30",)), tmp_path, data_root)
+
+
+@pytest.mark.parametrize("args,expect", [
+    (["nope"], "unknown table 'nope'; valid tables: table1"),
+    (["table1", "--preset", "huge"], "unknown preset 'huge'"),
+    (["table1", "--methods", "magic"], "unknown method 'magic'"),
+    (["table1", "--executor", "slurm", "--tasks", "door_open30", "--methods", "diffuser"], "unknown executor"),
+])
+def test_sweep_user_errors_are_one_line(args, expect, tmp_path):
+    p = subprocess.run([sys.executable, "-m", "bench.sweep", *args, "--store", str(tmp_path / "s")],
+                       capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    lines = [l for l in p.stderr.splitlines() if l.strip()]
+    assert len(lines) == 1 and expect in lines[0], p.stderr
+
+
+def test_ray_executor_runs_a_tiny_sweep(data_root, tmp_path):
+    pytest.importorskip("ray")
+    from bench.executors import RayExecutor
+
+    ex = RayExecutor(workers=1)
+    try:
+        res = _run(_table(("diffuser",), ("door_open30", "door_open90")), tmp_path, data_root, executor=ex)
+    finally:
+        ex.close()
+    assert res["errors"] == [] and res["done"] == 2 and res["trained"] == 1
+
+
+def test_unreachable_ray_address_is_a_clear_error():
+    pytest.importorskip("ray")
+    from bench.executors import ExecutorError, RayExecutor
+
+    with pytest.raises(ExecutorError, match="cannot start or reach a Ray cluster at 127.0.0.1:1"):
+        RayExecutor(address="127.0.0.1:1")
