@@ -46,7 +46,7 @@ quick:
 # 10-episode DAPG sets per Adroit task for the smoke preset (seconds); block needs the TQC expert's set.
 data-smoke:
 	@for t in door pen hammer relocate; do \
-	  test -f $(SMOKE_DATA)/dexbench/$$t/dapg-expert-v0/metadata.json || \
+	  test -f $(SMOKE_DATA)/dexbench/$$t/dapg-expert-v0/data/metadata.json || \
 	  $(PY) -m data_collection.adroit --task $$t --source dapg --episodes 10 --workers 1 --chunk-size 10 \
 	    --out $(SMOKE_DATA) --no-progress || exit 1; done
 

@@ -31,34 +31,7 @@ Rendering is offscreen (`mujoco.Renderer`): $MUJOCO_GL if set, else egl, else os
 process first (`import bench` has already imported mujoco with its default GL, so the chosen backend's context
 class is put into `mujoco.gl_context`).
 
-Observation -> qpos of the ghost (`ghost_qpos(task, obs, template_qpos, model)`, `GHOST_MAPS`): entries the
-observation gives are COPIED; entries that follow from observed positions only through kinematics are FITTED
-(Levenberg-Marquardt on `mj_kinematics`, from the template's values); everything else is KEPT from the template,
-i.e. the real simulator's qpos at that step. The model is shared with the real env, so per-episode model state
-(door frame position, nail board, ball start, pen / relocate targets) is the real one.
-
-* door (qpos 30): COPIED qpos[1:28] <- obs[0:27] (arm rotations, wrist, fingers), hinge qpos[28] <- obs[28],
-  latch qpos[29] <- obs[27]. FITTED the arm slide ARTz qpos[0] (not observed) <- palm position obs[29:32].
-  KEPT nothing.
-* pen (qpos 30): COPIED qpos[0:24] <- obs[0:24] (wrist, fingers). FITTED the pen's 3 slides + 3 hinges qpos[24:30]
-  <- pen position obs[24:27] and pen axis obs[33:36]. KEPT the pen's roll about its own axis (not observed:
-  the fit leaves that direction at the real value); the target orientation (model state).
-* hammer (qpos 33): COPIED qpos[0:27] <- obs[0:27] (arm rotations, wrist, fingers, nail slide). FITTED the
-  hammer's 6 joints qpos[27:33] <- hammer position obs[36:39] and Euler angles obs[39:42]. KEPT nothing.
-* relocate (qpos 36): COPIED qpos[0:30] <- obs[0:30] (arm slides and rotations, wrist, fingers). FITTED the ball
-  slides qpos[30:33] <- palm - ball obs[30:33] and ball - target obs[36:39] (least squares of both). KEPT the
-  ball's rotation qpos[33:36] (not observed); the target position (model state).
-* block (qpos 38): COPIED qpos[0:24] <- obs[0:24] (hand), block pose qpos[24:31] <- obs[54:61] (quaternion
-  normalised). FITTED nothing. KEPT nothing; the goal marker (target joint qpos[31:38]) is placed from the goal
-  as `env.render` does.
-
-Derived (implied by the pose, not used): door handle, palm - handle, open flag obs[32:39]; pen target axis and
-pen - target entries obs[36:45]; hammer palm obs[33:36] and nail head obs[42:45]; relocate palm - target
-obs[33:36]. Never shown: velocities (pen obs[27:33], hammer obs[27:33], block obs[24:54]) and the hammer's nail
-touch sensor obs[45]. Predicted joint values are not clipped to joint ranges: an impossible pose is shown as it
-is. Adroit observations read positions before the last physics substep (after `mj_step`, MuJoCo's positions lag
-qpos by one substep of 2 ms), so even a perfect prediction's fitted entries are off by that motion (<~1e-2; the
-round-trip is exact for an observation computed from the current qpos).
+Observation -> qpos of the ghost: `bench.ghost` (which joints each family's observation copies, fits or keeps).
 
 User errors print one line (`error: ...`) and exit 2.
 """
@@ -77,17 +50,16 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
+
+from bench.ghost import BLOCK_TARGET_OFFSET_X, _mj, ghost_map, ghost_qpos
 
 FORMATS = ("gif", "mp4")
 DEVICES = ("cpu", "cuda")
 GL_BACKENDS = ("egl", "osmesa")
 FREE_CAMERA = "free"  # the env's default free camera (what env.render() shows)
 DEFAULT_CAMERA = "fixed"  # Adroit's front camera; envs without it (the Shadow Hand) use FREE_CAMERA
-PEN_LENGTH = 1.0  # adroit_pen.py divides top - bottom by pen_length = 1.0
-BLOCK_TARGET_OFFSET_X = 0.15  # manipulate.py `_render_callback`: the goal marker sits 0.15 beside the block
 STRIP_FRAMES = 6
 MAX_SIZE = 2048
 
@@ -153,149 +125,6 @@ def select_gl() -> str:
         errors.append(f"MUJOCO_GL={backend}: {why}")
     raise UserError("no offscreen OpenGL for MuJoCo (" + "; ".join(errors) + "); install EGL (libegl1) or "
                     "OSMesa (libosmesa6), or set MUJOCO_GL to a backend that works here")
-
-
-# ================================================================================================================
-# Observation -> qpos of the ghost
-# ================================================================================================================
-@dataclass(frozen=True)
-class Fit:
-    """qpos entries solved so that `residual(model, data, obs)` (feature of the pose - observed value) is 0."""
-
-    qpos: tuple[int, ...]
-    obs: tuple[int, ...]
-    residual: Callable
-
-
-@dataclass(frozen=True)
-class GhostMap:
-    copies: tuple[tuple[int, int, int], ...]  # (obs start, qpos start, n): qpos[q:q+n] = obs[o:o+n]
-    fits: tuple[Fit, ...] = ()
-    derived: tuple[int, ...] = ()  # obs entries implied by the set pose (not used; reproduced for a real state)
-
-    @property
-    def set_obs(self) -> tuple[int, ...]:
-        """Observation entries the ghost's pose reproduces (copied, fitted or derived)."""
-        idx = [o + i for o, _, n in self.copies for i in range(n)]
-        idx += [i for f in self.fits for i in f.obs]
-        return tuple(sorted(set(idx) | set(self.derived)))
-
-    @property
-    def set_qpos(self) -> tuple[int, ...]:
-        idx = [q + i for _, q, n in self.copies for i in range(n)] + [i for f in self.fits for i in f.qpos]
-        return tuple(sorted(idx))
-
-
-def _mj():
-    import mujoco
-
-    return mujoco
-
-
-def _site(model, data, name: str) -> np.ndarray:
-    return data.site_xpos[_mj().mj_name2id(model, _mj().mjtObj.mjOBJ_SITE, name)]
-
-
-def _body(model, name: str) -> int:
-    return _mj().mj_name2id(model, _mj().mjtObj.mjOBJ_BODY, name)
-
-
-def _door_palm(model, data, obs):
-    return _site(model, data, "S_grasp") - obs[29:32]
-
-
-def _pen_pose(model, data, obs):
-    axis = (_site(model, data, "object_top") - _site(model, data, "object_bottom")) / PEN_LENGTH
-    return np.concatenate([data.xpos[_body(model, "Object")] - obs[24:27], axis - obs[33:36]])
-
-
-def _hammer_pose(model, data, obs):
-    from gymnasium_robotics.utils import rotations
-
-    b = _body(model, "Object")
-    return np.concatenate([data.xpos[b] - obs[36:39], data.xmat[b] - rotations.euler2mat(obs[39:42]).ravel()])
-
-
-def _relocate_ball(model, data, obs):
-    palm, ball = _site(model, data, "S_grasp"), data.xpos[_body(model, "Object")]
-    target = _site(model, data, "target")
-    return np.concatenate([palm - ball - obs[30:33], ball - target - obs[36:39]])
-
-
-GHOST_MAPS: dict[str, GhostMap] = {
-    "door": GhostMap(copies=((0, 1, 27), (27, 29, 1), (28, 28, 1)),
-                     fits=(Fit((0,), (29, 30, 31), _door_palm),), derived=tuple(range(32, 39))),
-    "pen": GhostMap(copies=((0, 0, 24),), fits=(Fit(tuple(range(24, 30)), (24, 25, 26, 33, 34, 35), _pen_pose),),
-                    derived=tuple(range(36, 45))),
-    "hammer": GhostMap(copies=((0, 0, 27),), fits=(Fit(tuple(range(27, 33)), tuple(range(36, 42)), _hammer_pose),),
-                       derived=(33, 34, 35, 42, 43, 44)),
-    "relocate": GhostMap(copies=((0, 0, 30),),
-                         fits=(Fit((30, 31, 32), (30, 31, 32, 36, 37, 38), _relocate_ball),),
-                         derived=(33, 34, 35)),
-    "block": GhostMap(copies=((0, 0, 24), (54, 24, 7))),
-}
-
-
-def ghost_map(task) -> GhostMap:
-    from bench.problem import env_family
-
-    return GHOST_MAPS[env_family(task)]
-
-
-def _residual(model, data, fit: Fit, obs) -> np.ndarray:
-    _mj().mj_kinematics(model, data)
-    return np.array(fit.residual(model, data, obs), dtype=np.float64)
-
-
-def _solve(model, data, fit: Fit, obs, iters: int = 100, tol: float = 1e-10, eps: float = 1e-7) -> None:
-    """Levenberg-Marquardt on data.qpos[fit.qpos] (in place; finite-difference Jacobian of `mj_kinematics`),
-    from the template's values: directions the residual does not see (the pen's roll) keep them."""
-    idx = np.asarray(fit.qpos)
-    r = _residual(model, data, fit, obs)
-    lam = 1e-6
-    for _ in range(iters):
-        cost = float(r @ r)
-        if np.max(np.abs(r)) < tol:
-            break
-        q0 = data.qpos[idx].copy()
-        jac = np.empty((r.size, idx.size))
-        for j, i in enumerate(idx):
-            data.qpos[i] = q0[j] + eps
-            jac[:, j] = (_residual(model, data, fit, obs) - r) / eps
-            data.qpos[i] = q0[j]
-        jtj, g = jac.T @ jac, jac.T @ r
-        while lam < 1e10:
-            data.qpos[idx] = q0 + np.linalg.solve(jtj + lam * (np.diag(np.diag(jtj)) + np.eye(idx.size)), -g)
-            r_new = _residual(model, data, fit, obs)
-            if float(r_new @ r_new) < cost:
-                r, lam = r_new, max(lam / 10.0, 1e-12)
-                break
-            lam *= 10.0
-        else:  # no step lowers the residual: a (local) minimum
-            data.qpos[idx] = q0
-            break
-    _mj().mj_kinematics(model, data)
-
-
-def ghost_qpos(task, obs, template_qpos, model, data=None) -> np.ndarray:
-    """The qpos that shows the (predicted) observation `obs` of `task` in `model` (see the module docstring).
-
-    `obs` is the flat state vector (block: the `observation` entry); `template_qpos` gives every entry the
-    observation does not determine (the real sim's qpos at that step). `data` is a scratch `MjData` of `model`
-    (made if None; its state is overwritten). Non-finite predicted entries leave the template's values."""
-    mujoco = _mj()
-    gm = ghost_map(task)
-    obs = np.asarray(obs, dtype=np.float64)
-    finite = np.isfinite(obs)
-    data = mujoco.MjData(model) if data is None else data
-    data.qpos[:] = np.asarray(template_qpos, dtype=np.float64)
-    for o, q, n in gm.copies:
-        data.qpos[q:q + n] = np.where(finite[o:o + n], obs[o:o + n], data.qpos[q:q + n])
-    mujoco.mj_normalizeQuat(model, data.qpos)  # free / ball joints (the block's quaternion)
-    for fit in gm.fits:
-        if finite[list(fit.obs)].all():
-            _solve(model, data, fit, obs)
-    return data.qpos.copy()
 
 
 # ================================================================================================================

@@ -12,6 +12,7 @@ guide file). Averages are computed only over done cells and are marked `*` when 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import sys
@@ -152,6 +153,19 @@ def _significance(table, episodes: pd.DataFrame) -> pd.DataFrame | None:
     return comparison_table(episodes, table.ours_row, list(table.cols))
 
 
+def _provenance(table, preset, store, summary) -> dict:
+    import datetime as _dt
+
+    from bench.run import git_commit, machine, versions
+
+    return {"table": table.name, "preset": preset.as_dict(), "store": str(store.root),
+            "rendered_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "command_line": " ".join(["python", "-m", *sys.argv]) if sys.argv else None,
+            "cells": {s: int(n) for s, n in summary["status"].value_counts().items()},
+            "render_git": git_commit(), "render_machine": machine("cpu"), "versions": versions(),
+            "note": "per-cell provenance (commit, machine, wall time, seeds) is in each store record"}
+
+
 def render_table(table, preset, store, out: Path, plan, n_boot: int = 2000) -> list[Path]:
     from bench.figures import bar_chart, goal_curve
     from bench.tables import METRICS
@@ -167,26 +181,38 @@ def render_table(table, preset, store, out: Path, plan, n_boot: int = 2000) -> l
     if preset.name == "smoke":
         header += ["**Smoke scale: a mechanics check with tiny, barely trained models. These numbers are not "
                    "comparable to the paper's.**", ""]
-    notes = ["", "— not run; † partial (not all tries in the store); * average over the cells done so far."]
+    notes = ["", "- — not run; † partial (not all tries in the store); * average over the cells done so far."]
     if table.note:
-        notes.append(f"Note: {table.note}.")
-    skipped = summary[summary["status"] == "skipped"]
-    for _, s in skipped.drop_duplicates(["method", "task"]).iterrows():
-        notes.append(f"Skipped {s['method']} on {s['task']}: {s['reason']}")
+        notes.append(f"- Note: {table.note}.")
+    skipped = summary[summary["status"] == "skipped"].drop_duplicates(["method", "task"])
+    for reason, part in skipped.groupby("reason", sort=True):
+        which = ", ".join(f"{m} on {t}" for m, t in zip(part["method"], part["task"]))
+        notes.append(f"- Skipped {which}: {reason}")
     stats = []
     if table.metric != "control_hz" and summary["ci_low"].notna().any():
-        ci = summary[summary["ci_low"].notna()]
         d = DIGITS[table.metric]
-        stats += ["", "## 95% bootstrap confidence intervals (episodes resampled within tries)", "",
-                  markdown(pd.DataFrame([{"row": r["row"], "col": r["col"], "mean": f"{r['mean']:.{d}f}",
-                                          "95% CI": f"[{r['ci_low']:.{d}f}, {r['ci_high']:.{d}f}]",
-                                          "tries": int(r["n_tries"]), "episodes": int(r["n_episodes"])}
-                                         for _, r in ci.iterrows()]))]
+        idx = summary.set_index(["row", "col"])
+        grid = []
+        for r in table.rows:
+            line = {"": r}
+            for c in table.cols:
+                x = idx.loc[(r, c)] if (r, c) in idx.index else None
+                line[c] = "" if x is None or pd.isna(x["ci_low"]) else f"[{x['ci_low']:.{d}f}, {x['ci_high']:.{d}f}]"
+            grid.append(line)
+        stats += ["", "## 95% bootstrap confidence intervals (episodes resampled within each try)", "",
+                  markdown(pd.DataFrame(grid, columns=[""] + list(table.cols)))]
     sig = _significance(table, episodes)
     if sig is not None and len(sig):
-        stats += ["", f"## Is {table.ours_row} better? Probability of improvement and mean difference", "",
-                  markdown(sig.reset_index() if sig.index.name or isinstance(sig.index, pd.MultiIndex) else sig)]
-    md = "\n".join(header) + markdown(frame) + "\n".join(notes) + "\n" + "\n".join(stats)
+        rows = [{"vs": other, f"P({table.ours_row} > row) [95% CI]":
+                 f"{x['p_improve']:.2f} [{x['p_ci_low']:.2f}, {x['p_ci_high']:.2f}]",
+                 "difference, points [95% CI]": f"{100 * x['diff']:+.1f} [{100 * x['diff_ci_low']:+.1f}, "
+                                                f"{100 * x['diff_ci_high']:+.1f}]",
+                 "real?": "yes" if x["significant"] else "no", "goals": int(x["n_cols"])}
+                for other, x in sig.iterrows()]
+        stats += ["", f"## Is {table.ours_row} better? Probability of improvement and mean difference "
+                      "(stratified bootstrap; 'real' when the difference's CI excludes 0)", "",
+                  markdown(pd.DataFrame(rows))]
+    md = "\n".join(header) + "\n" + markdown(frame) + "\n".join(notes) + "\n" + "\n".join(stats)
     paths = [_atomic_write(out / f"{table.name}.md", md)]
     try:
         tex = frame.to_latex(index=False, escape=True, caption=f"{table.title} (preset {preset.name})",
@@ -197,6 +223,8 @@ def render_table(table, preset, store, out: Path, plan, n_boot: int = 2000) -> l
         paths.append(_atomic_write(out / f"{table.name}.tex", tex))
     csv = summary.drop(columns=["control_hz"]).assign(table=table.name, metric=table.metric, preset=preset.name)
     paths.append(_atomic_write(out / f"{table.name}.csv", csv.to_csv(index=False)))
+    paths.append(_atomic_write(out / f"{table.name}.provenance.json", json.dumps(_provenance(table, preset, store,
+                                                                                               summary), indent=1)))
     plotted = summary.dropna(subset=["mean"]).set_index(["row", "col"])[["mean", "std"]]
     paper = summary.dropna(subset=["paper_mean"]).set_index(["row", "col"])[["paper_mean"]].rename(
         columns={"paper_mean": "mean"})

@@ -27,7 +27,7 @@ import sys
 import time
 from pathlib import Path
 
-from bench.cell import TRAINED_MARKER, dexbench_home, train_or_load  # noqa: F401  (re-exported)
+from bench.cell import dexbench_home
 
 SAMPLERS = ("ddpm", "ddim", "dpmsolver++")
 DATA_SOURCES = ("auto", "dapg", "minari")

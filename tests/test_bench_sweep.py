@@ -1,14 +1,12 @@
 """bench.sweep / bench.store / bench.report: cells, shared models, crash-safe resume, executors, rendering."""
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import random
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pandas as pd

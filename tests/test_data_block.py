@@ -190,3 +190,19 @@ def test_half_split_on_collected_data(random_set):
 def test_missing_policy_names_the_train_command(tmp_path):
     with pytest.raises(bcollect.CollectError, match="data_collection.block train"):
         bcollect.collect(episodes=1, out=tmp_path, policy=tmp_path / "nope.safetensors", progress=False)
+
+
+def test_learning_curve_figure(tmp_path):
+    from data_collection.block.__main__ import main
+    from data_collection.block.curve import plot_runs
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "eval.jsonl").write_text("".join(json.dumps({"steps": s, "wall_s": 60.0 * s / 1000, "success": x,
+                                                        "n_episodes": 100}) + "\n"
+                                            for s, x in [(1000, 0.0), (2000, 0.1), (3000, 0.3)]))
+    out = plot_runs([run], tmp_path / "curve.png")
+    import matplotlib.image
+
+    assert matplotlib.image.imread(out).shape[0] > 100
+    assert main(["curve", str(tmp_path / "nope"), "--out", str(tmp_path / "x.png")]) == 2

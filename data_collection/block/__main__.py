@@ -38,6 +38,9 @@ def _parser():
     t.add_argument("--torch-threads", type=int, default=None, help="override the config's CPU torch threads "
                    "(1 when other processes share the 2 cores: 2 threads then thrash)")
     t.add_argument("--quiet", action="store_true")
+    v = sub.add_parser("curve", help="learning-curve figure of one or more training run folders")
+    v.add_argument("runs", nargs="+")
+    v.add_argument("--out", default="results/block_expert/learning_curve.png")
     c = sub.add_parser("collect", help="roll the expert out into a Minari dataset (successful episodes only)")
     c.add_argument("--episodes", type=int, default=5000)
     c.add_argument("--out", default=None, help="datasets root (default $MINARI_DATASETS_PATH or ~/.minari/datasets)")
@@ -98,8 +101,15 @@ def main(argv: list[str] | None = None) -> int:
                 raise UserError(str(e)) from None
             print(f"wrote {out['dataset_id']} to {out['path']}: {out['kept']} episodes from {out['tries']} tries "
                   f"(success {out['success_rate']:.3f}), {out['collection_seconds']:.1f} s")
+        elif a.cmd == "curve":
+            from data_collection.block.curve import plot_runs
+
+            try:
+                print(f"wrote {plot_runs(a.runs, a.out)}")
+            except FileNotFoundError as e:
+                raise UserError(str(e)) from None
         else:
-            raise UserError("give a command: train or collect")
+            raise UserError("give a command: train, collect or curve")
         return 0
     except (UserError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
