@@ -33,6 +33,12 @@ def _atomic_write(path: Path, text: str) -> Path:
     return path
 
 
+def _device(rec: dict) -> str:
+    m = rec["machine"]
+    return (f"{m.get('device_name') or m.get('device')} ({m.get('device')}, {m.get('nproc')} cores, "
+            f"{m.get('torch_threads')} torch threads, {rec.get('concurrent_workers', 1)} concurrent workers)")
+
+
 def collect(table, store, plan) -> tuple[pd.DataFrame, pd.DataFrame]:
     """(episodes frame: one row per stored episode, cells frame: one row per table entry with its status)."""
     eps, cells = [], []
@@ -43,15 +49,17 @@ def collect(table, store, plan) -> tuple[pd.DataFrame, pd.DataFrame]:
         paper_mean, paper_std = (e.paper if e.paper is not None else (None, None))
         if keys is None:
             cells.append({**base, "status": "skipped", "reason": plan.skipped.get(ident, ""), "tries_done": 0,
-                          "tries": 0, "paper_mean": paper_mean, "paper_std": paper_std, "control_hz": None})
+                          "tries": 0, "paper_mean": paper_mean, "paper_std": paper_std, "control_hz": None,
+                          "device": ""})
             continue
         recs = [r for r in (store.get(k) for k in keys) if r is not None]
         hz = [r["timing"].get("control_hz") for r in recs if r.get("timing")]
+        devices = sorted({_device(r) for r in recs if r.get("machine")})
         status = "done" if len(recs) == len(keys) else ("not run" if not recs else
                                                          f"partial ({len(recs)}/{len(keys)} tries)")
         cells.append({**base, "status": status, "reason": "", "tries_done": len(recs), "tries": len(keys),
                       "paper_mean": paper_mean, "paper_std": paper_std,
-                      "control_hz": float(np.mean(hz)) if hz else None})
+                      "control_hz": float(np.mean(hz)) if hz else None, "device": "; ".join(devices)})
         for r in recs:
             for ep in r["episodes"]:
                 g = ep.get("ghost_l2")
@@ -178,6 +186,9 @@ def render_table(table, preset, store, out: Path, plan, n_boot: int = 2000) -> l
     header = [f"# {table.name}: {table.title}", "",
               f"Preset `{preset.name}` ({preset.description}). Metric: {METRICS[table.metric]}. "
               f"{done}/{len(summary)} cells done. Rows `(paper)` are the paper's numbers.", ""]
+    devices = sorted({d for d in summary["device"].dropna() if d})
+    if devices:
+        header += ["Measured on: " + "; ".join(devices) + ".", ""]
     if preset.name == "smoke":
         header += ["**Smoke scale: a mechanics check with tiny, barely trained models. These numbers are not "
                    "comparable to the paper's.**", ""]

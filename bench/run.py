@@ -140,10 +140,20 @@ def git_commit() -> dict:
         return {"commit": "unknown", "dirty": None}
 
 
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def machine(device: str) -> dict:
     import torch
 
-    name = platform.processor() or platform.machine()
+    name = _cpu_name()
     if device == "cuda" and torch.cuda.is_available():
         name = torch.cuda.get_device_name(0)
     return {"platform": platform.platform(), "nproc": os.cpu_count(), "torch_threads": torch.get_num_threads(),
