@@ -208,3 +208,14 @@ def test_unreachable_ray_address_is_a_clear_error():
 
     with pytest.raises(ExecutorError, match="cannot start or reach a Ray cluster at 127.0.0.1:1"):
         RayExecutor(address="127.0.0.1:1")
+
+
+def test_door_curve_figure_from_a_parametric_sweep(data_root, tmp_path):
+    from bench.report import render_table
+
+    table = restrict(get_table("door_curve"), methods={"diffuser"}, tasks={"door_open@40", "door_open@80"})
+    assert table.cols == ("40°", "80°")
+    res = _run(table, tmp_path, data_root)
+    assert res["done"] == 2 and res["trained"] == 1
+    paths = render_table(table, SMOKE, Store(tmp_path / "store"), tmp_path / "out", res["plan"], n_boot=100)
+    assert tmp_path / "out" / "door_curve_angles.png" in paths
