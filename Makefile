@@ -16,7 +16,7 @@ endif
 SWEEP = $(PY) -m bench.sweep --preset $(PRESET) --executor $(EXECUTOR) --workers $(WORKERS) $(DATA_ARGS)
 
 .PHONY: install test test-fast tasks data-door data-smoke quick clean table1 table2 table3 table4 ablation \
-	efficiency door-curve tables
+	efficiency efficiency-table door-curve tables
 
 # One command installs everything into .venv (torch first, so no CUDA build is pulled in).
 install:
@@ -54,11 +54,16 @@ data-smoke:
 table1 table2 table3 table4 ablation door-curve: $(TABLE_DEPS)
 	$(SWEEP) $(subst door-curve,door_curve,$@)
 
-# Timing table: one worker, so no two cells share the cores while they are timed.
-efficiency: $(TABLE_DEPS)
+# The efficiency table from trained models: one worker, so no two cells share the cores while they are timed.
+efficiency-table: $(TABLE_DEPS)
 	$(PY) -m bench.sweep efficiency --preset $(PRESET) --executor $(EXECUTOR) --workers 1 $(DATA_ARGS)
 
-tables: table1 table2 table3 table4 ablation efficiency
+# Speed benchmarks at the paper's model size (control Hz per task and sampler, peers, training throughput).
+DEVICE ?= cpu
+efficiency:
+	$(PY) -m bench.efficiency --device $(DEVICE) --compile --peers --train --json results/benchmarks/efficiency_$(DEVICE).json
+
+tables: table1 table2 table3 table4 ablation efficiency-table
 
 clean:
 	rm -rf .pytest_cache build *.egg-info

@@ -177,6 +177,21 @@ class GaussianDiffusion(nn.Module):
                 )
         self.register_buffer("loss_weights", loss_weights, persistent=False)
         self.extra_losses: list[ExtraLoss] = list(extra_losses or [])
+        self._fast_model = None  # set by `compile_for_inference`; never part of the state dict
+
+    def compile_for_inference(self, enable: bool = True) -> None:
+        """Plan with a `torch.compile`d denoiser (Inductor with weight freezing: on a CPU the convolutions become
+        prepacked oneDNN kernels and the pointwise ops fuse). Used only in eval mode with gradients off, i.e. every
+        sampling step except x_t-targeted guidance; training and checkpoints are untouched. Each new input shape
+        compiles once (minutes on a small CPU), then plans match the eager ones to float tolerance. A named
+        speed option (`bench.run --compile`), off by default."""
+        fast = torch.compile(self.model, dynamic=False, options={"freezing": True}) if enable else None
+        self.__dict__["_fast_model"] = fast  # a plain attribute: not a submodule, so not in the state dict
+
+    def _denoiser(self):
+        if self._fast_model is not None and not self.training and not torch.is_grad_enabled():
+            return self._fast_model
+        return self.model
 
     # ------------------------------------------------------------------------------------------------------------
     def _scheduler_kwargs(self) -> dict:
@@ -238,17 +253,18 @@ class GaussianDiffusion(nn.Module):
     ) -> torch.Tensor:
         """Raw network output at timesteps ``t`` (B,), with classifier-free guidance when ``cfg_weight`` is set
         (then ``cond_mask`` is ignored: the conditional half uses ``cond`` for every row, the other the null)."""
+        model = self._denoiser()
         if cfg_weight is None or cond is None:
-            return self.model(x, t, cond=cond, cond_mask=cond_mask) if cond is not None else self.model(x, t)
+            return model(x, t, cond=cond, cond_mask=cond_mask) if cond is not None else model(x, t)
         w = float(cfg_weight)
         if w == 1.0:
-            return self.model(x, t, cond=cond)
+            return model(x, t, cond=cond)
         if w == 0.0:
-            return self.model(x, t, cond=None)
+            return model(x, t, cond=None)
         b = x.shape[0]
         keep = torch.cat([torch.ones(b, dtype=torch.bool, device=x.device),
                           torch.zeros(b, dtype=torch.bool, device=x.device)])
-        out = self.model(torch.cat([x, x]), torch.cat([t, t]), cond=torch.cat([cond, cond]), cond_mask=keep)
+        out = model(torch.cat([x, x]), torch.cat([t, t]), cond=torch.cat([cond, cond]), cond_mask=keep)
         out_c, out_u = out.chunk(2)
         return out_u + w * (out_c - out_u)
 

@@ -1,0 +1,259 @@
+"""Speed, measured side by side: control frequency per task, peers' planning latency, training throughput, data.
+
+    python -m bench.efficiency --json FILE [--methods dexhanddiff ...] [--tasks door_open90 ...]
+        [--variants ddpm:20 dpmsolver++:10 ...] [--compile] [--episode-steps 64] [--threads N] [--device cpu|cuda]
+        [--peers] [--train] [--data-episodes N] [--sweep-scaling]
+
+Control frequency (the paper's efficiency table): the paper-size model (`paper` preset architecture, K = 20) with
+UNTRAINED weights (timing does not depend on training; normalisers are fitted on short synthetic episodes around
+the env's reset state, as `bench.profile_methods` does), one environment (batch 1), the task's own horizons
+(`bench.evaluate.TASK_HORIZONS`: door plans 8 and executes 8 as the result tables; `--door-horizon 32` gives the
+paper's efficiency setting), full guidance (DexHandDiff: composed guide with the dynamics model). One untimed
+warm-up plan, then an episode of `--episode-steps` env steps through `bench.evaluate.run_batch`:
+`control_hz` = executed actions / wall seconds (planning and env stepping included), `plan_ms` = median plan call.
+`--compile` adds the same variants with the torch.compile'd denoiser (compile time reported separately).
+
+Peers (`--peers`, `bench.peers`), training throughput (`--train`, `bench.train_speed`), expert-data generation
+(`--data-episodes N`: N door episodes from the DAPG policy on all cores) and sweep scaling (`--sweep-scaling`: a
+smoke sweep with 1 worker vs all cores) are optional sections. The JSON has one record per (task, method, sampler,
+steps, compiled) with `control_hz` and `plan_ms`, the sections' records, the paper's numbers and ratios, the machine
+and the versions. Numbers depend on load: the 1-minute load average is recorded before and after.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+PAPER_HZ = {"door": 5.04, "pen": 5.88, "hammer": 5.86, "relocate": 5.78, "block": 6.92}  # RTX 3090
+DEFAULT_TASKS = ("door_open90", "pen_full", "hammer_full", "relocate_full", "block_full")
+DEFAULT_VARIANTS = ("ddpm:20", "dpmsolver++:10", "dpmsolver++:6")
+
+
+def _load1() -> float | None:
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return None
+
+
+def _variants(specs) -> list[tuple[str, int]]:
+    from bench.run import SAMPLERS
+
+    out = []
+    for s in specs:
+        name, _, steps = s.partition(":")
+        if name not in SAMPLERS or not steps.isdigit() or int(steps) <= 0:
+            raise ValueError(f"bad variant {s!r}: use SAMPLER:STEPS with SAMPLER one of {', '.join(SAMPLERS)}")
+        out.append((name, int(steps)))
+    return out
+
+
+def build_timing_planner(method: str, task, preset, device: str):
+    """The preset's planner with untrained weights and normalisers fitted on synthetic episodes."""
+    import torch
+
+    from bench.problem import planning_problem
+    from bench.profile_methods import reset_state, synthetic_episodes
+    from methods import registry
+
+    problem = planning_problem(task)
+    torch.manual_seed(preset.train.seed)
+    planner = registry.build_planner(method, problem, **dict(preset.planner))
+    obs, _ = reset_state(task)
+    planner.fit_normalizers(synthetic_episodes(task, problem, obs, 4, 40, 0))
+    return planner.to(device).eval()
+
+
+def control_frequency(planner, task, *, sampler: str, steps: int, episode_steps: int, device: str,
+                      door_horizon: int | None = None, seed: int = 0) -> dict:
+    import numpy as np
+    import torch
+
+    from bench.evaluate import EvalConfig, _call_plan, _state, horizons_for, run_batch
+    from bench.problem import env_family
+
+    fam = env_family(task)
+    ph = door_horizon if (fam == "door" and door_horizon) else None
+    hz = horizons_for(task, train_horizon=getattr(planner.config, "horizon", None), plan_horizon=ph,
+                      replan_every=ph)
+    cfg = EvalConfig(tries=1, seeds=1, sampler=sampler, steps=steps, plan_horizon=hz.plan_horizon,
+                     replan_every=hz.replan_every, max_episode_steps=episode_steps, device=device, progress=False,
+                     timing_episodes=0)
+    env = task.make_env()
+    o, info = env.reset(seed=seed)
+    env.close()
+    gen = torch.Generator(device=torch.device(device)).manual_seed(seed)
+    obs_t = torch.as_tensor(_state(task, o)[None], device=device)
+    goal_t = torch.as_tensor(task.goal_vector(info["goal"]).astype(np.float32)[None], device=device)
+    t0 = time.perf_counter()
+    _call_plan(planner, obs_t, goal_t, obs_t[:, None], cfg, gen)  # warm-up (and compilation), untimed
+    warmup_s = time.perf_counter() - t0
+    res = run_batch(planner, task, [seed], cfg, generator=gen)
+    return {"task": task.id, "family": fam, "sampler": sampler, "steps": steps, "plan_horizon": hz.plan_horizon,
+            "replan_every": hz.replan_every, "env_steps": res.env_steps, "plans": res.plan_calls,
+            "wall_s": res.wall_s, "control_hz": res.env_steps / res.wall_s, "plan_ms": statistics.median(res.plan_ms),
+            "warmup_s": warmup_s, "paper_hz": PAPER_HZ.get(fam),
+            "ratio_vs_paper": (res.env_steps / res.wall_s) / PAPER_HZ[fam] if fam in PAPER_HZ else None}
+
+
+def measure_control(methods, tasks, variants, *, episode_steps: int, device: str, compile_too: bool,
+                    door_horizon: int | None, log=print) -> list[dict]:
+    from bench.presets import get_preset
+    from bench.tasks import get_task
+
+    preset = get_preset("paper")
+    out = []
+    for task_id in tasks:
+        task = get_task(task_id)
+        for method in methods:
+            for compiled in ([False, True] if compile_too else [False]):
+                planner = build_timing_planner(method, task, preset, device)
+                if compiled:
+                    planner.diffusion.compile_for_inference()
+                for sampler, steps in variants:
+                    try:
+                        rec = control_frequency(planner, task, sampler=sampler, steps=steps,
+                                                episode_steps=episode_steps, device=device, door_horizon=door_horizon)
+                    except Exception as e:  # noqa: BLE001  (one failing cell is recorded, the others go on)
+                        rec = {"task": task_id, "sampler": sampler, "steps": steps, "error": f"{type(e).__name__}: {e}"}
+                    rec.update(method=method, compiled=compiled)
+                    out.append(rec)
+                    if "error" in rec:
+                        log(f"{task_id} {method} {sampler}:{steps}{' compiled' if compiled else ''}: {rec['error']}")
+                    else:
+                        log(f"{task_id} {method} {sampler}:{steps}{' compiled' if compiled else ''}: "
+                            f"{rec['control_hz']:.1f} Hz (x{rec['ratio_vs_paper'] or 0:.1f} paper), plan "
+                            f"{rec['plan_ms']:.1f} ms")
+    return out
+
+
+def measure_data(episodes: int, workers: int) -> dict:
+    from data_collection import adroit
+
+    root = Path(tempfile.mkdtemp(prefix="dexbench_eff_data_"))
+    t0 = time.perf_counter()
+    adroit.build_dapg("door", episodes=episodes, seed=0, root=root, workers=workers, progress=False)
+    wall = time.perf_counter() - t0
+    import shutil
+
+    shutil.rmtree(root, ignore_errors=True)
+    return {"episodes": episodes, "workers": workers, "wall_s": wall, "episodes_per_min": 60 * episodes / wall,
+            "projected_5000_s": wall * 5000 / episodes, "goal_5000_s": 240.0}
+
+
+def measure_sweep_scaling(data_root, workers: int) -> dict:
+    from bench.executors import LocalExecutor
+    from bench.presets import get_preset
+    from bench.store import Store
+    from bench.sweep import restrict, run_sweep
+    from bench.tables import get_table
+
+    table = restrict(get_table("table1"), methods={"diffuser", "dexhanddiff"})
+    preset = get_preset("smoke")
+    tmp = Path(tempfile.mkdtemp(prefix="dexbench_eff_sweep_"))
+    ck = tmp / "ckpt"
+
+    def sweep(store: str, n: int):
+        res = run_sweep([table], preset, store=Store(tmp / store), executor=LocalExecutor(n), ckpt_dir=ck,
+                        data_root=data_root, workers=n, progress=False, log=lambda m: None)
+        if res["errors"]:
+            raise RuntimeError(f"sweep failed: {res['errors'][0]}")
+        return res
+
+    sweep("warm", 1)  # trains the models once, so both timed runs evaluate only
+    times = {}
+    for n in (1, workers):
+        t0 = time.perf_counter()
+        res = sweep(f"store{n}", n)
+        times[n] = time.perf_counter() - t0
+    return {"cells": res["cells"], "wall_s_1_worker": times[1], f"wall_s_{workers}_workers": times[workers],
+            "speedup": times[1] / times[workers], "goal_speedup": 1.8}
+
+
+def format_table(control: list[dict]) -> str:
+    lines = ["task            method          sampler:K      compiled  plan ms  control Hz  paper Hz  x paper"]
+    for r in control:
+        if "error" in r:
+            lines.append(f"{r['task']:<15} {r['method']:<15} {r['sampler']}:{r['steps']:<8} error: {r['error']}")
+            continue
+        lines.append(f"{r['task']:<15} {r['method']:<15} {r['sampler'] + ':' + str(r['steps']):<14} "
+                     f"{str(r['compiled']):<9} {r['plan_ms']:7.1f}  {r['control_hz']:10.1f}  "
+                     f"{r['paper_hz'] or float('nan'):8.2f}  {r['ratio_vs_paper'] or float('nan'):7.1f}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.efficiency", description=__doc__.split("\n\n")[0])
+    p.add_argument("--json", default=None, help="write the records here")
+    p.add_argument("--methods", nargs="+", default=["dexhanddiff"])
+    p.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS))
+    p.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS), help="SAMPLER:STEPS")
+    p.add_argument("--compile", action="store_true", help="also time the torch.compile'd denoiser")
+    p.add_argument("--episode-steps", type=int, default=64)
+    p.add_argument("--door-horizon", type=int, default=None, help="door plan = replan horizon (paper table: 32)")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--peers", action="store_true", help="diffusers ValueGuidedRLPipeline (and lerobot) latency")
+    p.add_argument("--train", action="store_true", help="training throughput, eager vs fast paths")
+    p.add_argument("--data-episodes", type=int, default=0, help="time N door expert episodes (0: skip)")
+    p.add_argument("--sweep-scaling", default=None, metavar="DATA_ROOT",
+                   help="time a smoke sweep with 1 vs all workers on the Adroit sets under DATA_ROOT")
+    a = p.parse_args(argv)
+    import torch
+
+    from bench.run import git_commit, machine, versions
+    from bench.tasks import UnknownTaskError, get_task
+
+    try:
+        variants = _variants(a.variants)
+        for t in a.tasks:
+            get_task(t)
+    except (ValueError, UnknownTaskError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if a.device == "cuda" and not torch.cuda.is_available():
+        print("error: --device cuda: no CUDA device is available", file=sys.stderr)
+        return 2
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
+    t0, load0 = time.perf_counter(), _load1()
+    record = {"kind": "dexbench.efficiency", "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(
+        timespec="seconds"), "command_line": " ".join(["python", "-m", "bench.efficiency", *(argv or sys.argv[1:])]),
+        "machine": machine(a.device), "versions": versions(), "git": git_commit(), "load1_before": load0,
+        "paper_hz": PAPER_HZ, "episode_steps": a.episode_steps}
+    record["control"] = measure_control(a.methods, a.tasks, variants, episode_steps=a.episode_steps, device=a.device,
+                                        compile_too=a.compile, door_horizon=a.door_horizon, log=log)
+    if a.peers:
+        from bench.peers import measure_peers
+
+        record["peers"] = measure_peers(threads=torch.get_num_threads(), device=a.device)
+    if a.train:
+        from bench.train_speed import measure
+
+        record["training"] = measure(None, None, torch.get_num_threads(), a.device)
+    if a.data_episodes:
+        record["data"] = measure_data(a.data_episodes, os.cpu_count() or 1)
+    if a.sweep_scaling:
+        record["sweep_scaling"] = measure_sweep_scaling(a.sweep_scaling, os.cpu_count() or 1)
+    record["load1_after"], record["wall_s"] = _load1(), time.perf_counter() - t0
+    print(format_table(record["control"]))
+    if a.json:
+        out = Path(a.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_name(f".{out.name}.tmp")
+        tmp.write_text(json.dumps(record, indent=1, default=str))
+        os.replace(tmp, out)
+        print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,59 @@
+"""bench.efficiency and the compiled-denoiser fast path (same plans as eager; checkpoints untouched)."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from bench.efficiency import build_timing_planner, control_frequency
+from bench.presets import get_preset
+from bench.tasks import get_task
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _plan(planner, task_obs_goal, sampler="ddpm", steps=5):
+    obs, goal = task_obs_goal
+    gen = torch.Generator().manual_seed(7)
+    return planner.plan(obs, goal, history=obs[:, None], sampler=sampler, steps=steps, generator=gen, horizon=8)
+
+
+@pytest.mark.slow
+def test_compiled_denoiser_plans_like_eager_and_leaves_the_state_dict():
+    task = get_task("door_open30")
+    planner = build_timing_planner("dexhanddiff", task, get_preset("smoke"), "cpu")
+    from bench.profile_methods import reset_state
+
+    o, g = reset_state(task)
+    og = (torch.as_tensor(o[None], dtype=torch.float32), torch.as_tensor(g[None], dtype=torch.float32))
+    keys = sorted(planner.state_dict())
+    ref = _plan(planner, og)
+    planner.diffusion.compile_for_inference()
+    fast = _plan(planner, og)
+    assert sorted(planner.state_dict()) == keys, "the compiled module must not enter the checkpoint"
+    torch.testing.assert_close(fast.actions, ref.actions, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(fast.states, ref.states, atol=1e-4, rtol=1e-4)
+    planner.train()  # training mode never uses the compiled path
+    assert planner.diffusion._denoiser() is planner.diffusion.model
+    planner.diffusion.compile_for_inference(False)
+    planner.eval()
+    torch.testing.assert_close(_plan(planner, og).actions, ref.actions)
+
+
+def test_control_frequency_record():
+    task = get_task("door_open90")
+    planner = build_timing_planner("dexhanddiff", task, get_preset("smoke"), "cpu")
+    rec = control_frequency(planner, task, sampler="dpmsolver++", steps=3, episode_steps=16, device="cpu")
+    assert rec["env_steps"] == 16 and rec["plans"] == 2 and rec["control_hz"] > 0 and rec["plan_ms"] > 0
+    assert rec["paper_hz"] == 5.04 and rec["ratio_vs_paper"] == pytest.approx(rec["control_hz"] / 5.04)
+
+
+@pytest.mark.parametrize("args,expect", [(["--variants", "magic:3"], "bad variant"),
+                                         (["--tasks", "door_nope"], "unknown task")])
+def test_efficiency_user_errors(args, expect):
+    p = subprocess.run([sys.executable, "-m", "bench.efficiency", *args], capture_output=True, text=True,
+                       timeout=120, cwd=REPO)
+    assert p.returncode == 2 and expect in p.stderr and "Traceback" not in p.stderr
