@@ -91,7 +91,25 @@ def dataset_digest(data_dir: str | os.PathLike, selection: str = "") -> str:
 
 
 # ---------------------------------------------------------------------------------------------------------------
+def _unreadable(task, root, err: Exception) -> DataError:
+    from data_collection import minari_io
+
+    base = minari_io.resolve_root(root)
+    files = sorted(str(p) for p in Path(base).glob(f"*/{task.train_data}*/*/data/main_data.hdf5"))
+    where = ", ".join(files) if files else str(base)
+    first = str(err).splitlines()[0] if str(err) else type(err).__name__
+    return DataError(f"{task.id}: the dataset file is unreadable ({first}): {where}; it is truncated or corrupt, "
+                     "regenerate it (the build command with --force) or delete it")
+
+
 def _load_dataset(task, source: str, root):
+    try:
+        return _open_dataset(task, source, root)
+    except OSError as e:  # h5py: truncated file, bad signature, ...
+        raise _unreadable(task, root, e) from None
+
+
+def _open_dataset(task, source: str, root):
     from data_collection import minari_io
 
     if task.train_data == "block":
@@ -137,7 +155,10 @@ def training_episodes(task, source: str = "auto", root=None, max_episodes: int |
     observations, actions, goals = [], [], []
     n_total = ds.total_episodes
     for i in range(n_total):
-        ep = ds[i]
+        try:
+            ep = ds[i]
+        except OSError as e:
+            raise _unreadable(task, root, e) from None
         if not task.episode_filter(ep):
             continue
         obs = ep.observations

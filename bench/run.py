@@ -173,6 +173,22 @@ def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
+def _prevalidate_guide(path: str, problem) -> None:
+    """Load the guide and run it on a dummy batch (a stand-in dynamics model), so a broken file fails before
+    training; the planner validates it again with its real dynamics model."""
+    from methods.guidance import GuideFileError, load_guide_file
+
+    def stand_in_dynamics(s, a):
+        return s + 0.0 * a.sum(-1, keepdim=True)
+
+    try:
+        guide = load_guide_file(path)
+        guide.bind(problem)
+        guide.validate(problem, horizon=8, dyn_model=stand_in_dynamics)
+    except GuideFileError as e:
+        raise UserError(" ".join(line.strip() for line in str(e).splitlines())) from None
+
+
 def run(a) -> dict:
     from bench.cell import MethodUnavailable, prepare
     from bench.data import state_scale
@@ -191,6 +207,7 @@ def run(a) -> dict:
             raise UserError(f"method {a.method} is not available: {e}") from None
         if not hasattr(cls, "set_guide"):
             raise UserError(f"method {a.method} takes no guide file (--guide is for the DexHandDiff family)")
+        _prevalidate_guide(a.guide, planning_problem(get_task(a.task)))  # before any data is read or model trained
     try:
         prep = prepare(a.method, a.task, a.preset, data_source=a.data_source, data_root=a.data_root,
                        max_episodes=a.max_episodes, ckpt_dir=a.ckpt_dir, device=a.device,

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import json
 import os
 import platform
 import shlex
@@ -108,6 +109,19 @@ def _common_provenance(task, source, reward, argv) -> dict:
     }
 
 
+def _same_build(final: Path, task: str, seed: int, episodes: int, deterministic: bool, reward: str,
+                dapg_dir) -> dict | None:
+    """The existing dataset's provenance if it was built with exactly these settings (same policy file), else
+    None: rerunning a finished build is then a no-op instead of an error."""
+    try:
+        prov = json.loads((final / "data" / "metadata.json").read_text())["dexbench_provenance"]
+    except (OSError, ValueError, KeyError):
+        return None
+    want = {"source": "dapg", "task": task, "seed": seed, "n_episodes": episodes, "deterministic": deterministic,
+            "reward_convention": reward, "policy_sha256": load_policy(task, dapg_dir).sha256}
+    return prov if all(prov.get(k) == v for k, v in want.items()) else None
+
+
 def build_dapg(task: str, episodes: int = 5000, seed: int = 0, root=None, dapg_dir=None,
                deterministic: bool = False, workers: int | None = None, dataset_id: str | None = None,
                force: bool = False, reward: str = "d4rl", chunk_size: int = 50, progress: bool = True,
@@ -116,11 +130,17 @@ def build_dapg(task: str, episodes: int = 5000, seed: int = 0, root=None, dapg_d
     spec = adroit_spec(task)
     dataset_id = dataset_id or dapg_dataset_id(task, deterministic, reward)
     final = minari_io.dataset_path(root, dataset_id)
-    if final.exists() and not force:
-        raise DatasetError(f"dataset {dataset_id} already exists at {final}; pass --force to overwrite it")
-    policy = load_policy(task, dapg_dir)
-    cfg = RolloutConfig(task, seed, episodes, deterministic, policy.sha256, chunk_size)
+    policy = load_policy(task, dapg_dir) if not final.exists() or force else None
     partial = minari_io.partial_path(root, dataset_id)
+    if final.exists() and not force:
+        done = _same_build(final, task, seed, episodes, deterministic, reward, dapg_dir)
+        if done is None:
+            raise DatasetError(f"dataset {dataset_id} already exists at {final}; pass --force to overwrite it")
+        remove_partial_dir(partial)  # a run killed after the final rename may have left it
+        return {"dataset_id": dataset_id, "path": str(final), "stats": done["stats_d4rl_reward"], "unstable":
+                done.get("unstable_episodes", []), "collection_seconds": 0.0, "write_seconds": 0.0,
+                "chunks": {"reused": 0, "generated": 0}, "already_built": True}
+    cfg = RolloutConfig(task, seed, episodes, deterministic, policy.sha256, chunk_size)
     workers = workers or os.cpu_count() or 1
     t0 = time.perf_counter()
     chunks = collect_chunks(cfg, policy, partial, workers=workers, progress=progress)
@@ -327,7 +347,8 @@ def main(argv: list[str] | None = None) -> int:
             out = build_dapg(a.task, a.episodes, a.seed, a.out, a.dapg_dir, a.deterministic, a.workers,
                              a.dataset_id, a.force, a.reward, a.chunk_size, not a.no_progress, full_cmd)
             s = out["stats"]
-            print(f"wrote {out['dataset_id']} to {out['path']}: {s['n_episodes']} episodes, D4RL success "
+            verb = "already built (same settings):" if out.get("already_built") else "wrote"
+            print(f"{verb} {out['dataset_id']} at {out['path']}: {s['n_episodes']} episodes, D4RL success "
                   f"{s['success_rate_d4rl_rule']:.3f}, mean return {s['mean_return']:.1f} "
                   f"(normalised {s['normalised_score']:.1f}), {out['collection_seconds']:.1f} s rollouts")
         elif a.source == "human":

@@ -103,10 +103,22 @@ def test_load_adroit_dataset_auto(door20, tmp_path):
 @needs_data
 def test_refuses_to_overwrite_without_force(door20, capsys):
     root, _ = door20
-    rc = adroit.main(["--task", "door", "--episodes", "20", "--out", str(root), "--dapg-dir", str(DAPG_DIR),
+    rc = adroit.main(["--task", "door", "--episodes", "21", "--out", str(root), "--dapg-dir", str(DAPG_DIR),
                       "--no-progress"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc != 0 and len(err) == 1 and "--force" in err[0]
+
+
+@needs_data
+def test_rerunning_a_finished_build_is_a_no_op(door20, capsys):
+    root, _ = door20
+    data = next(root.glob("**/main_data.hdf5"))
+    before = data.stat().st_mtime_ns
+    meta = json.loads((data.parent / "metadata.json").read_text())["dexbench_provenance"]
+    rc = adroit.main(["--task", "door", "--episodes", str(meta["n_episodes"]), "--seed", str(meta["seed"]),
+                      "--out", str(root), "--dapg-dir", str(DAPG_DIR), "--no-progress"])
+    out = capsys.readouterr().out
+    assert rc == 0 and "already built" in out and data.stat().st_mtime_ns == before
 
 
 @needs_data
