@@ -35,6 +35,12 @@ The rules
   ``hub``, ``utils``, ``jit``, ``ops``, ``os``, ``sys``, ``subprocess``, ``f_back``, ``gi_frame``, ``format``, ...:
   ``DENIED_ATTRIBUTES``).
 * Constant bombs: ``**`` with an integer exponent above 64 or a power tower, integer literals above 10**9.
+* ``pure=True`` (LLM-written files, ``methods.llm_guidance``) adds the no-in-place rules: no ``.data``, no in-place
+  tensor methods (``x.add_()``, ``x.copy_()``...), no ``out=``, no assignment into (or ``+=`` on) a function
+  argument or a slice / attribute of one, no assignment to ``self.<attr>`` other than ``self.scaling_factors``.
+  Aliases the static check cannot follow (``o = normed_obs.detach(); o[0] = 1``) are caught at run time:
+  ``UserGuide.call`` refuses a call that bumped an input tensor's version counter, and ``validate`` also compares
+  the inputs' values before and after (writes through a NumPy view bump no counter).
 
 At run time the code sees ``{"__builtins__": SAFE_BUILTINS}`` plus module *proxies* of torch / numpy / math:
 a proxy hands out functions, classes and constants, but a submodule only if it is on ``ALLOWED_SUBMODULES``
@@ -148,8 +154,11 @@ class GuideFileError(ValueError):
 # Static check
 # ---------------------------------------------------------------------------------------------------------------
 class _Checker(ast.NodeVisitor):
-    def __init__(self):
+    def __init__(self, pure: bool = False, entry: str = ENTRY):
         self.problems: list[GuideProblem] = []
+        self.pure = pure
+        self.entry = entry
+        self.params: list[tuple[str, set[str]]] = []  # (self name, argument names) of the enclosing functions
 
     def bad(self, node: ast.AST, reason: str) -> None:
         self.problems.append(GuideProblem(getattr(node, "lineno", 0), getattr(node, "col_offset", 0), reason))
@@ -192,7 +201,18 @@ class _Checker(ast.NodeVisitor):
             self.bad(node, f"access to the private or dunder attribute {node.attr!r} is not allowed")
         elif node.attr in DENIED_ATTRIBUTES:
             self.bad(node, f"attribute {node.attr!r} is not allowed (file, process, import or global-state access)")
+        elif self.pure and node.attr == "data":
+            self.bad(node, "the .data attribute is not allowed (an alias that bypasses autograd; "
+                           "use the tensor itself, or .detach() for a constant copy)")
         self.generic_visit(node)
+
+    def _args(self, node) -> tuple[str, set[str]]:
+        a = node.args
+        pos = [x.arg for x in (*a.posonlyargs, *a.args)]
+        names = {x.arg for x in (*a.posonlyargs, *a.args, *a.kwonlyargs, *(v for v in (a.vararg, a.kwarg) if v))}
+        is_entry = isinstance(node, ast.FunctionDef) and node.name == self.entry and not self.params
+        # the entry's first argument is the GuideSelf; so is a helper's first argument literally named "self"
+        return (pos[0] if pos and (is_entry or pos[0] == "self") else ""), names
 
     def visit_FunctionDef(self, node):
         if node.decorator_list:
@@ -201,9 +221,78 @@ class _Checker(ast.NodeVisitor):
                     *(a for a in (node.args.vararg, node.args.kwarg) if a is not None)]:
             if arg.arg.startswith("__"):
                 self.bad(arg, f"dunder argument name {arg.arg!r} is not allowed")
+        self.params.append(self._args(node))
         self.generic_visit(node)
+        self.params.pop()
 
     def visit_Lambda(self, node):
+        self.params.append(self._args(node))
+        self.generic_visit(node)
+        self.params.pop()
+
+    # ---- pure mode: nothing may write into the function's inputs ----
+    def visit_Call(self, node):
+        if self.pure:
+            f = node.func
+            if isinstance(f, ast.Attribute) and f.attr.endswith("_") and not f.attr.startswith("_"):
+                self.bad(node, f"in-place method .{f.attr}() is not allowed (write y = f(x), not x.{f.attr}(...))")
+            for kw in node.keywords:
+                if kw.arg == "out":
+                    self.bad(kw.value, "out= is not allowed (it writes into an existing tensor in place)")
+        self.generic_visit(node)
+
+    def _store(self, target, node, augmented: bool = False) -> None:
+        if not self.pure:
+            return
+        if isinstance(target, (ast.Tuple, ast.List)):
+            for t in target.elts:
+                self._store(t, node, augmented)
+            return
+        if isinstance(target, ast.Starred):
+            self._store(target.value, node, augmented)
+            return
+        self_names = {s for s, _ in self.params if s}
+        arg_names = set().union(*(n for _, n in self.params)) if self.params else set()
+        if isinstance(target, ast.Name):
+            if augmented and target.id in arg_names and target.id not in self_names:
+                self.bad(node, f"in-place update of the argument {target.id!r} is not allowed "
+                               f"(write {target.id} = {target.id} + ..., not {target.id} += ...)")
+            return
+        chain, root = [], target
+        while isinstance(root, (ast.Attribute, ast.Subscript, ast.Call)):
+            if isinstance(root, ast.Attribute):
+                chain.append(root.attr)
+            root = root.func if isinstance(root, ast.Call) else root.value
+        if not isinstance(root, ast.Name) or root.id not in arg_names:
+            return
+        if root.id in self_names:
+            if not chain or chain[-1] != "scaling_factors":
+                self.bad(node, f"assigning to {ast.unparse(target)} is not allowed "
+                               f"(guidance code may only change {root.id}.scaling_factors)")
+            return
+        self.bad(node, f"assignment into the argument {root.id!r} ({ast.unparse(target)}) is not allowed: "
+                       "it modifies the planner's tensors in place; build a new tensor instead")
+
+    def visit_Assign(self, node):
+        for t in node.targets:
+            self._store(t, node)
+        self.generic_visit(node)
+
+    def visit_AugAssign(self, node):
+        self._store(node.target, node, augmented=True)
+        self.generic_visit(node)
+
+    def visit_AnnAssign(self, node):
+        self._store(node.target, node)
+        self.generic_visit(node)
+
+    def visit_For(self, node):
+        self._store(node.target, node)
+        self.generic_visit(node)
+
+    def visit_Delete(self, node):
+        for t in node.targets:
+            self._store(t, node)
         self.generic_visit(node)
 
     def visit_Constant(self, node):
@@ -230,13 +319,15 @@ def _module_names(mod: str) -> set[str]:
     return {k for k, v in vars(m).items() if isinstance(v, types.ModuleType)}
 
 
-def check_guidance_source(source: str, filename: str = "<guidance>", *, entry: str = ENTRY) -> list[GuideProblem]:
-    """Every rule violation of ``source`` (empty list = acceptable). Nothing is executed."""
+def check_guidance_source(source: str, filename: str = "<guidance>", *, entry: str = ENTRY,
+                          pure: bool = False) -> list[GuideProblem]:
+    """Every rule violation of ``source`` (empty list = acceptable). Nothing is executed. ``pure=True`` adds the
+    no-in-place rules (module docstring)."""
     try:
         tree = ast.parse(source, filename=filename)
     except SyntaxError as e:
         return [GuideProblem(e.lineno or 0, (e.offset or 1) - 1, f"syntax error: {e.msg}")]
-    checker = _Checker()
+    checker = _Checker(pure=pure, entry=entry)
     for i, stmt in enumerate(tree.body):
         is_doc = i == 0 and isinstance(stmt, ast.Expr) and isinstance(stmt.value, ast.Constant) \
             and isinstance(stmt.value.value, str)
@@ -353,6 +444,20 @@ def _identity(x):
     return x
 
 
+def _version(t: torch.Tensor) -> int | None:
+    """The tensor's in-place version counter (None for inference-mode tensors, which keep none)."""
+    try:
+        return t._version
+    except RuntimeError:
+        return None
+
+
+def _tensor_inputs(normed_obs, normed_actions, kwargs: dict) -> list[tuple[str, torch.Tensor]]:
+    """The tensors a guidance call must not modify: (name, tensor)."""
+    named = [("normed_obs", normed_obs), ("normed_actions", normed_actions), *sorted(kwargs.items())]
+    return [(n, t) for n, t in named if isinstance(t, torch.Tensor)]
+
+
 @dataclass
 class UserGuide:
     """A checked, loaded guidance file. ``reward(view, ...)`` calls ``guidance_fn``; ``validate`` runs the dummy
@@ -384,6 +489,8 @@ class UserGuide:
         self.self_obj.horizon = normed_obs.shape[1]
         if self.accepts is not None:
             kwargs = {k: v for k, v in kwargs.items() if k in self.accepts}
+        inputs = _tensor_inputs(normed_obs, normed_actions, kwargs)
+        versions = [_version(t) for _, t in inputs]
         try:
             args = (self.self_obj, normed_obs, normed_actions, dyn_model, False)[: self.n_positional]
             out = self.fn(*args, **kwargs)
@@ -391,13 +498,24 @@ class UserGuide:
             raise
         except Exception as e:  # noqa: BLE001 - any failure of untrusted code is reported with its line
             raise self._fail(f"{ENTRY} raised {type(e).__name__}: {e}", _error_line(e, self.filename)) from e
+        changed = [name for (name, t), v in zip(inputs, versions) if _version(t) != v]
+        if changed:
+            raise self._fail(f"{ENTRY} modified its input(s) {', '.join(changed)} in place "
+                             "(guidance must build new tensors, never write into the planner's)")
         return out
 
     def validate(self, problem: PlanningProblem, *, horizon: int = 8, batch: int = 3,
-                 dyn_model: Callable | None = None, **kwargs) -> None:
+                 dyn_model: Callable | None = None, grad_wrt: str = "either", calls: int = 1, **kwargs) -> None:
         """Run ``guidance_fn`` on a dummy normalised batch: must return a finite ``(batch,)`` float tensor that
-        is differentiable w.r.t. the planned states and/or actions (finite gradient). The scaling factors it
-        sets are discarded."""
+        is differentiable w.r.t. the planned states and/or actions (finite gradient), and leave its inputs
+        unchanged (values and version counters). ``grad_wrt="both"`` (LLM-written files) is stricter: the gradient
+        w.r.t. the states must be non-zero and the actions must be part of the graph (their gradient may be zero
+        on the dummy batch, e.g. a phase-gated dynamics term). ``calls`` > 1 evaluates it again with the scaling
+        factors the earlier calls set (the cached path of adaptive scales). ``goal`` defaults to zeros and
+        ``goal_normed_dims`` / ``goal_normed`` to ``problem.goal_inpaint(goal)`` (the planner always passes
+        them). The scaling factors it sets are discarded."""
+        if grad_wrt not in ("either", "both"):
+            raise ValueError(f"grad_wrt must be 'either' or 'both', got {grad_wrt!r}")
         if self.self_obj is None:
             self.bind(problem)
         g = torch.Generator().manual_seed(0)
@@ -407,32 +525,57 @@ class UserGuide:
             def dyn_model(states, actions):  # a stand-in with the real model's signature
                 return states + 0.0 * actions.sum(-1, keepdim=True)
         kwargs.setdefault("goal", torch.zeros(batch, problem.goal_dim))
+        if "goal_normed_dims" not in kwargs or "goal_normed" not in kwargs:  # the planner always passes them
+            try:
+                dims, values = problem.goal_inpaint(kwargs["goal"])
+                kwargs.setdefault("goal_normed_dims", [int(d) for d in dims])
+                kwargs.setdefault("goal_normed", torch.as_tensor(values).detach().clone())
+            except Exception:  # noqa: BLE001 - a problem without a usable goal_inpaint: leave them out
+                pass
         saved = dict(self.self_obj.scaling_factors)
         try:
-            with torch.enable_grad():
-                out = self.call(s, a, dyn_model, step=0, num_steps=1, **kwargs)
-                if not isinstance(out, torch.Tensor):
-                    raise self._fail(f"{ENTRY} must return a torch.Tensor of shape ({batch},), "
-                                     f"got {type(out).__name__}")
-                if out.ndim == 0 or tuple(out.shape) != (batch,):
-                    raise self._fail(f"{ENTRY} must return one reward per batch item, shape ({batch},); "
-                                     f"got {tuple(out.shape)}")
-                if not out.is_floating_point():
-                    raise self._fail(f"{ENTRY} must return a floating-point tensor, got {out.dtype}")
-                if not torch.isfinite(out).all():
-                    raise self._fail(f"{ENTRY} returned non-finite rewards on the validation batch")
-                if not out.requires_grad:
-                    raise self._fail(f"{ENTRY} output is not differentiable w.r.t. normed_obs / normed_actions "
-                                     "(detached, converted to numpy/Python, or constant)")
-                gs, ga = torch.autograd.grad(out.sum(), [s, a], allow_unused=True)
-            grads = [x for x in (gs, ga) if x is not None]
-            if not grads:
-                raise self._fail(f"{ENTRY} output does not depend on normed_obs or normed_actions")
-            if not all(torch.isfinite(x).all() for x in grads):
-                raise self._fail(f"{ENTRY} has a non-finite gradient on the validation batch")
+            for _ in range(max(1, int(calls))):
+                self._validate_once(s, a, dyn_model, batch, grad_wrt, kwargs)
         finally:
             self.self_obj.scaling_factors = saved
         self.validated_for = problem.task_id
+
+    def _validate_once(self, s, a, dyn_model, batch: int, grad_wrt: str, kwargs: dict) -> None:
+        inputs = _tensor_inputs(s, a, kwargs)
+        before = [t.detach().clone() for _, t in inputs]
+        with torch.enable_grad():
+            out = self.call(s, a, dyn_model, step=0, num_steps=1, **kwargs)
+            changed = [name for (name, t), b in zip(inputs, before) if not torch.equal(t.detach(), b)]
+            if changed:
+                raise self._fail(f"{ENTRY} modified its input(s) {', '.join(changed)} in place "
+                                 "(guidance must build new tensors, never write into the planner's)")
+            if not isinstance(out, torch.Tensor):
+                raise self._fail(f"{ENTRY} must return a torch.Tensor of shape ({batch},), "
+                                 f"got {type(out).__name__}")
+            if out.ndim == 0 or tuple(out.shape) != (batch,):
+                raise self._fail(f"{ENTRY} must return one reward per batch item, shape ({batch},); "
+                                 f"got {tuple(out.shape)}")
+            if not out.is_floating_point():
+                raise self._fail(f"{ENTRY} must return a floating-point tensor, got {out.dtype}")
+            if not torch.isfinite(out).all():
+                raise self._fail(f"{ENTRY} returned non-finite rewards on the validation batch")
+            if not out.requires_grad:
+                raise self._fail(f"{ENTRY} output is not differentiable w.r.t. normed_obs / normed_actions "
+                                 "(detached, converted to numpy/Python, or constant)")
+            gs, ga = torch.autograd.grad(out.sum(), [s, a], allow_unused=True)
+        grads = [x for x in (gs, ga) if x is not None]
+        if not grads:
+            raise self._fail(f"{ENTRY} output does not depend on normed_obs or normed_actions")
+        if not all(torch.isfinite(x).all() for x in grads):
+            raise self._fail(f"{ENTRY} has a non-finite gradient on the validation batch")
+        if grad_wrt == "both":
+            if gs is None or not bool((gs != 0).any()):
+                raise self._fail(f"{ENTRY} output is not differentiable w.r.t. normed_obs (the planned states): "
+                                 "its gradient w.r.t. the states is zero or missing")
+            if ga is None:
+                raise self._fail(f"{ENTRY} output is not differentiable w.r.t. normed_actions: the actions are "
+                                 "not part of the computation (use them, e.g. through dyn_model, without "
+                                 "detaching or branching on tensor values)")
 
 
 def load_guide_source(source: str, filename: str = "<guidance>") -> UserGuide:
