@@ -80,7 +80,7 @@ def test_default_dirs_under_dexbench_home(data_root, tmp_path):
 @pytest.mark.parametrize("args,expect", [
     (["--method", "nope", "--task", "door_open30"], "valid methods: diffuser"),
     (["--method", "diffuser", "--task", "nope"], "valid ids: door_open30"),
-    (["--method", "diffuser", "--task", "door_open30", "--preset", "huge"], "valid presets: smoke, quick, paper"),
+    (["--method", "diffuser", "--task", "door_open30", "--preset", "huge"], "valid presets: smoke, quick, cpu, paper"),
     (["--method", "diffuser", "--task", "door_open30", "--sampler", "euler"], "valid samplers: ddpm, ddim"),
     (["--method", "diffuser", "--task", "door_open30", "--tries", "0"], "--tries must be positive"),
     (["--method", "diffuser", "--task", "door_open30", "--steps", "-1"], "--steps must be positive"),
