@@ -18,7 +18,11 @@
   to an uninterrupted 2N-step run (same device and kernels). ``metrics.jsonl`` rows after the resumed step are
   dropped so the log has no duplicates.
 * a NaN/inf loss raises ``NonFiniteLossError`` naming the step, *before* the optimiser step; nothing is saved after
-  it, so the last checkpoint on disk is the last good one (named in the error).
+  it, so the last checkpoint on disk is the last good one (named in the error). (With ``sync_every > 1`` the check
+  is read every N steps instead: the error still names the first bad step and nothing is saved after it.)
+* speed options (``adam_impl``, ``compile``, ``compile_backend``, ``compile_mode``, ``sync_every``; see
+  ``methods.fast_train``): defaults reproduce the plain eager loop; they change speed, not the result (beyond float
+  round-off), so they are resumable changes and stay out of the checkpoint key.
 
 A fresh run seeds the global RNG (``torch.manual_seed(config.seed)``) before the first step; the module's own
 initialisation is the caller's business (seed before building it).
@@ -39,6 +43,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from methods import fast_train
 from methods.backbone.ema import EMA
 from methods.checkpoint import (
     CheckpointError,
@@ -54,14 +59,19 @@ __all__ = [
     "TrainResult",
     "NonFiniteLossError",
     "BatchSampler",
+    "FiniteGuard",
+    "LogAccumulator",
+    "TrainStep",
     "WindowDataset",
     "make_windows",
     "train",
 ]
 
 METRICS_FILE = "metrics.jsonl"
-# training-config fields that may differ between a run and its resumption
-RESUMABLE_CHANGES = ("steps", "log_every", "checkpoint_every", "keep_checkpoints", "progress")
+# training-config fields that may differ between a run and its resumption (also left out of a preset's checkpoint
+# key): the run's length and bookkeeping, and the speed options, which do not change the result beyond round-off
+SPEED_OPTIONS = fast_train.SPEED_OPTIONS
+RESUMABLE_CHANGES = ("steps", "log_every", "checkpoint_every", "keep_checkpoints", "progress", *SPEED_OPTIONS)
 
 
 @dataclass
@@ -78,6 +88,15 @@ class TrainConfig:
     keep_checkpoints: int = 2
     seed: int = 0
     progress: bool = True
+    # ---- speed options (methods.fast_train): the defaults are the plain eager loop
+    adam_impl: str = "default"  # "default" | "foreach" | "fused"
+    compile: bool = False  # torch.compile the module's loss (and its backward)
+    compile_backend: str = "inductor"
+    compile_mode: str | None = None
+    sync_every: int = 1  # read the NaN check back from the device every N steps (1: before every update)
+
+    def __post_init__(self):
+        fast_train.check_speed_options(self)
 
 
 class NonFiniteLossError(RuntimeError):
@@ -101,7 +120,7 @@ class TrainResult:
 class BatchSampler:
     """Uniform random batches (with replacement) from ``data`` using a seeded CPU generator."""
 
-    def __init__(self, data: Any, batch_size: int, seed: int = 0):
+    def __init__(self, data: Any, batch_size: int, seed: int = 0, *, non_blocking: bool = False):
         self.data = data
         self.n = len(next(iter(data.values()))) if isinstance(data, Mapping) else len(data)
         if isinstance(data, Mapping):
@@ -113,9 +132,15 @@ class BatchSampler:
         self.batch_size = int(batch_size)
         self.generator = torch.Generator(device="cpu").manual_seed(int(seed))
         self.device = _data_device(data)
+        # pinned + non-blocking copy of the indices to a CUDA device (same values; the host does not wait)
+        self.non_blocking = bool(non_blocking) and self.device.type == "cuda"
 
     def sample(self):
-        idx = torch.randint(0, self.n, (self.batch_size,), generator=self.generator).to(self.device)
+        idx = torch.randint(0, self.n, (self.batch_size,), generator=self.generator)
+        if self.non_blocking:
+            idx = idx.pin_memory().to(self.device, non_blocking=True)
+        else:
+            idx = idx.to(self.device)
         if isinstance(self.data, Mapping):
             return {k: v[idx] for k, v in self.data.items()}
         return self.data[idx]
@@ -244,6 +269,97 @@ def _to_float(v: Any) -> float:
     return float(v.detach().float().mean()) if isinstance(v, torch.Tensor) else float(v)
 
 
+class FiniteGuard:
+    """The NaN/inf check of the loss. ``every == 1``: ``after_loss`` reads the loss back (one host sync) and raises
+    at once, before the update. ``every > 1``: it only records the first non-finite step and value on the loss's
+    device; ``check()`` (called every ``every`` steps, and before every log row and checkpoint) reads them and
+    raises. ``last_checkpoint`` is named in the error."""
+
+    def __init__(self, every: int = 1):
+        self.every = int(every)
+        self.last_checkpoint: Path | None = None
+        self._first: torch.Tensor | None = None  # first bad step (-1: none), on the loss's device
+        self._value: torch.Tensor | None = None
+
+    def after_loss(self, loss: torch.Tensor, step: int) -> None:
+        """``step``: the 1-based step this loss belongs to."""
+        if self.every == 1:
+            value = float(loss.detach())
+            if not math.isfinite(value):
+                raise NonFiniteLossError(step, value, self.last_checkpoint)
+            return
+        v = loss.detach().float().reshape(())
+        if self._first is None:
+            self._first = torch.full((), -1, dtype=torch.long, device=v.device)
+            self._value = torch.zeros((), dtype=torch.float32, device=v.device)
+        hit = (~torch.isfinite(v)) & (self._first < 0)
+        self._first.masked_fill_(hit, step)
+        self._value = torch.where(hit, v, self._value)
+
+    def due(self, step: int) -> bool:
+        return self.every > 1 and step % self.every == 0
+
+    def check(self) -> None:
+        if self._first is None:
+            return
+        first = int(self._first)
+        if first >= 0:
+            raise NonFiniteLossError(first, float(self._value), self.last_checkpoint)
+
+
+class LogAccumulator:
+    """Interval sums of the logged values, kept as (device) tensors until ``means()`` reads them."""
+
+    def __init__(self):
+        self.sums: dict[str, torch.Tensor | float] = {}
+        self.count = 0
+
+    def add(self, logs: Mapping[str, Any]) -> None:
+        for k, v in logs.items():
+            v = v.detach().float().mean() if isinstance(v, torch.Tensor) else float(v)
+            self.sums[k] = self.sums[k] + v if k in self.sums else v
+        self.count += 1
+
+    def means(self) -> dict[str, float]:
+        return {k: _to_float(v) / self.count for k, v in self.sums.items()}
+
+    def reset(self) -> None:
+        self.sums, self.count = {}, 0
+
+
+class TrainStep:
+    """One optimisation step exactly as ``train`` runs it: draw a batch, ``loss`` (compiled when ``config.compile``),
+    the NaN guard, ``zero_grad``, ``backward``, optional gradient clipping, the Adam step, then the EMA update.
+    ``step()`` returns ``(loss, logs)`` (``logs`` with ``loss`` first and ``grad_norm`` when clipping), tensors left
+    on the device. ``bench.train_speed`` times this object, so what it measures is what ``train`` does per step
+    (less the per-interval logging and the checkpoints)."""
+
+    def __init__(self, module: nn.Module, sampler: BatchSampler, optimizer: torch.optim.Optimizer,
+                 config: TrainConfig, ema: EMA | None = None, guard: FiniteGuard | None = None, step: int = 0):
+        self.module, self.sampler, self.optimizer, self.config, self.ema = module, sampler, optimizer, config, ema
+        self.guard = guard if guard is not None else FiniteGuard(config.sync_every)
+        self.loss_fn = fast_train.loss_function(module, config)
+        self.params = [p for p in module.parameters()] if config.grad_clip_norm is not None else None
+        self.step_count = int(step)
+
+    def step(self) -> tuple[torch.Tensor, dict[str, Any]]:
+        batch = self.sampler.sample()
+        loss, logs = self.loss_fn(batch)
+        self.guard.after_loss(loss, self.step_count + 1)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.params is not None:
+            gn = torch.nn.utils.clip_grad_norm_(self.params, self.config.grad_clip_norm)
+            logs = {**logs, "grad_norm": gn.detach()}
+        self.optimizer.step()
+        self.step_count += 1
+        if self.ema is not None:
+            self.ema.update(self.step_count)
+        return loss, {"loss": loss.detach(), **logs}
+
+    __call__ = step
+
+
 def _truncate_metrics(path: Path, step: int) -> None:
     if not path.exists():
         return
@@ -288,8 +404,9 @@ def train(
         if extra_groups and name in extra_groups:
             raise ValueError(f"extra group name {name!r} is reserved")
 
-    sampler = BatchSampler(data, config.batch_size, seed=config.seed)
-    optimizer = torch.optim.Adam(module.parameters(), lr=config.lr)
+    fast_train.check_speed_options(config)  # (a config mutated after construction)
+    sampler = BatchSampler(data, config.batch_size, seed=config.seed, non_blocking=config.sync_every > 1)
+    optimizer = fast_train.make_optimizer(module.parameters(), config)
     ema = EMA(module, decay=config.ema_decay, update_every=config.ema_update_every,
               start_step=config.ema_start_step)
 
@@ -310,6 +427,7 @@ def train(
         module.load_state_dict(ck.group("model"))
         ema.load_state_dict(ck.group("ema"))
         optimizer.load_state_dict(ck.optimizer_state())
+        fast_train.set_adam_impl(optimizer, config.adam_impl)  # the saved run may have used another kernel
         state = ck.training_state()
         _set_rng_state(state["rng"], sampler)
         step = resumed_from = int(state["step"])
@@ -334,37 +452,28 @@ def train(
     from tqdm.auto import tqdm
 
     module.train()
-    sums: dict[str, torch.Tensor | float] = {}
-    count = 0
+    guard = FiniteGuard(config.sync_every)
+    guard.last_checkpoint = last_ckpt
+    runner = TrainStep(module, sampler, optimizer, config, ema=ema, guard=guard, step=step)
+    acc = LogAccumulator()
     t_log = time.perf_counter()
     bar = tqdm(total=config.steps, initial=step, disable=not config.progress, desc=run_dir.name, dynamic_ncols=True)
     try:
         with open(metrics_path, "a") as mfile:
             while step < config.steps:
-                batch = sampler.sample()
-                loss, logs = module.loss(batch)
-                value = float(loss.detach())
-                if not math.isfinite(value):
-                    raise NonFiniteLossError(step + 1, value, last_ckpt)
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                if config.grad_clip_norm is not None:
-                    gn = torch.nn.utils.clip_grad_norm_(module.parameters(), config.grad_clip_norm)
-                    logs = {**logs, "grad_norm": gn.detach()}
-                optimizer.step()
-                step += 1
-                ema.update(step)
-
-                logs = {"loss": loss.detach(), **logs}
-                for k, v in logs.items():
-                    v = v.detach().float().mean() if isinstance(v, torch.Tensor) else float(v)
-                    sums[k] = sums[k] + v if k in sums else v
-                count += 1
+                _loss, logs = runner.step()
+                step = runner.step_count
+                acc.add(logs)
                 bar.update(1)
 
-                if step % config.log_every == 0 or step == config.steps:
+                log_now = step % config.log_every == 0 or step == config.steps
+                save_now = step % config.checkpoint_every == 0 or step == config.steps
+                if log_now or save_now or guard.due(step):
+                    guard.check()  # (sync_every > 1) nothing is logged or saved after a non-finite loss
+                if log_now:
                     now = time.perf_counter()
-                    last_logs = {k: _to_float(v) / count for k, v in sums.items()}
+                    count = acc.count
+                    last_logs = acc.means()
                     row = {"step": step, **last_logs, "lr": optimizer.param_groups[0]["lr"],
                            "steps_per_s": count / max(now - t_log, 1e-9)}
                     mfile.write(json.dumps(row) + "\n")
@@ -375,10 +484,11 @@ def train(
                     if on_log is not None:
                         on_log(step, last_logs)
                     bar.set_postfix(loss=f"{last_logs['loss']:.4g}")
-                    sums, count, t_log = {}, 0, now
+                    acc.reset()
+                    t_log = now
 
-                if step % config.checkpoint_every == 0 or step == config.steps:
-                    last_ckpt = save()
+                if save_now:
+                    last_ckpt = guard.last_checkpoint = save()
     finally:
         bar.close()
         if writer is not None:

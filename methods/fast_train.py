@@ -1,0 +1,140 @@
+"""Speed options of the training loop: named ``TrainConfig`` fields that change how fast a step runs, never what
+is trained (beyond float round-off). Measured by ``python -m bench.train_speed`` (see that module for numbers).
+
+* ``adam_impl`` (default ``"default"``): ``"default"`` is ``torch.optim.Adam(params, lr)`` as always (the
+  for-loop kernel on CPU, foreach on CUDA); ``"foreach"`` sets ``foreach=True`` (multi-tensor kernels; bit-identical
+  to the default on CPU); ``"fused"`` sets ``fused=True`` (one fused kernel per parameter group, CPU and CUDA;
+  differs from the default by float round-off).
+* ``compile`` (default False): ``torch.compile`` of the module's ``loss`` (the forward, and its backward through
+  AOTAutograd) with ``dynamic=False``. With the inductor backend the random ops of the loss (timesteps, noise,
+  condition dropout) run as the eager kernels (``fallback_random=True``), so the compiled loss draws exactly what the
+  eager one draws from the same global RNG: same batches, same noise, losses equal to float tolerance, and resume
+  stays exact. The first step pays the compilation (minutes for the paper-size U-Net on a busy 2-core CPU; the
+  inductor cache makes later runs faster). Dynamo keeps a few compiled versions per loss function and module
+  instance (``torch._dynamo.config.cache_size_limit``), beyond which it runs eagerly.
+* ``compile_backend`` (default ``"inductor"``): the ``torch.compile`` backend; ``"aot_eager"`` traces without code
+  generation (seconds, bit-identical to eager on CPU: for tests and debugging).
+* ``compile_mode`` (default None): ``torch.compile``'s ``mode`` (``"reduce-overhead"`` = CUDA graphs,
+  ``"max-autotune"``, ...); None: the default mode.
+* ``sync_every`` (default 1): how often the loop reads a value back from the device. 1: every step, as always -- the
+  loss is checked for NaN/inf *before* the optimiser step. N > 1: the check is accumulated on the device and read
+  every N steps (and before every log row and checkpoint), and batch indices travel to a CUDA device through pinned
+  memory without blocking; a non-finite loss still raises ``NonFiniteLossError`` naming the first bad step and no
+  checkpoint is ever written after it, but the in-memory weights have taken up to N - 1 more (non-finite) steps by
+  then. Bit-identical on CPU and no faster there (nothing to wait for); meant for GPUs.
+
+All of them are in ``methods.training.RESUMABLE_CHANGES``: they are left out of the resume check and of a preset's
+checkpoint key (``bench.presets.Preset.key``), so a model trained with them is the same model (same key) as one
+trained without, and a run may be resumed with other speed options. Bit-exact resume (N steps + resume to 2N ==
+2N steps) holds when the speed options are the same on both sides (same kernels); across a change of options the
+continuation agrees to float tolerance only.
+
+Not options, because measuring showed nothing to gain (``bench.train_speed --profile``): batch gathering (one
+index per step, ~1 ms of a ~1 s CPU step), the EMA (every 10 steps, <0.1%), logging (interval means accumulated on
+the device, read once per ``log_every``), contiguity/channels-last (1-D convolutions; no 4-D tensors).
+"""
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import torch
+
+__all__ = [
+    "ADAM_IMPLS",
+    "COMPILE_MODES",
+    "SPEED_OPTIONS",
+    "check_speed_options",
+    "loss_function",
+    "make_optimizer",
+    "set_adam_impl",
+    "speed_options",
+    "with_speed_options",
+]
+
+# TrainConfig fields that only change speed (their defaults reproduce the plain eager loop)
+SPEED_OPTIONS = ("adam_impl", "compile", "compile_backend", "compile_mode", "sync_every")
+ADAM_IMPLS = ("default", "foreach", "fused")
+COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+
+
+def check_speed_options(config: Any) -> None:
+    """Validate the speed fields of a ``TrainConfig`` (cheap: no torch._dynamo import). ``ValueError`` names the
+    field and the valid values."""
+    if config.adam_impl not in ADAM_IMPLS:
+        raise ValueError(f"adam_impl must be one of {', '.join(ADAM_IMPLS)}, got {config.adam_impl!r}")
+    if not isinstance(config.compile, bool):
+        raise ValueError(f"compile must be True or False, got {config.compile!r}")
+    if config.compile_mode not in COMPILE_MODES:
+        valid = ", ".join(repr(m) for m in COMPILE_MODES)
+        raise ValueError(f"compile_mode must be one of {valid}, got {config.compile_mode!r}")
+    if not isinstance(config.compile_backend, str) or not config.compile_backend:
+        raise ValueError(f"compile_backend must be a torch.compile backend name, got {config.compile_backend!r}")
+    if isinstance(config.sync_every, bool) or not isinstance(config.sync_every, int) or config.sync_every < 1:
+        raise ValueError(f"sync_every must be an integer >= 1, got {config.sync_every!r}")
+
+
+def _check_backend(name: str) -> None:
+    import torch._dynamo
+
+    valid = sorted(set(torch._dynamo.list_backends(exclude_tags=())) | {"inductor", "eager", "aot_eager"})
+    if name not in valid:
+        raise ValueError(f"compile_backend {name!r} is not a torch.compile backend; valid: {', '.join(valid)}")
+
+
+def speed_options(config: Any) -> dict[str, Any]:
+    """The speed fields of a config, as a dict."""
+    return {k: getattr(config, k) for k in SPEED_OPTIONS}
+
+
+def with_speed_options(config: Any, **options: Any):
+    """``config`` with the named speed options changed; an unknown name (or a non-speed field such as ``lr``)
+    raises ``ValueError`` listing the valid names."""
+    unknown = [k for k in options if k not in SPEED_OPTIONS]
+    if unknown:
+        raise ValueError(f"unknown speed option(s) {', '.join(map(repr, unknown))}; valid: {', '.join(SPEED_OPTIONS)}")
+    return dataclasses.replace(config, **options)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+def make_optimizer(params: Iterable[torch.nn.Parameter], config: Any) -> torch.optim.Adam:
+    """Adam at ``config.lr`` with the kernel ``config.adam_impl`` names (``"default"``: exactly the old call)."""
+    if config.adam_impl == "foreach":
+        return torch.optim.Adam(params, lr=config.lr, foreach=True)
+    if config.adam_impl == "fused":
+        return torch.optim.Adam(params, lr=config.lr, fused=True)
+    return torch.optim.Adam(params, lr=config.lr)
+
+
+def set_adam_impl(optimizer: torch.optim.Optimizer, impl: str) -> None:
+    """Re-apply ``impl`` after ``optimizer.load_state_dict`` (which copies the *saved* run's ``foreach``/``fused``
+    flags into the param groups), and put the ``step`` counters where that kernel wants them: on the parameter's
+    device for ``fused``, on the CPU otherwise (as Adam creates them). The counters hold integers, exact in
+    float32, so moving them changes nothing."""
+    if impl not in ADAM_IMPLS:
+        raise ValueError(f"adam_impl must be one of {', '.join(ADAM_IMPLS)}, got {impl!r}")
+    fused = impl == "fused"
+    for group in optimizer.param_groups:
+        group["foreach"] = True if impl == "foreach" else None
+        group["fused"] = True if fused else None
+        for p in group["params"]:
+            state = optimizer.state.get(p)
+            if state and isinstance(state.get("step"), torch.Tensor) and not group.get("capturable", False):
+                state["step"] = state["step"].to(p.device if fused else "cpu", torch.float32)
+
+
+def loss_function(module: torch.nn.Module, config: Any) -> Callable:
+    """``module.loss``, or its ``torch.compile``-d version when ``config.compile`` (see the module docstring)."""
+    if not config.compile:
+        return module.loss
+    _check_backend(config.compile_backend)
+    kwargs: dict[str, Any] = {"backend": config.compile_backend, "dynamic": False}
+    if config.compile_backend == "inductor":
+        from torch._inductor import list_mode_options
+
+        # eager random kernels inside the graph: the same draws as the eager loss from the same RNG state
+        kwargs["options"] = {**list_mode_options(config.compile_mode or "default"), "fallback_random": True}
+    elif config.compile_mode is not None:
+        kwargs["mode"] = config.compile_mode
+    return torch.compile(module.loss, **kwargs)
