@@ -238,7 +238,7 @@ def main(argv=None) -> int:
     if a.train:
         from bench.train_speed import measure
 
-        record["training"] = measure(None, None, torch.get_num_threads(), a.device)
+        record["training"] = measure(threads=torch.get_num_threads(), device=a.device)
     if a.data_episodes:
         record["data"] = measure_data(a.data_episodes, os.cpu_count() or 1)
     if a.sweep_scaling:
