@@ -7,6 +7,7 @@ import random
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pandas as pd
@@ -102,16 +103,18 @@ def _table_numbers(csv: Path) -> pd.DataFrame:
 
 
 def test_sigkill_at_random_points_then_resume_gives_the_same_table(data_root, tmp_path):
+    t0 = time.perf_counter()
     ref = subprocess.run(_sweep_cmd(tmp_path / "ref", data_root, tmp_path / "ref_out"), capture_output=True,
                          text=True, timeout=600, cwd=REPO)
+    ref_s = time.perf_counter() - t0
     assert ref.returncode == 0, ref.stderr
     rng = random.Random(0)
     kills = 0
-    for attempt in range(12):
+    for attempt in range(12):  # kill points relative to the uninterrupted run's length, so a kill lands mid-run
         p = subprocess.Popen(_sweep_cmd(tmp_path / "k", data_root, tmp_path / "k_out"), cwd=REPO,
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
-            p.wait(timeout=rng.uniform(2.0, 9.0))
+            p.wait(timeout=rng.uniform(0.2, 0.8) * ref_s)
         except subprocess.TimeoutExpired:
             p.send_signal(signal.SIGKILL)
             p.wait()

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -17,14 +18,22 @@ REPO = Path(__file__).resolve().parent.parent
 DAPG_DIR = os.environ.get("HAND_DAPG_DIR", str(REPO.parent / "shared" / "data" / "hand_dapg"))
 
 
-def _kill_until_done(cmd, tmp: Path, seed: int, lo: float, hi: float, attempts: int = 10) -> int:
-    """Start `cmd`, SIGKILL it after a random delay, repeat; finally let it finish. Returns the number of kills."""
+def _timed(cmd, **kw) -> float:
+    t0 = time.perf_counter()
+    out = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600, **kw)
+    assert out.returncode == 0, out.stderr
+    return time.perf_counter() - t0
+
+
+def _kill_until_done(cmd, tmp: Path, seed: int, ref_s: float, attempts: int = 10, **kw) -> int:
+    """Start `cmd`, SIGKILL it after a random 20-80% of the uninterrupted run's time `ref_s`, repeat; finally let
+    it finish. Returns the number of kills."""
     rng = random.Random(seed)
     kills = 0
     for _ in range(attempts):
-        p = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        p = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, **kw)
         try:
-            p.wait(timeout=rng.uniform(lo, hi))
+            p.wait(timeout=rng.uniform(0.2, 0.8) * ref_s)
         except subprocess.TimeoutExpired:
             p.send_signal(signal.SIGKILL)
             p.wait()
@@ -32,7 +41,7 @@ def _kill_until_done(cmd, tmp: Path, seed: int, lo: float, hi: float, attempts: 
             continue
         assert p.returncode == 0, p.stderr.read()
         return kills
-    final = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
+    final = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600, **kw)
     assert final.returncode == 0, final.stderr
     return kills
 
@@ -51,9 +60,8 @@ def test_killed_dataset_generation_resumes_to_the_same_dataset(tmp_path):
                 "12", "--chunk-size", "2", "--workers", "1", "--seed", "3", "--dapg-dir", DAPG_DIR, "--out",
                 str(out), "--no-progress"]
 
-    ref = subprocess.run(cmd(tmp_path / "ref"), cwd=REPO, capture_output=True, text=True, timeout=600)
-    assert ref.returncode == 0, ref.stderr
-    kills = _kill_until_done(cmd(tmp_path / "k"), tmp_path, seed=1, lo=1.5, hi=5.0)
+    ref_s = _timed(cmd(tmp_path / "ref"))
+    kills = _kill_until_done(cmd(tmp_path / "k"), tmp_path, seed=1, ref_s=ref_s)
     assert kills >= 1
     a, b = _episodes(tmp_path / "ref"), _episodes(tmp_path / "k")
     assert len(a) == len(b) == 12
@@ -91,10 +99,10 @@ def test_killed_training_resumes_to_the_same_weights(tmp_path):
 
     script = tmp_path / "train_toy.py"
     script.write_text(TRAIN_SCRIPT)
-    ref = subprocess.run([sys.executable, str(script), str(tmp_path / "ref")], cwd=REPO, capture_output=True,
-                         text=True, timeout=600, env={**os.environ, "PYTHONPATH": str(REPO)})
-    assert ref.returncode == 0, ref.stderr
-    kills = _kill_until_done([sys.executable, str(script), str(tmp_path / "k")], tmp_path, seed=2, lo=2.0, hi=6.0)
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    ref_s = _timed([sys.executable, str(script), str(tmp_path / "ref")], env=env)
+    kills = _kill_until_done([sys.executable, str(script), str(tmp_path / "k")], tmp_path, seed=2, ref_s=ref_s,
+                             env=env)
     assert kills >= 1
     a = load_checkpoint(latest_checkpoint(tmp_path / "ref"))
     b = load_checkpoint(latest_checkpoint(tmp_path / "k"))
