@@ -32,12 +32,22 @@ class Store:
     def __init__(self, root: str | os.PathLike):
         self.root = Path(root).expanduser()
         self.cells = self.root / "cells"
+        self._seen: dict[str, int] = {}  # key -> mtime_ns of a file already validated (progress polls are cheap)
 
     def path(self, key: str) -> Path:
         return self.cells / key[:2] / f"{key}.json"
 
     def has(self, key: str) -> bool:
-        return self.get(key) is not None
+        try:
+            mtime = self.path(key).stat().st_mtime_ns
+        except OSError:
+            return False
+        if self._seen.get(key) == mtime:
+            return True
+        if self.get(key) is None:
+            return False
+        self._seen[key] = mtime
+        return True
 
     def get(self, key: str) -> dict | None:
         p = self.path(key)
