@@ -156,9 +156,13 @@ def _significance(table, episodes: pd.DataFrame) -> pd.DataFrame | None:
 
     if table.ours_row is None or table.metric != "success" or episodes.empty:
         return None
+    goals = list(table.cols)
+    if table.methods_on == "cols":  # compare columns (methods) over rows (tasks)
+        episodes = episodes.rename(columns={"row": "col", "col": "row"})
+        goals = list(table.rows)
     if table.ours_row not in set(episodes["row"]):
         return None
-    return comparison_table(episodes, table.ours_row, list(table.cols))
+    return comparison_table(episodes, table.ours_row, goals)
 
 
 def _provenance(table, preset, store, summary) -> dict:

@@ -76,6 +76,16 @@ def model_identity(method: str, task, preset, data_source: str, data_root, cache
     return meta.key(), config
 
 
+def cell_preset_spec(preset) -> dict:
+    """What of a preset decides a cell's numbers: the model identity's training config plus the step count, the
+    planner overrides and the protocol (not logging, progress or speed options, which change nothing)."""
+    import dataclasses
+
+    key = preset.key()
+    return {"name": key["name"], "train": {**key["train"], "steps": preset.train.steps},
+            "planner": dict(preset.planner), "protocol": dataclasses.asdict(preset.protocol)}
+
+
 def plan_sweep(tables, preset, *, data_source="auto", data_root=None, device="cpu") -> SweepPlan:
     import dataclasses
 
@@ -87,7 +97,7 @@ def plan_sweep(tables, preset, *, data_source="auto", data_root=None, device="cp
     plan = SweepPlan()
     seen: dict = {}
     cache: dict = {}
-    preset_spec = {k: v for k, v in preset.as_dict().items() if k != "description"}
+    preset_spec = cell_preset_spec(preset)
     for table in tables:
         for e in table.entries:
             ident = (e.method, e.task, e.guide, e.eval)

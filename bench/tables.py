@@ -48,7 +48,8 @@ class TableSpec:
     average: str | None = None  # "col": add an Average column (per row); "row": an Average row (per column)
     average_label: str = "Average"
     paper_average: dict = field(default_factory=dict)  # row or col label -> the paper's printed average
-    ours_row: str | None = None  # for the significance comparison (rows are methods)
+    ours_row: str | None = None  # for the significance comparison: the label of our method
+    methods_on: str = "rows"  # "cols" when the columns are methods (table 2)
     note: str = ""
 
     def entry(self, row: str, col: str) -> Entry | None:
@@ -103,7 +104,8 @@ TABLE2 = TableSpec(
     "table2", "Overall success (%) with goal adaptation", "success",
     tuple(Entry(rl, cl, m, t, paper[j]) for rl, t, paper in _T2_ROWS for j, (cl, m) in enumerate(_T2_COLS)),
     tuple(r for r, _, _ in _T2_ROWS), tuple(c for c, _ in _T2_COLS), average="row",
-    paper_average={"Diffuser (inpaint)": 34.0, "Conditional DP": 58.0, "DexHandDiff": 70.7}, ours_row=None,
+    paper_average={"Diffuser (inpaint)": 34.0, "Conditional DP": 58.0, "DexHandDiff": 70.7}, ours_row="DexHandDiff",
+    methods_on="cols",
     note="rows are tasks and columns methods, as in the paper")
 
 # ----- Table 3: ghost-state L2 ----------------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """bench.sweep / bench.store / bench.report: cells, shared models, crash-safe resume, executors, rendering."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import random
@@ -222,3 +223,15 @@ def test_door_curve_figure_from_a_parametric_sweep(data_root, tmp_path):
     assert res["done"] == 2 and res["trained"] == 1
     paths = render_table(table, SMOKE, Store(tmp_path / "store"), tmp_path / "out", res["plan"], n_boot=100)
     assert tmp_path / "out" / "door_curve_angles.png" in paths
+
+
+def test_cell_keys_ignore_settings_that_change_no_number(data_root):
+    """Logging, progress and speed options of the training config leave every cell key as it is; steps do not."""
+    base = plan_sweep([_table(("diffuser",), ("door_open30",))], SMOKE, data_root=data_root)
+    quiet = dataclasses.replace(SMOKE, train=dataclasses.replace(SMOKE.train, log_every=7, progress=True,
+                                                                 adam_impl="fused"))
+    longer = dataclasses.replace(SMOKE, train=dataclasses.replace(SMOKE.train, steps=40))
+    same = plan_sweep([_table(("diffuser",), ("door_open30",))], quiet, data_root=data_root)
+    other = plan_sweep([_table(("diffuser",), ("door_open30",))], longer, data_root=data_root)
+    assert [c.key for c in base.cells] == [c.key for c in same.cells]
+    assert [c.key for c in base.cells] != [c.key for c in other.cells]
