@@ -31,16 +31,13 @@ import tempfile
 import time
 from pathlib import Path
 
+from methods.provenance import load1
+
 PAPER_HZ = {"door": 5.04, "pen": 5.88, "hammer": 5.86, "relocate": 5.78, "block": 6.92}  # RTX 3090
 DEFAULT_TASKS = ("door_open90", "pen_full", "hammer_full", "relocate_full", "block_full")
 DEFAULT_VARIANTS = ("ddpm:20", "dpmsolver++:10", "dpmsolver++:6")
 
 
-def _load1() -> float | None:
-    try:
-        return os.getloadavg()[0]
-    except OSError:
-        return None
 
 
 def _variants(specs) -> list[tuple[str, int]]:
@@ -224,7 +221,7 @@ def main(argv=None) -> int:
     if a.threads:
         torch.set_num_threads(a.threads)
     log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
-    t0, load0 = time.perf_counter(), _load1()
+    t0, load0 = time.perf_counter(), load1()
     record = {"kind": "dexbench.efficiency", "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(
         timespec="seconds"), "command_line": " ".join(["python", "-m", "bench.efficiency", *(argv or sys.argv[1:])]),
         "machine": machine(a.device), "versions": versions(), "git": git_commit(), "load1_before": load0,
@@ -243,7 +240,7 @@ def main(argv=None) -> int:
         record["data"] = measure_data(a.data_episodes, os.cpu_count() or 1)
     if a.sweep_scaling:
         record["sweep_scaling"] = measure_sweep_scaling(a.sweep_scaling, os.cpu_count() or 1)
-    record["load1_after"], record["wall_s"] = _load1(), time.perf_counter() - t0
+    record["load1_after"], record["wall_s"] = load1(), time.perf_counter() - t0
     print(format_table(record["control"]))
     if a.json:
         out = Path(a.json)

@@ -37,6 +37,8 @@ import time
 import traceback
 from pathlib import Path
 
+from methods.provenance import load1
+
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_DOOR_TASK = "door_open30"
 DEXHANDDIFF_EXTRA_TASKS = ("pen_half", "hammer_half", "relocate_half", "block_half")
@@ -69,11 +71,6 @@ def _parser() -> argparse.ArgumentParser:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-def load1() -> float | None:
-    try:
-        return os.getloadavg()[0]
-    except OSError:
-        return None
 
 
 def other_processes(limit: int = 5) -> list[str]:

@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 from bench.cell import dexbench_home
+from methods.provenance import cpu_name
 
 SAMPLERS = ("ddpm", "ddim", "dpmsolver++")
 DATA_SOURCES = ("auto", "dapg", "minari")
@@ -142,20 +143,12 @@ def git_commit() -> dict:
         return {"commit": "unknown", "dirty": None}
 
 
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def machine(device: str) -> dict:
     import torch
 
-    name = _cpu_name()
+    name = cpu_name()
     if device == "cuda" and torch.cuda.is_available():
         name = torch.cuda.get_device_name(0)
     return {"platform": platform.platform(), "nproc": os.cpu_count(), "torch_threads": torch.get_num_threads(),

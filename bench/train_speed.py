@@ -54,6 +54,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from methods.provenance import cpu_name, load1
+
 DEFAULT_METHODS = ("dexhanddiff", "diffuser", "decision_diffuser", "diffusion_policy")
 DEFAULT_TASK = "door_open90"
 # name -> TrainConfig speed options (methods.fast_train); "best" is derived from the measured ones
@@ -389,13 +391,13 @@ def measure(methods=DEFAULT_METHODS, steps: int = 10, threads: int = 1, device: 
     try:
         problem, eps, data_desc = training_set(task, data, seed)
         common = {"threads": torch.get_num_threads(), "device": str(dev),
-                  "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else _cpu_name(),
+                  "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else cpu_name(),
                   "torch_version": torch.__version__, "batch_size": base_config.batch_size, "task": task,
                   "data": data_desc, "planner": planner_kw, "warmup_steps": warmup, "chunk": chunk}
         records: list[dict] = []
         for method in methods:
             t_m = time.perf_counter()
-            load0 = _load1()
+            load0 = load1()
             _log(f"[train_speed] {method}: building ({planner_kw})")
             planner = _planner(method, problem, planner_kw, seed)
             planner.fit_normalizers(eps)
@@ -429,7 +431,7 @@ def measure(methods=DEFAULT_METHODS, steps: int = 10, threads: int = 1, device: 
             for r in records:
                 if r["method"] == method:
                     r.setdefault("loadavg_1min_start", load0)
-                    r.setdefault("loadavg_1min_end", _load1())
+                    r.setdefault("loadavg_1min_end", load1())
                     r.setdefault("method_wall_s", time.perf_counter() - t_m)
             _log(format_table([r for r in records if r["method"] == method]))
             if on_method is not None:
@@ -440,21 +442,8 @@ def measure(methods=DEFAULT_METHODS, steps: int = 10, threads: int = 1, device: 
 
 
 # ---------------------------------------------------------------------------------------------------------------
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
-def _load1() -> float | None:
-    try:
-        return os.getloadavg()[0]
-    except OSError:
-        return None
 
 
 def _fmt(v, spec: str) -> str:
@@ -518,10 +507,10 @@ def main(argv: list[str] | None = None) -> int:
         "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "command_line": " ".join(["python", "-m", "bench.train_speed", *argv_list]),
         "git": git_info(),
-        "machine": {"platform": platform.platform(), "cpu": _cpu_name(), "nproc": os.cpu_count(),
+        "machine": {"platform": platform.platform(), "cpu": cpu_name(), "nproc": os.cpu_count(),
                     "device": a.device},
         "versions": versions(),
-        "load": {"loadavg_1min_before": _load1(), "busy_processes_before": other_processes()},
+        "load": {"loadavg_1min_before": load1(), "busy_processes_before": other_processes()},
         "settings": {"methods": a.methods, "variants": check_variants(a.variants), "steps": a.steps,
                      "warmup": a.warmup, "chunk": a.chunk, "threads": a.threads, "device": a.device,
                      "task": a.task, "data": a.data, "preset": a.preset, "batch_size": a.batch_size,
@@ -539,7 +528,7 @@ def main(argv: list[str] | None = None) -> int:
     def write(records, final: bool) -> None:
         rec = {**header, "complete": final, "wall_s": time.perf_counter() - t0, "records": records}
         if final:
-            rec["load"] = {**header["load"], "loadavg_1min_after": _load1(),
+            rec["load"] = {**header["load"], "loadavg_1min_after": load1(),
                            "busy_processes_after": other_processes()}
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = out.with_name(out.name + ".tmp")
@@ -555,7 +544,7 @@ def main(argv: list[str] | None = None) -> int:
     print(format_table(records))
     print(f"torch {torch.__version__}, {a.threads} thread(s), device {a.device}; "
           f"load avg 1 min before {_fmt(header['load']['loadavg_1min_before'], '.2f')}, after "
-          f"{_fmt(_load1(), '.2f')}; {time.perf_counter() - t0:.0f} s; json: {out}")
+          f"{_fmt(load1(), '.2f')}; {time.perf_counter() - t0:.0f} s; json: {out}")
     return 0
 
 

@@ -1,10 +1,12 @@
-"""Provenance helpers shared by datasets, checkpoints and run records: file digests and package versions."""
+"""Provenance helpers shared by datasets, checkpoints, run records and benchmarks: file digests, package versions,
+the CPU model and the load average."""
 from __future__ import annotations
 
 import hashlib
 import importlib.metadata as md
 import os
 import platform
+from pathlib import Path
 from typing import Iterable
 
 
@@ -27,3 +29,22 @@ def package_versions(packages: Iterable[str], *, missing_as_none: bool = False) 
             if missing_as_none:
                 out[pkg] = None
     return out
+
+
+def cpu_name() -> str:
+    """The CPU model from /proc/cpuinfo (Linux), else what `platform` knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def load1() -> float | None:
+    """The 1-minute load average (None where the OS has none): benchmarks record it before and after."""
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return None
