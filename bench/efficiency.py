@@ -1,7 +1,8 @@
 """Speed, measured side by side: control frequency per task, peers' planning latency, training throughput, data.
 
     python -m bench.efficiency --json FILE [--methods dexhanddiff ...] [--tasks door_open90 ...]
-        [--variants ddpm:20 dpmsolver++:10 ...] [--compile] [--episode-steps 64] [--threads N] [--device cpu|cuda]
+        [--variants ddpm:20 dpmsolver++:10 ...] [--backends eager jit] [--compile] [--episode-steps 64]
+        [--threads N] [--device cpu|cuda]
         [--peers] [--train] [--data-episodes N] [--sweep-scaling]
 
 Control frequency (the paper's efficiency table): the paper-size model (`paper` preset architecture, K = 20) with
@@ -11,12 +12,14 @@ the env's reset state, as `bench.profile_methods` does), one environment (batch 
 paper's efficiency setting), full guidance (DexHandDiff: composed guide with the dynamics model). One untimed
 warm-up plan, then an episode of `--episode-steps` env steps through `bench.evaluate.run_batch`:
 `control_hz` = executed actions / wall seconds (planning and env stepping included), `plan_ms` = median plan call.
-`--compile` adds the same variants with the torch.compile'd denoiser (compile time reported separately).
+Each variant runs once per denoiser backend (`--backends`, `methods.backbone.fast_infer`): `eager` is the plain
+module (the reference), `jit` the default traced graph (bitwise the same plans); `--compile` adds `inductor`
+(torch.compile; compile time reported separately as `warmup_s`).
 
 Peers (`--peers`, `bench.peers`), training throughput (`--train`, `bench.train_speed`), expert-data generation
 (`--data-episodes N`: N door episodes from the DAPG policy on all cores) and sweep scaling (`--sweep-scaling`: a
 smoke sweep with 1 worker vs all cores) are optional sections. The JSON has one record per (task, method, sampler,
-steps, compiled) with `control_hz` and `plan_ms`, the sections' records, the paper's numbers and ratios, the machine
+steps, backend) with `control_hz` and `plan_ms`, the sections' records, the paper's numbers and ratios, the machine
 and the versions. Numbers depend on load: the 1-minute load average is recorded before and after.
 """
 from __future__ import annotations
@@ -100,7 +103,7 @@ def control_frequency(planner, task, *, sampler: str, steps: int, episode_steps:
             "ratio_vs_paper": (res.env_steps / res.wall_s) / PAPER_HZ[fam] if fam in PAPER_HZ else None}
 
 
-def measure_control(methods, tasks, variants, *, episode_steps: int, device: str, compile_too: bool,
+def measure_control(methods, tasks, variants, *, episode_steps: int, device: str, backends=("eager", "jit"),
                     door_horizon: int | None, log=print) -> list[dict]:
     from bench.presets import get_preset
     from bench.tasks import get_task
@@ -110,22 +113,21 @@ def measure_control(methods, tasks, variants, *, episode_steps: int, device: str
     for task_id in tasks:
         task = get_task(task_id)
         for method in methods:
-            for compiled in ([False, True] if compile_too else [False]):
+            for backend in backends:
                 planner = build_timing_planner(method, task, preset, device)
-                if compiled:
-                    planner.diffusion.compile_for_inference()
+                planner.diffusion.set_inference_backend(backend)
                 for sampler, steps in variants:
                     try:
                         rec = control_frequency(planner, task, sampler=sampler, steps=steps,
                                                 episode_steps=episode_steps, device=device, door_horizon=door_horizon)
                     except Exception as e:  # noqa: BLE001  (one failing cell is recorded, the others go on)
                         rec = {"task": task_id, "sampler": sampler, "steps": steps, "error": f"{type(e).__name__}: {e}"}
-                    rec.update(method=method, compiled=compiled)
+                    rec.update(method=method, backend=backend, compiled=backend == "inductor")
                     out.append(rec)
                     if "error" in rec:
-                        log(f"{task_id} {method} {sampler}:{steps}{' compiled' if compiled else ''}: {rec['error']}")
+                        log(f"{task_id} {method} {sampler}:{steps} {backend}: {rec['error']}")
                     else:
-                        log(f"{task_id} {method} {sampler}:{steps}{' compiled' if compiled else ''}: "
+                        log(f"{task_id} {method} {sampler}:{steps} {backend}: "
                             f"{rec['control_hz']:.1f} Hz (x{rec['ratio_vs_paper'] or 0:.1f} paper), plan "
                             f"{rec['plan_ms']:.1f} ms")
     return out
@@ -175,24 +177,29 @@ def measure_sweep_scaling(data_root, workers: int) -> dict:
 
 
 def format_table(control: list[dict]) -> str:
-    lines = ["task            method          sampler:K      compiled  plan ms  control Hz  paper Hz  x paper"]
+    lines = ["task            method          sampler:K      backend   plan ms  control Hz  paper Hz  x paper"]
     for r in control:
         if "error" in r:
             lines.append(f"{r['task']:<15} {r['method']:<15} {r['sampler']}:{r['steps']:<8} error: {r['error']}")
             continue
         lines.append(f"{r['task']:<15} {r['method']:<15} {r['sampler'] + ':' + str(r['steps']):<14} "
-                     f"{str(r['compiled']):<9} {r['plan_ms']:7.1f}  {r['control_hz']:10.1f}  "
+                     f"{r.get('backend', 'inductor' if r.get('compiled') else 'eager'):<9} {r['plan_ms']:7.1f}  "
+                     f"{r['control_hz']:10.1f}  "
                      f"{r['paper_hz'] or float('nan'):8.2f}  {r['ratio_vs_paper'] or float('nan'):7.1f}")
     return "\n".join(lines)
 
 
 def main(argv=None) -> int:
+    from methods.backbone.fast_infer import BACKENDS
+
     p = argparse.ArgumentParser(prog="python -m bench.efficiency", description=__doc__.split("\n\n")[0])
     p.add_argument("--json", default=None, help="write the records here")
     p.add_argument("--methods", nargs="+", default=["dexhanddiff"])
     p.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS))
     p.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS), help="SAMPLER:STEPS")
-    p.add_argument("--compile", action="store_true", help="also time the torch.compile'd denoiser")
+    p.add_argument("--backends", nargs="+", default=["eager", "jit"], choices=list(BACKENDS),
+                   help="denoiser inference backends to time (methods.backbone.fast_infer)")
+    p.add_argument("--compile", action="store_true", help="also time the torch.compile'd denoiser (= backend inductor)")
     p.add_argument("--episode-steps", type=int, default=64)
     p.add_argument("--door-horizon", type=int, default=None, help="door plan = replan horizon (paper table: 32)")
     p.add_argument("--threads", type=int, default=None)
@@ -227,7 +234,8 @@ def main(argv=None) -> int:
         "machine": machine(a.device), "versions": versions(), "git": git_commit(), "load1_before": load0,
         "paper_hz": PAPER_HZ, "episode_steps": a.episode_steps}
     record["control"] = measure_control(a.methods, a.tasks, variants, episode_steps=a.episode_steps, device=a.device,
-                                        compile_too=a.compile, door_horizon=a.door_horizon, log=log)
+                                        backends=list(dict.fromkeys(a.backends + (["inductor"] if a.compile else []))),
+                                        door_horizon=a.door_horizon, log=log)
     if a.peers:
         from bench.peers import measure_peers
 

@@ -64,8 +64,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's choice; use 1 when other jobs share the cores: "
                         "2 threads competing with another busy process ran ~20x slower here)")
-    p.add_argument("--compile", action="store_true",
-                   help="plan with the torch.compile'd denoiser (same plans to float tolerance; compiles per shape)")
+    p.add_argument("--denoiser", default=None, choices=["eager", "jit", "inductor"],
+                   help="how planning runs the denoiser (default jit: a traced graph, bitwise the same plans as "
+                        "eager; inductor: torch.compile, float-tolerance equal, compiles per shape)")
+    p.add_argument("--compile", action="store_true", help="same as --denoiser inductor")
     p.add_argument("--retrain", action="store_true", help="discard a cached model and train from scratch")
     p.add_argument("--plan-horizon", type=int, default=None)
     p.add_argument("--replan-every", type=int, default=None)
@@ -218,8 +220,7 @@ def run(a) -> dict:
             raise UserError(" ".join(line.strip() for line in str(e).splitlines())) from None
         guide_info = {"file": str(guide_path), "sha256": hashlib.sha256(guide_path.read_bytes()).hexdigest()}
 
-    if a.compile:
-        planner.diffusion.compile_for_inference()
+    planner.diffusion.set_inference_backend("inductor" if a.compile else a.denoiser)
     cfg = prep.eval_config(tries=a.tries, seeds=a.seeds, sampler=a.sampler, steps=a.steps,
                            plan_horizon=a.plan_horizon, replan_every=a.replan_every,
                            max_episode_steps=a.max_episode_steps, split=a.split, device=a.device)
@@ -248,6 +249,7 @@ def run(a) -> dict:
         "summary": res.summary,
         "per_try": res.per_try,
         "timing": res.timing,
+        "denoiser_backend": planner.diffusion.inference_backend,
         "episodes": res.records,
         "git": git_commit(),
         "machine": machine(a.device),

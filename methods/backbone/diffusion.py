@@ -63,6 +63,7 @@ from diffusers import DDIMScheduler, DDPMScheduler, DPMSolverMultistepScheduler
 from diffusers.utils.torch_utils import randn_tensor
 from torch import nn
 
+from methods.backbone.fast_infer import default_backend, make_backend
 from methods.backbone.hooks import Guidance, GuideContext, Inpaint, InpaintSpec, make_inpaint
 
 __all__ = [
@@ -177,21 +178,32 @@ class GaussianDiffusion(nn.Module):
                 )
         self.register_buffer("loss_weights", loss_weights, persistent=False)
         self.extra_losses: list[ExtraLoss] = list(extra_losses or [])
-        self._fast_model = None  # set by `compile_for_inference`; never part of the state dict
+        self._fast_model = None  # set by `set_inference_backend`; never part of the state dict
 
-    def compile_for_inference(self, enable: bool = True) -> None:
-        """Plan with a `torch.compile`d denoiser (Inductor with weight freezing: on a CPU the convolutions become
-        prepacked oneDNN kernels and the pointwise ops fuse). Used only in eval mode with gradients off, i.e. every
-        sampling step except x_t-targeted guidance; training and checkpoints are untouched. Each new input shape
-        compiles once (minutes on a small CPU), then plans match the eager ones to float tolerance. A named
-        speed option (`bench.run --compile`), off by default."""
-        fast = torch.compile(self.model, dynamic=False, options={"freezing": True}) if enable else None
+    @property
+    def inference_backend(self) -> str:
+        return self.__dict__.get("_backend_name") or default_backend()
+
+    def set_inference_backend(self, name: str | None) -> None:
+        """How sampling runs the denoiser (``methods.backbone.fast_infer``): ``"jit"`` (default; bitwise equal to
+        eager on the CPU), ``"eager"``, or ``"inductor"`` (torch.compile with freezing; minutes of compilation per
+        input shape, float-tolerance equal). None: the default (``$DEXBENCH_DENOISER`` or ``"jit"``). Used only in
+        eval mode with gradients off; training and checkpoints are untouched."""
+        name = default_backend() if name is None else name
+        fast = make_backend(name, self.model)
+        self.__dict__["_backend_name"] = name
         self.__dict__["_fast_model"] = fast  # a plain attribute: not a submodule, so not in the state dict
 
+    def compile_for_inference(self, enable: bool = True) -> None:
+        """``set_inference_backend("inductor")`` (`bench.run --compile`); ``False`` restores the default."""
+        self.set_inference_backend("inductor" if enable else None)
+
     def _denoiser(self):
-        if self._fast_model is not None and not self.training and not torch.is_grad_enabled():
-            return self._fast_model
-        return self.model
+        if self.training or torch.is_grad_enabled():
+            return self.model
+        if "_backend_name" not in self.__dict__:
+            self.set_inference_backend(None)
+        return self._fast_model if self._fast_model is not None else self.model
 
     # ------------------------------------------------------------------------------------------------------------
     def _scheduler_kwargs(self) -> dict:

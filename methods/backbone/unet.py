@@ -200,7 +200,7 @@ class TemporalUnet(nn.Module):
         self, timesteps: torch.Tensor | int, batch: int, device: torch.device,
         cond: torch.Tensor | None = None, cond_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        t = torch.as_tensor(timesteps, device=device)
+        t = timesteps.to(device) if isinstance(timesteps, torch.Tensor) else torch.as_tensor(timesteps, device=device)
         if t.ndim == 0:
             t = t.expand(batch)
         emb = self.time_mlp(t)

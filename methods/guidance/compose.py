@@ -122,22 +122,26 @@ class ComposedGuide:
         self.scaling_factors: dict[str, torch.Tensor] = {}
         self.last_terms: dict[str, torch.Tensor] = {}
         self.last_mask: torch.Tensor | None = None
+        self._fixed: set[str] = set()  # terms whose factors are all set (skips the bookkeeping)
 
     def reset(self) -> None:
         """Start a new episode: forget the adaptive scaling factors."""
         self.scaling_factors = {}
+        self._fixed = set()
 
     def mask(self, view: TrajectoryView) -> torch.Tensor:
         if not self.spec.phased:
             return view.zeros() + 1.0
         return phase_mask(self.problem, view.states[:, 0].detach(), self.spec.phase_width)
 
-    def _factor(self, name: str, r: torch.Tensor) -> torch.Tensor:
+    def _factor(self, name: str, r: torch.Tensor) -> torch.Tensor | float:
         if not self.spec.adaptive:
-            return torch.ones_like(r)
+            return 1.0
+        have = self.scaling_factors.get(name)
+        if have is not None and have.shape == r.shape and name in self._fixed:
+            return have  # every item's factor is set: nothing left to measure this episode
         target = next(t.target for t in self.spec.terms if t.name == name)
         mag = r.detach().abs()
-        have = self.scaling_factors.get(name)
         if have is not None and have.shape != r.shape:
             have = None
         if have is None:
@@ -146,7 +150,11 @@ class ComposedGuide:
         new = (target / mag.clamp_min(self.spec.min_magnitude)).clamp(0.0, self.spec.max_factor)
         have = torch.where(todo, new, have)
         self.scaling_factors[name] = have
-        return torch.where(torch.isnan(have), torch.ones_like(have), have)
+        unset = torch.isnan(have)
+        if not bool(unset.any()):
+            self._fixed.add(name)
+            return have
+        return torch.where(unset, torch.ones_like(have), have)
 
     def __call__(self, view: TrajectoryView) -> torch.Tensor:
         m = self.mask(view)

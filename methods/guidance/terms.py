@@ -47,6 +47,7 @@ __all__ = [
     "contact_displacement",
     "contact_distance",
     "resolve_dims",
+    "take",
 ]
 
 _EPS = 1e-8
@@ -68,15 +69,23 @@ def resolve_dims(problem: PlanningProblem, role: str, *fallbacks: str) -> list[i
     return []
 
 
+def take(x: torch.Tensor, dims: list[int]) -> torch.Tensor:
+    """``x[..., dims]``, as a view when the dims are contiguous (cheaper forward and backward than a gather, same
+    values and gradients)."""
+    if dims and dims[-1] - dims[0] == len(dims) - 1 and all(b == a + 1 for a, b in zip(dims, dims[1:])):
+        return x[..., dims[0]:dims[-1] + 1]
+    return x[..., dims]
+
+
 def contact_displacement(problem: PlanningProblem, states: torch.Tensor) -> torch.Tensor | None:
     """Palm-minus-contact vector ``(..., k)`` or None: the ``contact_offset`` role if present (relocate observes
     only relative vectors), else ``palm - contact`` when both roles name equally many dims."""
     off = resolve_dims(problem, "contact_offset")
     if off:
-        return states[..., off]
+        return take(states, off)
     palm, contact = resolve_dims(problem, "palm"), resolve_dims(problem, "contact")
     if palm and contact and len(palm) == len(contact):
-        return states[..., palm] - states[..., contact]
+        return take(states, palm) - take(states, contact)
     return None
 
 
@@ -180,9 +189,9 @@ class GoalTerm(EnergyTerm):
         dims = list(dims)
         h = view.horizon
         alpha = torch.linspace(0.0, 1.0, h, device=states.device, dtype=states.dtype).view(1, h, 1)
-        start = states[:, :1, dims].detach()
+        start = take(states[:, :1], dims).detach()
         soft_target = (1 - alpha) * start + alpha * values.to(states)[:, None, :]
-        return -_norm(states[:, :, dims] - soft_target).mean(dim=1)
+        return -_norm(take(states, dims) - soft_target).mean(dim=1)
 
 
 @dataclass
@@ -212,7 +221,8 @@ class ObjectChangeTerm(EnergyTerm):
         obj = resolve_dims(view.problem, "object")
         if not obj or view.horizon < 2:
             return view.zeros()
-        ds = view.states[:, 1:, obj] - view.states[:, :-1, obj]
+        o = take(view.states, obj)
+        ds = o[:, 1:] - o[:, :-1]
         mag = torch.sqrt(ds * ds + _EPS)
         return -F.relu(mag - self.delta).sum(-1).mean(dim=1)
 
@@ -234,7 +244,8 @@ class FingerTerm(EnergyTerm):
         r = view.zeros()
         fingers = resolve_dims(p, "fingers", "hand")
         if fingers and view.horizon >= 2:
-            df = view.states[:, 1:, fingers] - view.states[:, :-1, fingers]
+            f = take(view.states, fingers)
+            df = f[:, 1:] - f[:, :-1]
             rms = torch.sqrt((df * df).mean(-1) + _EPS)
             r = r + F.logsigmoid((rms - self.delta) / self.width).mean(dim=1)
         if self.hold_weight:
@@ -242,7 +253,7 @@ class FingerTerm(EnergyTerm):
             if d is None:
                 contact = resolve_dims(p, "contact")
                 if contact:
-                    c = view.states[..., contact]
+                    c = take(view.states, contact)
                     d = _norm(c - c[:, :1].detach())
             if d is not None:
                 r = r - self.hold_weight * d.mean(dim=1)

@@ -1,0 +1,130 @@
+"""Inference backends for the denoiser: how `GaussianDiffusion` runs its network while sampling.
+
+At batch 1 the temporal U-Net is overhead-bound, not FLOP-bound: one eager forward issues ~1400 ATen calls
+through ~100 Python module calls, and at horizon 8 the Python side costs about as much as the arithmetic.
+
+* ``"eager"``    -- the plain module.
+* ``"jit"``      -- (default) `torch.jit.trace` + `torch.jit.freeze` of the module, one graph per input signature
+  (shapes, dtypes, device, which of cond / cond_mask are given). It runs the same ATen kernels in the same order
+  without the Python dispatch, so its outputs equal eager's bit for bit on the CPU (tests/test_fast_infer.py checks
+  this for every sampler); it is 1.5-1.8x faster per forward on this CPU. Frozen graphs hold copies of the weights,
+  so the cache is keyed by every parameter's storage and version counter: an optimiser step, `load_state_dict`,
+  an EMA swap or `.to()` retraces instead of running stale weights. A module that cannot be traced falls back to
+  eager with one warning.
+* ``"inductor"`` -- `torch.compile` with weight freezing (fused C++ kernels; minutes of compilation per shape,
+  float-tolerance equal, not bitwise).
+
+Only eval mode with gradients off uses a backend other than eager (training and x_t-targeted guidance need the
+graph); nothing here enters the state dict.
+"""
+from __future__ import annotations
+
+import os
+import warnings
+
+import torch
+from torch import nn
+
+BACKENDS = ("eager", "jit", "inductor")
+ENV_VAR = "DEXBENCH_DENOISER"  # overrides the default backend ("jit") for every planner built in this process
+
+
+def default_backend() -> str:
+    name = os.environ.get(ENV_VAR, "jit").strip() or "jit"
+    if name not in BACKENDS:
+        raise ValueError(f"{ENV_VAR}={name!r} is not a denoiser backend; valid: {', '.join(BACKENDS)}")
+    return name
+
+
+class _Signature(nn.Module):
+    """Fixes which optional inputs are passed, so one trace has a fixed positional signature."""
+
+    def __init__(self, model: nn.Module, with_cond: bool, with_mask: bool):
+        super().__init__()
+        self.model, self.with_cond, self.with_mask = model, with_cond, with_mask
+
+    def forward(self, x, t, *extra):
+        if self.with_cond and self.with_mask:
+            return self.model(x, t, cond=extra[0], cond_mask=extra[1])
+        if self.with_cond:
+            return self.model(x, t, cond=extra[0])
+        return self.model(x, t)
+
+
+def _meta(v: torch.Tensor | None):
+    return None if v is None else (tuple(v.shape), v.dtype, v.device.type, v.device.index)
+
+
+class TracedDenoiser:
+    """Callable like the module (``(x, t, cond=None, cond_mask=None)``), running cached frozen traces."""
+
+    def __init__(self, model: nn.Module, max_graphs: int = 16):
+        self.model = model
+        self.max_graphs = int(max_graphs)
+        self._graphs: dict = {}
+        self._failed: set = set()
+        self._weights_key = None
+        self._tensors: list[torch.Tensor] | None = None  # the module's parameters and buffers, listed once
+
+    def __getstate__(self):  # copies and pickles carry the module, not its compiled graphs
+        return {**self.__dict__, "_graphs": {}, "_failed": set(), "_weights_key": None, "_tensors": None}
+
+    def _weights(self) -> tuple:
+        if self._tensors is None:
+            self._tensors = list(self.model.parameters()) + list(self.model.buffers())
+        ts = self._tensors
+        return (len(ts), sum(t._version for t in ts), tuple(t.data_ptr() for t in ts))
+
+    def __call__(self, x: torch.Tensor, t, cond: torch.Tensor | None = None,
+                 cond_mask: torch.Tensor | None = None) -> torch.Tensor:
+        if not isinstance(t, torch.Tensor):
+            t = torch.as_tensor(t, device=x.device)
+        if t.ndim == 0:
+            t = t.expand(x.shape[0])
+        if cond_mask is not None and not isinstance(cond_mask, torch.Tensor):
+            cond_mask = torch.as_tensor(cond_mask, device=x.device)
+        weights = self._weights()
+        if weights != self._weights_key:  # new weights: every frozen graph is stale
+            self._graphs.clear()
+            self._weights_key = weights
+        key = (_meta(x), _meta(t), _meta(cond), _meta(cond_mask))
+        args = (x, t) + tuple(v for v in (cond, cond_mask) if v is not None)
+        if key in self._failed:
+            return self.model(x, t, cond=cond, cond_mask=cond_mask) if cond is not None else self.model(x, t)
+        graph = self._graphs.get(key)
+        if graph is None:
+            graph = self._trace(key, args, cond is not None, cond_mask is not None)
+            if graph is None:
+                return self.__call__(x, t, cond, cond_mask)
+        return graph(*args)
+
+    def _trace(self, key, args, with_cond: bool, with_mask: bool):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)
+                traced = torch.jit.trace(_Signature(self.model, with_cond, with_mask).eval(), args,
+                                         check_trace=False)
+                graph = torch.jit.freeze(traced)
+        except Exception as e:  # noqa: BLE001 - any module the tracer cannot handle runs eagerly
+            warnings.warn(f"denoiser backend 'jit': tracing {type(self.model).__name__} failed ({e}); "
+                          "running it eagerly", RuntimeWarning, stacklevel=3)
+            self._failed.add(key)
+            return None
+        if len(self._graphs) >= self.max_graphs:
+            self._graphs.pop(next(iter(self._graphs)))
+        self._graphs[key] = graph
+        return graph
+
+
+def make_backend(name: str, model: nn.Module):
+    """The callable for backend ``name`` (None: run the module itself)."""
+    if name not in BACKENDS:
+        raise ValueError(f"unknown denoiser backend {name!r}; valid: {', '.join(BACKENDS)}")
+    if name == "eager":
+        return None
+    if name == "jit":
+        return TracedDenoiser(model)
+    return torch.compile(model, dynamic=False, options={"freezing": True})
+
+
+__all__ = ["BACKENDS", "ENV_VAR", "TracedDenoiser", "default_backend", "make_backend"]
