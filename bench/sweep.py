@@ -173,6 +173,20 @@ def make_jobs(plan: SweepPlan, store, preset, *, ckpt_dir, data_source, data_roo
     return train, evals
 
 
+def order_jobs(train: list, evals: list, workers: int) -> list:
+    """One job list. With one worker each model's evaluations follow its training (cells of trained models first),
+    so finished cells reach the store, and the tables, while later models still train. With several workers every
+    training job goes first: an evaluation started beside its model's training would only wait on its lock."""
+    if workers > 1:
+        return train + evals
+    pending = {job["model_key"] for _, job in train}
+    out = [j for j in evals if j[1]["model_key"] not in pending]
+    for t in train:
+        out.append(t)
+        out.extend(j for j in evals if j[1]["model_key"] == t[1]["model_key"])
+    return out
+
+
 @contextmanager
 def store_lock(store):
     store.root.mkdir(parents=True, exist_ok=True)
@@ -216,14 +230,15 @@ def run_sweep(tables, preset, *, store, executor, ckpt_dir=None, data_source="au
 
         errors = []
         try:
-            for phase, jobs in (("train", train), ("eval", evals)):
-                for i, res, err in executor.run(jobs, poll):
-                    if err:
-                        errors.append(f"{phase} {err}")
-                        log(f"{phase} job failed: {err}")
-                    elif phase == "train":
-                        log(f"model {res['model_key']} ready ({res.get('wall_s', 0):.0f} s)")
-                poll()
+            jobs = order_jobs(train, evals, workers)
+            for i, res, err in executor.run(jobs, poll):
+                phase = jobs[i][0]
+                if err:
+                    errors.append(f"{phase} {err}")
+                    log(f"{phase} job failed: {err}")
+                elif phase == "train":
+                    log(f"model {res['model_key']} ready ({res.get('wall_s', 0):.0f} s)")
+            poll()
             bar.n = sum(store.has(k) for k in keys)
             bar.refresh()
         finally:

@@ -17,7 +17,7 @@ import pytest
 from bench.executors import LocalExecutor
 from bench.presets import get_preset
 from bench.store import Store, cell_key
-from bench.sweep import plan_sweep, restrict, run_sweep
+from bench.sweep import order_jobs, plan_sweep, restrict, run_sweep
 from bench.tables import Entry, TableSpec, get_table
 
 REPO = Path(__file__).resolve().parent.parent
@@ -235,3 +235,11 @@ def test_cell_keys_ignore_settings_that_change_no_number(data_root):
     other = plan_sweep([_table(("diffuser",), ("door_open30",))], longer, data_root=data_root)
     assert [c.key for c in base.cells] == [c.key for c in same.cells]
     assert [c.key for c in base.cells] != [c.key for c in other.cells]
+
+
+def test_one_worker_evaluates_each_model_right_after_training_it():
+    train = [("train", {"model_key": m}) for m in ("a", "b")]
+    evals = [("eval", {"model_key": m, "n": i}) for i, m in enumerate("bcab")]
+    seq = [(kind, job["model_key"]) for kind, job in order_jobs(train, evals, workers=1)]
+    assert seq == [("eval", "c"), ("train", "a"), ("eval", "a"), ("train", "b"), ("eval", "b"), ("eval", "b")]
+    assert order_jobs(train, evals, workers=2) == train + evals
