@@ -165,17 +165,67 @@ def _significance(table, episodes: pd.DataFrame) -> pd.DataFrame | None:
     return comparison_table(episodes, table.ours_row, goals)
 
 
-def _provenance(table, preset, store, summary) -> dict:
+def _train_compute_s(run_dir: Path) -> float | None:
+    """Training compute over every (resumed) invocation: the sum of log_every / steps_per_s of the last logged
+    record of each step (a resumed run repeats the steps after its checkpoint; they are counted once)."""
+    path = run_dir / "metrics.jsonl"
+    if not path.is_file():
+        return None
+    rows = {}
+    for line in path.read_text().splitlines():
+        try:
+            r = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(r, dict) and r.get("steps_per_s") and "step" in r:
+            rows[int(r["step"])] = float(r["steps_per_s"])
+    steps = sorted(rows)
+    return float(sum((b - a) / rows[b] for a, b in zip([0] + steps, steps))) if steps else None
+
+
+def _models(table, store, plan) -> dict:
+    """Per model behind the table's stored cells: what it is, its training steps and compute, where it lives."""
+    out: dict = {}
+    for e in table.entries:
+        for k in plan.entry_cells.get((table.name, e.row, e.col)) or ():
+            r = store.get(k)
+            if r is None or not r.get("model_key") or r["model_key"] in out:
+                continue
+            run_dir = Path((r.get("train") or {}).get("run_dir") or "")
+            marker = {}
+            if (run_dir / "TRAINED.json").is_file():
+                try:
+                    marker = json.loads((run_dir / "TRAINED.json").read_text())
+                except ValueError:
+                    marker = {}
+            meta = marker.get("meta") or {}
+            out[r["model_key"]] = {
+                "trained_by": f"{meta.get('method_id', e.method)} on {r.get('task', e.task)}",
+                "steps": marker.get("step"), "finished_utc": marker.get("finished_utc"),
+                "train_compute_s": _train_compute_s(run_dir), "dataset": r.get("dataset"),
+                "machine": r.get("machine"), "run_dir": str(run_dir)}
+    return out
+
+
+def _provenance(table, preset, store, summary, plan) -> dict:
     import datetime as _dt
 
     from bench.run import git_commit, machine, versions
 
+    recs = [r for e in table.entries for r in (store.get(k) for k in plan.entry_cells.get(
+        (table.name, e.row, e.col)) or ()) if r is not None]
+    commits = sorted({f"{r['git'].get('commit')}{' (dirty)' if r['git'].get('dirty') else ''}"
+                      for r in recs if r.get("git")})
+    cell_s = [float((r.get("wall_s") or {}).get("cell") or 0.0) for r in recs]
     return {"table": table.name, "preset": preset.as_dict(), "store": str(store.root),
             "rendered_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
             "command_line": " ".join(["python", "-m", *sys.argv]) if sys.argv else None,
             "cells": {s: int(n) for s, n in summary["status"].value_counts().items()},
+            "cell_commits": commits, "eval_wall_s_total": float(sum(cell_s)),
+            "models": _models(table, store, plan),
             "render_git": git_commit(), "render_machine": machine("cpu"), "versions": versions(),
-            "note": "per-cell provenance (commit, machine, wall time, seeds) is in each store record"}
+            "note": "per-cell provenance (commit, machine, wall time, seeds) is in each store record; "
+                    f"per-episode records are in {table.name}.episodes.csv"}
 
 
 def render_table(table, preset, store, out: Path, plan, n_boot: int = 2000) -> list[Path]:
@@ -238,8 +288,9 @@ def render_table(table, preset, store, out: Path, plan, n_boot: int = 2000) -> l
         paths.append(_atomic_write(out / f"{table.name}.tex", tex))
     csv = summary.drop(columns=["control_hz"]).assign(table=table.name, metric=table.metric, preset=preset.name)
     paths.append(_atomic_write(out / f"{table.name}.csv", csv.to_csv(index=False)))
-    paths.append(_atomic_write(out / f"{table.name}.provenance.json", json.dumps(_provenance(table, preset, store,
-                                                                                               summary), indent=1)))
+    paths.append(_atomic_write(out / f"{table.name}.episodes.csv", episodes.to_csv(index=False)))
+    paths.append(_atomic_write(out / f"{table.name}.provenance.json", json.dumps(
+        _provenance(table, preset, store, summary, plan), indent=1, default=str)))
     plotted = summary.dropna(subset=["mean"]).set_index(["row", "col"])[["mean", "std"]]
     paper = summary.dropna(subset=["paper_mean"]).set_index(["row", "col"])[["paper_mean"]].rename(
         columns={"paper_mean": "mean"})

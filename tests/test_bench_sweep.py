@@ -60,6 +60,12 @@ def test_sweep_trains_each_model_once_and_resumes_without_redoing(data_root, tmp
     again = _run(table, tmp_path, data_root, preset)
     assert again["done_before"] == 8 and again["trained"] == 0
     assert {k: store.path(k).stat().st_mtime_ns for k in store.keys()} == mtimes, "finished cells were redone"
+    from bench.report import render_table
+
+    render_table(table, preset, store, tmp_path / "out", again["plan"], n_boot=50)
+    models = json.loads((tmp_path / "out" / "mini.provenance.json").read_text())["models"]
+    assert len(models) == 2 and all(m["steps"] == preset.train.steps and m["train_compute_s"] > 0
+                                    for m in models.values())
 
 
 def test_cell_equals_bench_run_for_the_same_try(data_root, tmp_path):
@@ -156,6 +162,10 @@ def test_render_matches_a_hand_made_store(data_root, tmp_path):
     assert csv.loc["dexhanddiff", "n_episodes"] == 6
     assert 0.0 <= csv.loc["dexhanddiff", "ci_low"] <= 50.0 <= csv.loc["dexhanddiff", "ci_high"] <= 100.0
     assert {p.suffix for p in paths} >= {".md", ".csv", ".png"}
+    eps = pd.read_csv(tmp_path / "out" / "mini.episodes.csv")
+    assert len(eps) == 6 and eps["success"].sum() == 3 and sorted(eps["try"].unique()) == [0, 1, 2]
+    prov = json.loads((tmp_path / "out" / "mini.provenance.json").read_text())
+    assert prov["cells"] == {"done": 1, "not run": 1} and prov["models"] == {}
 
 
 def test_store_ignores_corrupt_and_foreign_files(tmp_path):
