@@ -79,6 +79,29 @@ def test_run_dir_mismatch_and_max_minutes(tmp_path):
         train(cfg.with_changes(batch_size=64), 600, tmp_path, **KW)
 
 
+def test_init_from_another_runs_checkpoint_changes_only_optimisation_settings(tmp_path):
+    from data_collection.block.train import TrainError
+
+    cfg = get_config("tiny")
+    train(cfg, 300, tmp_path / "parent", **KW)
+    ck = tmp_path / "parent" / "ckpt_000000300"
+    child_cfg = cfg.with_changes(name="tiny_lr", learning_rate=3e-4)
+    out = train(child_cfg, 600, tmp_path / "child", init_from=ck, **KW)
+    model = out["model"]
+    assert model.num_timesteps == 600 and model.learning_rate == 3e-4
+    assert all(g["lr"] == 3e-4 for g in model.actor.optimizer.param_groups), "the new rate reaches Adam"
+    ident = json.loads((tmp_path / "child" / "run.json").read_text())["identity"]
+    assert ident["init_from"] == {"checkpoint": "parent/ckpt_000000300", "steps": 300, "parent_config": "tiny",
+                                  "changed": {"learning_rate": 3e-4}}
+    assert [e["steps"] for e in out["evals"]] == [600], "the child's evaluations are its own"
+    again = train(child_cfg, 600, tmp_path / "child", init_from=ck, **KW)  # the same command resumes
+    assert again["steps"] == 600 and again["evals"] == out["evals"]
+    with pytest.raises(TrainError, match="only learning_rate, batch_size, tau, gradient_steps may change"):
+        train(cfg.with_changes(net_arch=(16, 16)), 600, tmp_path / "other", init_from=ck, **KW)
+    with pytest.raises(TrainError, match="not a complete checkpoint"):
+        train(child_cfg, 600, tmp_path / "other2", init_from=tmp_path / "parent", **KW)
+
+
 @pytest.mark.parametrize("norm", [False, True], ids=["raw", "obs-normalised"])
 def test_actor_export_matches_sb3_predict(tmp_path, norm):
     out = train(get_config("tiny").with_changes(normalize_obs=norm), 300, tmp_path / "run", target=0.0, **KW)

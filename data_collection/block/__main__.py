@@ -37,6 +37,9 @@ def _parser():
     t.add_argument("--stop-at-target", action="store_true", help="stop once the evaluation reaches --target")
     t.add_argument("--torch-threads", type=int, default=None, help="override the config's CPU torch threads "
                    "(1 when other processes share the 2 cores: 2 threads then thrash)")
+    t.add_argument("--init-from", default=None, metavar="CKPT_DIR",
+                   help="start a new run (in --run-dir) from another run's checkpoint folder; the config may change "
+                        "only the optimisation settings (learning rate, batch size, tau, gradient steps)")
     t.add_argument("--quiet", action="store_true")
     v = sub.add_parser("curve", help="learning-curve figure of one or more training run folders")
     v.add_argument("runs", nargs="+")
@@ -83,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
                 out = train(cfg, a.steps, a.run_dir, eval_every=a.eval_every, eval_episodes=a.eval_episodes,
                             checkpoint_every=a.checkpoint_every, log_every=a.log_every, seed=a.seed, device=a.device,
                             max_minutes=a.max_minutes, target=a.target, stop_at_target=a.stop_at_target,
-                            progress=not a.quiet, argv=full)
+                            progress=not a.quiet, argv=full, init_from=a.init_from)
             except TrainError as e:
                 raise UserError(str(e)) from None
             out.pop("model")

@@ -98,6 +98,16 @@ CONFIGS: dict[str, BlockTrainConfig] = {
                  "normalize_obs": "OpenAI baselines HER (running mean/std of obs and goals, clip 5); SB3 VecNormalize "
                                   "with norm_reward off, the replay buffer keeps raw observations"},
     ),
+    # `fast` rose to 0.52 by 300k steps and then hovered at 0.39-0.46 (to 400k). The HER baselines that reach the
+    # hand tasks average each Adam step over their MPI workers' batches, a far larger effective batch than our one
+    # learner's 256. A lower learning rate cuts the same gradient noise at no cost per step; `fast_lr3e-4` is
+    # `fast` with only that changed, meant to continue a `fast` run (`train --init-from <fast run>/ckpt_...`).
+    "fast_lr3e-4": BlockTrainConfig(
+        name="fast_lr3e-4", batch_size=256, net_arch=(256, 256, 256), n_envs=2, torch_threads=2, learning_rate=3e-4,
+        sources={**_COMMON_SOURCES,
+                 "batch_size": "as fast", "net_arch": "as fast", "n_envs": "as fast", "torch_threads": "as fast",
+                 "learning_rate": "fast's 1e-3 / ~3 for the late plateau (see the comment in config.py)"},
+    ),
     "zoo": BlockTrainConfig(
         name="zoo", batch_size=2048, net_arch=(512, 512, 512), n_envs=1, torch_threads=2,
         sources={**_COMMON_SOURCES, "batch_size": ZOO_SRC, "net_arch": ZOO_SRC,

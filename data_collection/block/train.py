@@ -156,13 +156,14 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
     return path
 
 
-def load_checkpoint(path: Path, cfg: BlockTrainConfig, device: str):
+def load_checkpoint(path: Path, cfg: BlockTrainConfig, device: str, custom_objects: dict | None = None):
     from collections import deque
 
     from sb3_contrib import TQC
 
     vec_env = make_vec_env(cfg)
-    model = TQC.load(path / "model.zip", env=vec_env, device=device, force_reset=False)
+    model = TQC.load(path / "model.zip", env=vec_env, device=device, force_reset=False,
+                     custom_objects=custom_objects)
     model.load_replay_buffer(path / "replay_buffer.pkl", truncate_last_traj=False)  # we continue the episode
     with open(path / "state.pkl", "rb") as f:
         state = pickle.load(f)
@@ -195,6 +196,32 @@ def _identity(cfg: BlockTrainConfig, seed: int, eval_episodes: int) -> dict:
             "eval_seeds": f"0..{eval_episodes - 1} on a separate env, deterministic actions"}
 
 
+# What a run started from another run's checkpoint (``init_from``) may change: optimisation settings only. The
+# networks, the buffer, the environments and the RL problem (gamma, HER goals) must be the parent's.
+FINETUNE_FIELDS = ("learning_rate", "batch_size", "tau", "gradient_steps")
+
+
+def init_source(ckpt: Path, cfg: BlockTrainConfig, seed: int, eval_episodes: int) -> tuple[dict, dict]:
+    """(identity entry, SB3 custom_objects) for starting ``cfg`` from another run's checkpoint folder."""
+    ckpt = Path(ckpt)
+    parent_run = ckpt.parent / "run.json"
+    if not (ckpt / "state.pkl").is_file() or not (ckpt / "info.json").is_file() or not parent_run.is_file():
+        raise TrainError(f"--init-from {ckpt}: not a complete checkpoint folder of a training run "
+                         "(needs state.pkl and info.json, and run.json beside it)")
+    parent = json.loads(parent_run.read_text())["identity"]
+    mine = _identity(cfg, seed, eval_episodes)
+    ph, mh = parent["hyperparameters"], mine["hyperparameters"]
+    fixed = sorted(k for k in set(ph) | set(mh) if k not in FINETUNE_FIELDS + ("name",) and ph.get(k) != mh.get(k))
+    if fixed or parent["env_id"] != mine["env_id"]:
+        raise TrainError(f"--init-from {ckpt}: config {cfg.name} differs from the parent run ({parent['config']}) "
+                         f"in {', '.join(fixed) or 'env_id'}; only {', '.join(FINETUNE_FIELDS)} may change")
+    steps = int(json.loads((ckpt / "info.json").read_text())["steps"])
+    changed = {k: mh[k] for k in FINETUNE_FIELDS if ph.get(k) != mh.get(k)}
+    entry = {"checkpoint": f"{ckpt.parent.name}/{ckpt.name}", "steps": steps, "parent_config": parent["config"],
+             "changed": changed}
+    return entry, dict(changed)
+
+
 def _round_up(x: int, m: int) -> int:
     return max(m, int(math.ceil(x / m)) * m)
 
@@ -202,7 +229,7 @@ def _round_up(x: int, m: int) -> int:
 def train(cfg: BlockTrainConfig, steps: int, run_dir=None, *, eval_every: int = 25_000, eval_episodes: int = 100,
           checkpoint_every: int = 25_000, log_every: int = 2_000, seed: int = 0, device: str = "auto",
           max_minutes: float | None = None, target: float = 0.9, stop_at_target: bool = False,
-          progress: bool = True, argv: list[str] | None = None) -> dict:
+          progress: bool = True, argv: list[str] | None = None, init_from: Path | str | None = None) -> dict:
     import torch
     from sb3_contrib import TQC
 
@@ -215,6 +242,11 @@ def train(cfg: BlockTrainConfig, steps: int, run_dir=None, *, eval_every: int = 
     eval_every, checkpoint_every, log_every = (_round_up(v, n) for v in (eval_every, checkpoint_every, log_every))
     steps = _round_up(steps, n)
     identity = _identity(cfg, seed, eval_episodes)
+    custom = None
+    if init_from is not None:
+        if Path(init_from).resolve().parent == run_dir.resolve():
+            raise TrainError("--init-from must name a checkpoint of another run (use another --run-dir)")
+        identity["init_from"], custom = init_source(Path(init_from), cfg, seed, eval_episodes)
     run_file = run_dir / "run.json"
     if run_file.is_file():
         old = json.loads(run_file.read_text())
@@ -232,8 +264,16 @@ def train(cfg: BlockTrainConfig, steps: int, run_dir=None, *, eval_every: int = 
 
     ckpt = latest_checkpoint(run_dir)
     if ckpt is not None:
-        model, history = load_checkpoint(ckpt, cfg, str(resolved))
+        model, history = load_checkpoint(ckpt, cfg, str(resolved), custom)
         log(f"[block train] resumed from {ckpt.name} ({model.num_timesteps} steps, {history['wall_s']:.0f} s)")
+    elif init_from is not None:
+        model, parent_history = load_checkpoint(Path(init_from), cfg, str(resolved), custom)
+        # steps and wall time carry on from the parent (the curve continues); evaluations and the best actor are
+        # this run's own
+        history = {"wall_s": parent_history["wall_s"], "evals": [], "curve": [], "best": None,
+                   "init_from": identity["init_from"]}
+        log(f"[block train] new run in {run_dir} from {identity['init_from']['checkpoint']} "
+            f"({model.num_timesteps} steps), changing {identity['init_from']['changed']}")
     else:
         model = TQC("MultiInputPolicy", make_vec_env(cfg), seed=seed, device=str(resolved), verbose=0,
                     **cfg.sb3_kwargs())
