@@ -129,7 +129,8 @@ class Prepared:
 
 def prepare(method: str, task, preset, *, data_source: str = "auto", data_root=None, max_episodes=None,
             ckpt_dir=None, device: str = "cpu", retrain: bool = False, train: bool = True,
-            max_episode_steps: int | None = None, data=None, log=None) -> Prepared:
+            max_episode_steps: int | None = None, data=None, log=None,
+            planner_overrides: dict | None = None) -> Prepared:
     """Load data, build the planner and (if `train`) train or reuse its model. Raises DataError or
     MethodUnavailable for user-facing problems. `data` may pass an already loaded `EpisodeBatch`."""
     import torch
@@ -154,7 +155,7 @@ def prepare(method: str, task, preset, *, data_source: str = "auto", data_root=N
             log(f"{task.id}: {len(data)} training episodes from {data.dataset_id} (hash {data.dataset_hash})")
     torch.manual_seed(preset.train.seed)
     try:
-        planner = registry.build_planner(method, problem, **dict(preset.planner))
+        planner = registry.build_planner(method, problem, **{**dict(preset.planner), **(planner_overrides or {})})
     except TypeError as e:
         raise MethodUnavailable(f"method {method} does not take these settings ({e})") from None
     meta = checkpoint_meta(type(planner), planner.config, data.dataset_id, data.dataset_hash, preset.key())

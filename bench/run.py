@@ -68,6 +68,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="how planning runs the denoiser (default jit: a traced graph, bitwise the same plans as "
                         "eager; inductor: torch.compile, float-tolerance equal, compiles per shape)")
     p.add_argument("--compile", action="store_true", help="same as --denoiser inductor")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+                   help="a sampling-time planner setting, e.g. guidance_scale=2000 (JSON values; repeatable). Only "
+                        "fields that leave the trained model unchanged are allowed, so the checkpoint is reused")
     p.add_argument("--retrain", action="store_true", help="discard a cached model and train from scratch")
     p.add_argument("--plan-horizon", type=int, default=None)
     p.add_argument("--replan-every", type=int, default=None)
@@ -83,6 +86,45 @@ def _method_ids() -> list[str]:
     out = []
     for m in registry.list_methods():
         out.append(m if isinstance(m, str) else getattr(m, "id", getattr(m, "method_id", str(m))))
+    return out
+
+
+def _as_tuple(v):
+    return tuple(_as_tuple(x) for x in v) if isinstance(v, list) else v
+
+
+def parse_overrides(items: list[str], method: str, task_id: str) -> dict:
+    """``FIELD=VALUE`` strings -> config overrides, checked against the method's sampling-only fields."""
+    import dataclasses
+
+    from bench.problem import planning_problem
+    from bench.tasks import get_task
+    from methods import registry
+
+    if not items:
+        return {}
+    cfg_cls = type(registry.method_config(method, planning_problem(get_task(task_id))))
+    allowed = tuple(getattr(cfg_cls, "SAMPLING_FIELDS", ()))
+    fields = {f.name for f in dataclasses.fields(cfg_cls)}
+    out = {}
+    for item in items:
+        name, sep, raw = item.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise UserError(f"--set {item!r}: expected FIELD=VALUE")
+        if name not in allowed:
+            what = "changes the trained model" if name in fields else f"is not a setting of {method}"
+            raise UserError(f"--set {name}: {what}; sampling-time settings of {method}: "
+                            f"{', '.join(allowed) or 'none'}")
+        try:
+            value = json.loads(raw)
+        except ValueError:
+            value = raw  # a bare string, e.g. guide=goal
+        out[name] = _as_tuple(value)
+    try:
+        registry.method_config(method, planning_problem(get_task(task_id)), **out)
+    except (TypeError, ValueError) as e:
+        raise UserError(f"--set: {e}") from None
     return out
 
 
@@ -132,6 +174,7 @@ def _validate(a) -> None:
 
         if not torch.cuda.is_available():
             raise UserError("--device cuda: no CUDA device is available")
+    a.planner_overrides = parse_overrides(a.overrides, a.method, a.task)
 
 
 def git_commit() -> dict:
@@ -206,7 +249,8 @@ def run(a) -> dict:
     try:
         prep = prepare(a.method, a.task, a.preset, data_source=a.data_source, data_root=a.data_root,
                        max_episodes=a.max_episodes, ckpt_dir=a.ckpt_dir, device=a.device,
-                       max_episode_steps=a.max_episode_steps, train=False, log=_log)
+                       max_episode_steps=a.max_episode_steps, train=False, log=_log,
+                       planner_overrides=getattr(a, "planner_overrides", None))
     except MethodUnavailable as e:
         raise UserError(str(e)) from None
     train_info = prep.ensure_trained(a.device, a.retrain, _log)
@@ -237,6 +281,7 @@ def run(a) -> dict:
         "task": task.id,
         "preset": preset.as_dict(),
         "planner_config": to_jsonable(planner.config),
+        "planner_overrides": to_jsonable(getattr(a, "planner_overrides", None) or {}),
         "guide_file": guide_info,
         "predicts_states": bool(getattr(planner, "predicts_states", True)),
         "checkpoint": {"key": meta.key(), **train_info},

@@ -132,3 +132,16 @@ def test_guide_file_is_a_sampling_choice_and_hostile_files_are_refused(data_root
     assert "import of 'os' is not allowed" in line and not marker.exists()
     line = _error_line(_run(["--method", "diffuser"] + base[2:] + ["--guide", str(good)], tmp_path / "home"))
     assert "takes no guide file" in line
+
+
+def test_set_overrides_a_sampling_field_and_reuses_the_checkpoint(data_root, tmp_path):
+    common = ["--method", "dexhanddiff", "--task", "door_open30", "--preset", "smoke", "--data-root", str(data_root),
+              "--ckpt-dir", str(tmp_path / "ckpt"), "--out", str(tmp_path / "out"), "--json", "--threads", "1"]
+    base = _run(common, tmp_path / "home")
+    assert base.returncode == 0, base.stderr
+    tuned = _run(common + ["--set", "guidance_scale=5", "--set", "term_weights=[[\"align\", 2.0]]"], tmp_path / "home")
+    assert tuned.returncode == 0, tuned.stderr
+    a, b = json.loads(base.stdout), json.loads(tuned.stdout)
+    assert a["checkpoint"]["key"] == b["checkpoint"]["key"] and b["checkpoint"]["trained"] is False
+    assert b["planner_overrides"] == {"guidance_scale": 5, "term_weights": [["align", 2.0]]}
+    assert b["planner_config"]["guidance_scale"] == 5 and a["planner_config"]["guidance_scale"] is None
