@@ -147,7 +147,11 @@ def measure_data(episodes: int, workers: int) -> dict:
             "projected_5000_s": wall * 5000 / episodes, "goal_5000_s": 240.0}
 
 
-def measure_sweep_scaling(data_root, workers: int) -> dict:
+def measure_sweep_scaling(data_root, workers: int, *, tries: int = 3, seeds: int = 10,
+                          episode_steps: int = 200) -> dict:
+    """Evaluation-only sweep wall time, 1 worker vs ``workers``: smoke-size models (trained once, untimed) on the
+    door table's diffuser and dexhanddiff rows under the full protocol shape (3 tries x 10 seeds, full 200-step
+    episodes), so each cell takes seconds and worker start-up is amortised as in a real sweep."""
     from bench.executors import LocalExecutor
     from bench.presets import get_preset
     from bench.store import Store
@@ -155,7 +159,7 @@ def measure_sweep_scaling(data_root, workers: int) -> dict:
     from bench.tables import get_table
 
     table = restrict(get_table("table1"), methods={"diffuser", "dexhanddiff"})
-    preset = get_preset("smoke")
+    preset = get_preset("smoke").with_protocol(tries=tries, seeds=seeds, max_episode_steps=episode_steps)
     tmp = Path(tempfile.mkdtemp(prefix="dexbench_eff_sweep_"))
     ck = tmp / "ckpt"
 
@@ -172,7 +176,8 @@ def measure_sweep_scaling(data_root, workers: int) -> dict:
         t0 = time.perf_counter()
         res = sweep(f"store{n}", n)
         times[n] = time.perf_counter() - t0
-    return {"cells": res["cells"], "wall_s_1_worker": times[1], f"wall_s_{workers}_workers": times[workers],
+    return {"cells": res["cells"], "protocol": {"tries": tries, "seeds": seeds, "episode_steps": episode_steps},
+            "wall_s_1_worker": times[1], f"wall_s_{workers}_workers": times[workers],
             "speedup": times[1] / times[workers], "goal_speedup": 1.8}
 
 
