@@ -16,7 +16,7 @@ endif
 SWEEP = $(PY) -m bench.sweep --preset $(PRESET) --executor $(EXECUTOR) --workers $(WORKERS) $(DATA_ARGS)
 
 .PHONY: install test test-fast tasks data-door data-smoke quick clean table1 table2 table3 table4 ablation \
-	efficiency efficiency-table door-curve tables
+	efficiency efficiency-table door-curve tables data-door-full door-cpu
 
 # One command installs everything into .venv (torch first, so no CUDA build is pulled in).
 install:
@@ -64,6 +64,17 @@ efficiency:
 	$(PY) -m bench.efficiency --device $(DEVICE) --compile --peers --train --json results/benchmarks/efficiency_$(DEVICE).json
 
 tables: table1 table2 table3 table4 ablation efficiency-table
+
+# The door reproduction at CPU scale (preset cpu: paper architecture, 8000 steps per model): table 1, the ablation
+# and the door columns of table 3 on the 5000-episode regenerated expert set. 7 models, about an hour each with 2
+# threads; resumable (rerun the same command); tables and per-episode records go to results/cpu/.
+DOOR_TASKS = door_open30,door_open50,door_open70,door_open90,door_open110,door_close
+data-door-full:
+	$(PY) -m data_collection.adroit --task door --source dapg --episodes 5000
+
+door-cpu: data-door-full
+	$(PY) -m bench.sweep table1 ablation table3 --tasks $(DOOR_TASKS) --preset cpu --workers 1 --threads 2 \
+	  --data-source dapg --out results/cpu
 
 clean:
 	rm -rf .pytest_cache build *.egg-info
