@@ -122,6 +122,16 @@ def _call_plan(planner, obs, goal, history, cfg: EvalConfig, generator):
                         horizon=cfg.plan_horizon)
 
 
+def _role_dims(task, role: str) -> list[int]:
+    """State indices of a layout role (empty if the task's layout has no such role)."""
+    layout = getattr(task, "layout", None)
+    try:
+        members = layout.role(role) if layout is not None else ()
+    except KeyError:
+        return []
+    return [i for m in members for i in range(layout.slice(m).start, layout.slice(m).stop)]
+
+
 def run_batch(planner, task, seeds: list[int], cfg: EvalConfig, *, scale: np.ndarray | None = None,
               generator: torch.Generator | None = None, meta: dict | None = None, on_step=None) -> BatchResult:
     """Run one episode per seed in lock-step, one batched plan call per replanning step; per-episode records.
@@ -153,6 +163,9 @@ def run_batch(planner, task, seeds: list[int], cfg: EvalConfig, *, scale: np.nda
         returns = np.zeros(B)
         successes = [False] * B
         ghost_per_ep: list[list[float]] = [[] for _ in range(B)]
+        # diagnostics: where the goal quantity ended, how close the hand came to the contact point
+        goal_dims, offset_dims = _role_dims(task, "goal_quantity"), _role_dims(task, "contact_offset")
+        min_contact = np.full(B, np.inf)
         plan_ms: list[float] = []
         plan_calls = 0
         lock_steps = 0
@@ -182,6 +195,8 @@ def run_batch(planner, task, seeds: list[int], cfg: EvalConfig, *, scale: np.nda
                     s = _state(task, o)
                     cur[b] = s
                     reached[b].append(s.astype(np.float64))
+                    if offset_dims:
+                        min_contact[b] = min(min_contact[b], float(np.linalg.norm(s[offset_dims])))
                     steps[b] += 1
                     returns[b] += float(r)
                     if term or trunc:
@@ -223,6 +238,8 @@ def run_batch(planner, task, seeds: list[int], cfg: EvalConfig, *, scale: np.nda
             "plan_ms": [round(x, 3) for x in plan_ms],
             "ghost_l2": float(np.mean(g)) if g else None,
             "goal": [float(x) for x in goal_vecs[b]],
+            "final_goal_quantity": [float(x) for x in cur[b][goal_dims]] if goal_dims else None,
+            "min_contact_distance": float(min_contact[b]) if offset_dims and np.isfinite(min_contact[b]) else None,
         })
     return BatchResult(records, plan_calls, plan_ms, wall, int(steps.sum()))
 

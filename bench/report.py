@@ -62,10 +62,13 @@ def collect(table, store, plan) -> tuple[pd.DataFrame, pd.DataFrame]:
                       "control_hz": float(np.mean(hz)) if hz else None, "device": "; ".join(devices)})
         for r in recs:
             for ep in r["episodes"]:
-                g = ep.get("ghost_l2")
+                g, fq, mc = ep.get("ghost_l2"), ep.get("final_goal_quantity"), ep.get("min_contact_distance")
                 eps.append({**base, "try": int(r["try"]), "seed": int(ep["seed"]), "success": bool(ep["success"]),
-                            "ghost_l2": float(g) if g is not None else math.nan})
-    cols = ["row", "col", "method", "task", "try", "seed", "success", "ghost_l2"]
+                            "ghost_l2": float(g) if g is not None else math.nan,
+                            "final_goal_quantity": (fq[0] if len(fq) == 1 else json.dumps(fq)) if fq else None,
+                            "min_contact_distance": mc})
+    cols = ["row", "col", "method", "task", "try", "seed", "success", "ghost_l2", "final_goal_quantity",
+            "min_contact_distance"]
     return pd.DataFrame(eps, columns=cols), pd.DataFrame(cells)
 
 

@@ -59,6 +59,8 @@ def test_batched_lockstep_mechanics():
         assert r["steps"] == 12 and r["plan_count"] == 3 and len(r["plan_ms"]) == 3
         assert r["task"] == "door_open30" and r["method"] == "stub" and isinstance(r["success"], bool)
         assert r["ghost_l2"] is not None and r["ghost_l2"] > 0
+        assert len(r["final_goal_quantity"]) == 1 and 0.0 <= r["final_goal_quantity"][0] < 1.6  # hinge, rad
+        assert 0.0 < r["min_contact_distance"] < 1.0  # palm to handle, m
     assert res.summary["success_std"] == pytest.approx(np.std(res.summary["success_per_try"]))
     assert res.summary["control_hz"] > 0 and res.timing["episodes"][0]["steps"] == 12
     # goals differ per seed for a task with random goals, and are recorded
