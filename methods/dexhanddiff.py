@@ -347,7 +347,9 @@ class DexHandDiff(Planner):
             self.reset()
         self._guide_batch = b
         was_training = self.training
-        self.eval()
+        switch = was_training or any(m.training for m in self.modules())
+        if switch:  # (train()/eval() set every submodule's flag: skip them when all are in eval mode already)
+            self.eval()
         try:
             s0 = self.state_normalizer.normalize(obs)
             inpaint: dict = {0: (self.state_slice, s0)}
@@ -388,5 +390,6 @@ class DexHandDiff(Planner):
             elif user is not None:
                 info["scaling_factors"] = dict(user.self_obj.scaling_factors)
         finally:
-            self.train(was_training)
+            if switch:
+                self.train(was_training)
         return Plan(actions=actions, states=states, info=info)
