@@ -180,6 +180,9 @@ def _ours_rows(problem, task, data, obs, goal, *, horizon, steps, batch, model, 
         ("ours/noguide", "noguide", {}, "unguided",
          "registered No-guide ablation: state-only diffusion (39 dims) + inverse-dynamics actions"),
     ]
+    # the same two main rows with the plain eager denoiser (the default is the traced graph, bitwise the same plans)
+    variants += [(rid + "[eager]", mid, extra, variant, desc + "; eager denoiser")
+                 for rid, mid, extra, variant, desc in variants[:2]]
     o = torch.as_tensor(obs, device=device)[None].expand(batch, -1).contiguous()
     g = torch.as_tensor(goal, device=device)[None].expand(batch, -1).contiguous()
     hist = o[:, None]
@@ -188,6 +191,7 @@ def _ours_rows(problem, task, data, obs, goal, *, horizon, steps, batch, model, 
         planner = registry.build_planner(mid, problem, **dict(model), n_diffusion_steps=steps, **extra)
         planner.fit_normalizers(data)
         planner.to(device).eval()
+        planner.diffusion.set_inference_backend("eager" if rid.endswith("[eager]") else None)
         denoiser = planner.diffusion.model
         counter = [0]
 
@@ -212,6 +216,7 @@ def _ours_rows(problem, task, data, obs, goal, *, horizon, steps, batch, model, 
             "config": {"method": mid, **{k: (list(v) if isinstance(v, tuple) else v) for k, v in dict(model).items()},
                        "n_diffusion_steps": steps, **extra, "sampler": "ddpm", "plan_steps": steps,
                        "plan_horizon": horizon, "task": task.id,
+                       "denoiser_backend": planner.diffusion.inference_backend,
                        "guidance_scale": float(problem.guidance_scale if getattr(cfg, "guidance_scale", None) is None
                                                else cfg.guidance_scale)},
             "notes": [desc, "planner.plan(obs, goal, history=obs[:, None], sampler='ddpm', steps=K, horizon=H) as "

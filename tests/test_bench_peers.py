@@ -50,8 +50,8 @@ def test_measure_peers_tiny_and_lerobot_absent(tmp_path):
         ours_model={"dim": 8, "dim_mults": (1, 2), "horizon": 8}, diffusers_channels=TINY_CHANNELS,
         lerobot_venv=tmp_path / "no-such-venv", episodes=2, episode_len=20, comparisons=comps)
     by_id = {r["id"]: r for r in records}
-    for rid in ("ours/dexhanddiff", "ours/dexhanddiff_unguided", "ours/noguide",
-                "diffusers/ValueGuidedRLPipeline", "diffusers/ValueGuidedRLPipeline_unguided"):
+    for rid in ("ours/dexhanddiff", "ours/dexhanddiff_unguided", "ours/noguide", "ours/dexhanddiff[eager]",
+                "ours/dexhanddiff_unguided[eager]", "diffusers/ValueGuidedRLPipeline", "diffusers/ValueGuidedRLPipeline_unguided"):
         r = by_id[rid]
         assert r["status"] == "ok"
         assert r["plan_ms_median"] > 0 and r["plan_ms_iqr"] >= 0
@@ -61,12 +61,15 @@ def test_measure_peers_tiny_and_lerobot_absent(tmp_path):
         for key in ("peer", "model", "transition_dim", "device", "notes"):
             assert key in r
     assert by_id["ours/dexhanddiff"]["transition_dim"] == 67
+    assert by_id["ours/dexhanddiff"]["config"]["denoiser_backend"] == "jit"
+    assert by_id["ours/dexhanddiff[eager]"]["config"]["denoiser_backend"] == "eager"
     assert by_id["diffusers/ValueGuidedRLPipeline"]["transition_dim"] == 67
     for rid in ("diffusers/ValueGuidedRLPipeline", "diffusers/ValueGuidedRLPipeline_unguided"):
         r = by_id[rid]
         assert r["ratio_ours_over_peer"] > 0
         assert isinstance(r["meets_target"], bool)
-        assert set(r["ratios"]) == {"ours/dexhanddiff/this", "ours/dexhanddiff_unguided/this", "ours/noguide/this"}
+        assert set(r["ratios"]) == {"ours/dexhanddiff/this", "ours/dexhanddiff_unguided/this", "ours/noguide/this",
+                                    "ours/dexhanddiff[eager]/this", "ours/dexhanddiff_unguided[eager]/this"}
     assert by_id["diffusers/ValueGuidedRLPipeline"]["ratio_ours_id"] == "ours/dexhanddiff"
     assert by_id["diffusers/ValueGuidedRLPipeline_unguided"]["ratio_ours_id"] == "ours/dexhanddiff_unguided"
     le = by_id["lerobot/DiffusionPolicy"]
