@@ -20,12 +20,17 @@ filter applies and `[:N]` when `max_episodes` cuts it; `dataset_hash` is a sha25
 `metadata.json`, the size and sha256 of its `main_data.hdf5`, the selection). The file digest is computed once and
 cached in `<dataset>/data/.dexbench_digest.json` keyed by the file's size and mtime (recomputed when either
 changes; when the folder is read-only it is simply recomputed each time).
+
+Within a process the last `CACHE_SIZE` loads are kept (keyed by the dataset file's path, size and mtime and by
+everything of the task that selects or labels episodes), so a sweep that runs many door cells in one worker reads
+the 5000-episode set once (~15 s) instead of once per cell. Callers share the arrays and must not modify them.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import os
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +42,8 @@ BLOCK_DATASET_HINT = ("the block expert set is built by the TQC+HER collector (d
 DIGEST_CACHE = ".dexbench_digest.json"
 # The task whose goal space describes what the recorded episodes pursued (see the module docstring).
 DATA_TASKS = {"door": "door_open90", "hammer": "hammer_full"}
+CACHE_SIZE = 2  # EpisodeBatches kept per process (0 disables; env DEXBENCH_DATA_CACHE overrides)
+_CACHE: OrderedDict = OrderedDict()
 
 
 def data_task(task):
@@ -151,6 +158,12 @@ def training_episodes(task, source: str = "auto", root=None, max_episodes: int |
     act_dim = _expected_action_dim(task)
     key = task.layout.obs_key
     labeller = data_task(task)
+    cache_key = _cache_key(ds, task, labeller, act_dim, max_episodes)
+    hit = _CACHE.get(cache_key) if cache_key is not None else None
+    if hit is not None:
+        _CACHE.move_to_end(cache_key)
+        return EpisodeBatch(observations=list(hit.observations), actions=list(hit.actions), goals=list(hit.goals),
+                            dataset_id=hit.dataset_id, dataset_hash=hit.dataset_hash)
 
     observations, actions, goals = [], [], []
     n_total = ds.total_episodes
@@ -190,13 +203,33 @@ def training_episodes(task, source: str = "auto", root=None, max_episodes: int |
 
     selection = _selection(task, max_episodes)
     data_dir = Path(ds.storage.data_path)
-    return EpisodeBatch(
+    batch = EpisodeBatch(
         observations=observations,
         actions=actions,
         goals=goals,
         dataset_id=dataset_id + selection,
         dataset_hash=dataset_digest(data_dir, selection),
     )
+    size = int(os.environ.get("DEXBENCH_DATA_CACHE", CACHE_SIZE))
+    if cache_key is not None and size > 0:
+        _CACHE[cache_key] = EpisodeBatch(observations=list(observations), actions=list(actions), goals=list(goals),
+                                         dataset_id=batch.dataset_id, dataset_hash=batch.dataset_hash)
+        while len(_CACHE) > size:
+            _CACHE.popitem(last=False)
+    return batch
+
+
+def _cache_key(ds, task, labeller, act_dim: int, max_episodes) -> tuple | None:
+    """What decides the loaded episodes: the file (path, size, mtime), the filter (the task's split and goal space,
+    only when it has a split), the labelling task, the layout and the cut."""
+    try:
+        f = Path(ds.storage.data_path) / "main_data.hdf5"
+        st = f.stat()
+    except (AttributeError, OSError):
+        return None
+    split = None if task.split is None else (repr(task.split), repr(task.goal_space))
+    return (str(f.resolve()), st.st_size, st.st_mtime_ns, split, labeller.id, task.layout.obs_key,
+            task.layout.obs_dim, act_dim, max_episodes)
 
 
 def _selection(task, max_episodes: int | None) -> str:

@@ -91,3 +91,23 @@ def test_empty_after_filter(root, monkeypatch):
     never = HalfSplit(name="never", quantity="x", value=lambda g: -1.0)
     with pytest.raises(DataError, match="no training episodes .* after the never filter"):
         training_episodes(dataclasses.replace(task, split=never), root=root)
+
+
+@needs_dapg
+def test_loads_are_cached_per_file_and_selection(root):
+    import bench.data as data
+
+    data._CACHE.clear()
+    a = training_episodes("door_open30", root=root)
+    b = training_episodes("door_close", root=root)  # same file, same labels: served from the cache
+    assert len(data._CACHE) == 1 and b.observations[0] is a.observations[0] and b.dataset_hash == a.dataset_hash
+    b.observations.pop()  # callers get their own lists
+    assert len(training_episodes("door_open90", root=root)) == 8
+    cut = training_episodes("door_open90", root=root, max_episodes=3)
+    assert len(cut) == 3 and len(data._CACHE) == 2
+    f = next(Path(root).glob("dexbench/door/*/data/main_data.hdf5"))
+    st = f.stat()
+    os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000))  # a rewritten file is read again
+    fresh = training_episodes("door_open30", root=root)
+    assert fresh.observations[0] is not a.observations[0]
+    assert np.array_equal(fresh.observations[0], a.observations[0])
