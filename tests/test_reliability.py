@@ -142,6 +142,8 @@ CASES = [
                        str(_tampered_dapg(t))]),
     Case("block-unknown-config", "data_collection.block", "unknown config 'huge'; valid: fast",
          lambda r, t: ["train", "--config", "huge", "--run-dir", str(t / "run")]),
+    Case("block-init-from-not-a-checkpoint", "data_collection.block", "not a complete checkpoint folder",
+         lambda r, t: ["train", "--config", "tiny", "--run-dir", str(t / "run"), "--init-from", str(t / "nothing")]),
     Case("block-collect-without-expert", "data_collection.block", "data_collection.block train",
          lambda r, t: ["collect", "--episodes", "2", "--policy", str(t / "none.safetensors"), "--out", str(t / "o")]),
 ]

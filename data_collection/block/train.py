@@ -234,7 +234,6 @@ def train(cfg: BlockTrainConfig, steps: int, run_dir=None, *, eval_every: int = 
     from sb3_contrib import TQC
 
     run_dir = Path(run_dir) if run_dir is not None else default_run_dir()
-    run_dir.mkdir(parents=True, exist_ok=True)
     if cfg.learning_starts < MAX_STEPS * cfg.n_envs:
         raise TrainError(f"learning_starts {cfg.learning_starts} must be at least one episode "
                          f"({MAX_STEPS} steps x {cfg.n_envs} envs) so HER can sample")
@@ -247,6 +246,7 @@ def train(cfg: BlockTrainConfig, steps: int, run_dir=None, *, eval_every: int = 
         if Path(init_from).resolve().parent == run_dir.resolve():
             raise TrainError("--init-from must name a checkpoint of another run (use another --run-dir)")
         identity["init_from"], custom = init_source(Path(init_from), cfg, seed, eval_episodes)
+    run_dir.mkdir(parents=True, exist_ok=True)
     run_file = run_dir / "run.json"
     if run_file.is_file():
         old = json.loads(run_file.read_text())
