@@ -8,8 +8,8 @@
 Control frequency (the paper's efficiency table): the paper-size model (`paper` preset architecture, K = 20) with
 UNTRAINED weights (timing does not depend on training; normalisers are fitted on short synthetic episodes around
 the env's reset state, as `bench.profile_methods` does), one environment (batch 1), the task's own horizons
-(`bench.evaluate.TASK_HORIZONS`: door plans 8 and executes 8 as the result tables; `--door-horizon 32` gives the
-paper's efficiency setting), full guidance (DexHandDiff: composed guide with the dynamics model). One untimed
+(`bench.evaluate.TASK_HORIZONS`: every task plans 32 and executes 8, as in the result tables; `--door-horizon 32`
+gives the paper's efficiency setting for the door), full guidance (DexHandDiff: composed guide with the dynamics model). One untimed
 warm-up plan, then an episode of `--episode-steps` env steps through `bench.evaluate.run_batch`:
 `control_hz` = executed actions / wall seconds (planning and env stepping included), `plan_ms` = median plan call.
 Each variant runs once per denoiser backend (`--backends`, `methods.backbone.fast_infer`): `eager` is the plain

@@ -19,7 +19,7 @@ Frames: with `--plan-index all` (default) frame 0 is the initial state (ghost: t
 scored by `bench.evaluate`) and frame t the state after t actions (ghost: the plan made at the last replanning
 step t0 <= t - 1, k = t - t0); with `--plan-index K` only plan K's segment (its k = 0 .. executed actions), and the
 episode is cut right after it (so its `ghost_l2_episode` covers plans 0..K). A plan of H states has no state
-for its H-th executed action (the door plans 8 and executes 8): that frame's ghost panel is the real one dimmed,
+for its H-th executed action (a smoke model plans 8 and executes 8): that frame's ghost panel is the real one dimmed,
 its L2 null, as `bench.evaluate` skips it too. Ghost L2 per frame is `|| (plan.states[b, k] - s_t) / scale ||_2`
 with `scale = bench.data.state_scale(data)`, the quantity `bench.evaluate` averages (over a plan's executed
 k >= 1, then over the episode's plans).

@@ -143,6 +143,8 @@ def test_presets_and_horizons():
         get_preset("huge")
 
     assert horizons_for(get_task("door_open30")) == TASK_HORIZONS["door"]
+    # every task plans at the training horizon and executes 8 (docs/protocol.md section 4: the measured choice)
+    assert all((h.plan_horizon, h.replan_every) == (32, 8) for h in TASK_HORIZONS.values())
     assert horizons_for(get_task("pen_full")).plan_horizon == 32
     assert horizons_for(get_task("pen_full"), train_horizon=8).plan_horizon == 8  # capped at training horizon
     h = horizons_for(get_task("hammer_full"), plan_horizon=16, replan_every=32)

@@ -148,7 +148,7 @@ def test_film_matches_evaluate(data_root, tmp_path, offscreen_gl):
     assert (ckpt / m["checkpoint"]["key"] / "TRAINED.json").is_file()
     assert [f["step"] for f in m["frames"]] == list(range(17)) and len(m["ghost_l2_per_frame"]) == 17
     assert m["ghost_l2_per_frame"] == [f["ghost_l2"] for f in m["frames"]]
-    # door plans 8 states and executes 8 actions: state k=8 of a plan does not exist (as in bench.evaluate)
+    # the smoke model plans 8 states (its training horizon) and executes 8: state k=8 of a plan does not exist
     assert [f["ghost_l2"] is None for f in m["frames"]] == [k == 8 for k in (f["k"] for f in m["frames"])]
 
     # the same episode through bench.evaluate (same model, seed and generator seed)
