@@ -94,8 +94,13 @@ def test_init_from_another_runs_checkpoint_changes_only_optimisation_settings(tm
     assert ident["init_from"] == {"checkpoint": "parent/ckpt_000000300", "steps": 300, "parent_config": "tiny",
                                   "changed": {"learning_rate": 3e-4}}
     assert [e["steps"] for e in out["evals"]] == [600], "the child's evaluations are its own"
-    again = train(child_cfg, 600, tmp_path / "child", init_from=ck, **KW)  # the same command resumes
+    import shutil
+
+    shutil.rmtree(ck)  # the parent run moved on (only its latest checkpoint is kept)
+    again = train(child_cfg, 600, tmp_path / "child", init_from=ck, **KW)  # the same command still resumes
     assert again["steps"] == 600 and again["evals"] == out["evals"]
+    train(cfg, 300, tmp_path / "parent2", **KW)
+    ck = tmp_path / "parent2" / "ckpt_000000300"
     with pytest.raises(TrainError, match="only learning_rate, batch_size, tau, gradient_steps may change"):
         train(cfg.with_changes(net_arch=(16, 16)), 600, tmp_path / "other", init_from=ck, **KW)
     with pytest.raises(TrainError, match="not a complete checkpoint"):

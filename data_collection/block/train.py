@@ -245,7 +245,13 @@ def train(cfg: BlockTrainConfig, steps: int, run_dir=None, *, eval_every: int = 
     if init_from is not None:
         if Path(init_from).resolve().parent == run_dir.resolve():
             raise TrainError("--init-from must name a checkpoint of another run (use another --run-dir)")
-        identity["init_from"], custom = init_source(Path(init_from), cfg, seed, eval_episodes)
+        ck = Path(init_from)
+        prev = json.loads((run_dir / "run.json").read_text()).get("identity", {}).get("init_from") \
+            if (run_dir / "run.json").is_file() else None
+        if prev and prev.get("checkpoint") == f"{ck.parent.name}/{ck.name}" and latest_checkpoint(run_dir):
+            identity["init_from"] = prev  # resuming this run from its own checkpoint: the parent may be gone
+        else:
+            identity["init_from"], custom = init_source(ck, cfg, seed, eval_episodes)
     run_dir.mkdir(parents=True, exist_ok=True)
     run_file = run_dir / "run.json"
     if run_file.is_file():
