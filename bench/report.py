@@ -203,7 +203,8 @@ def _models(table, store, plan) -> dict:
                     marker = {}
             meta = marker.get("meta") or {}
             out[r["model_key"]] = {
-                "trained_by": f"{meta.get('method_id', e.method)} on {r.get('task', e.task)}",
+                "trained_for": f"{r.get('method', e.method)} on {r.get('task', e.task)}",
+                "planner_family": meta.get("method_id"),
                 "steps": marker.get("step"), "finished_utc": marker.get("finished_utc"),
                 "train_compute_s": _train_compute_s(run_dir), "dataset": r.get("dataset"),
                 "machine": r.get("machine"), "run_dir": str(run_dir)}
