@@ -131,7 +131,7 @@ def _role_dims(task, role: str) -> list[int]:
         members = layout.role(role) if layout is not None else ()
     except KeyError:
         return []
-    return [i for m in members for i in range(layout.slice(m).start, layout.slice(m).stop)]
+    return [i for m in members for i in range(*layout.slice(m).indices(layout.obs_dim))]
 
 
 def run_batch(planner, task, seeds: list[int], cfg: EvalConfig, *, scale: np.ndarray | None = None,

@@ -103,7 +103,9 @@ def parse_overrides(items: list[str], method: str, task_id: str) -> dict:
 
     if not items:
         return {}
-    cfg_cls = type(registry.method_config(method, planning_problem(get_task(task_id))))
+    problem = planning_problem(get_task(task_id))
+    base = registry.method_config(method, problem)
+    cfg_cls = type(base)
     allowed = tuple(getattr(cfg_cls, "SAMPLING_FIELDS", ()))
     fields = {f.name for f in dataclasses.fields(cfg_cls)}
     out = {}
@@ -122,9 +124,12 @@ def parse_overrides(items: list[str], method: str, task_id: str) -> dict:
             value = raw  # a bare string, e.g. guide=goal
         out[name] = _as_tuple(value)
     try:
-        registry.method_config(method, planning_problem(get_task(task_id)), **out)
+        cfg = registry.method_config(method, problem, **out)
     except (TypeError, ValueError) as e:
         raise UserError(f"--set: {e}") from None
+    if cfg.training_identity() != base.training_identity():  # e.g. a guide choice the training depends on
+        raise UserError(f"--set {', '.join(out)}: changes the trained model of {method} (its checkpoint identity); "
+                        "use a registered variant instead")
     return out
 
 

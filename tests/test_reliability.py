@@ -88,6 +88,8 @@ CASES = [
          lambda r, t: ["--method", "diffuser", "--task", "door_open30", "--seeds", "5000"]),
     Case("set-training-field", "bench.run", "--set horizon: changes the trained model; sampling-time settings",
          lambda r, t: ["--method", "dexhanddiff", "--task", "door_open30", "--set", "horizon=16"]),
+    Case("set-field-the-training-depends-on", "bench.run", "--set guide: changes the trained model of dexhanddiff",
+         lambda r, t: ["--method", "dexhanddiff", "--task", "door_open30", "--set", "guide=inpaint"]),
     Case("set-unknown-field", "bench.run", "--set magic: is not a setting of diffuser",
          lambda r, t: ["--method", "diffuser", "--task", "door_open30", "--set", "magic=1"]),
     Case("door-angle-out-of-range", "bench.run", "door_open@170",
