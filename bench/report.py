@@ -186,28 +186,27 @@ def _train_compute_s(run_dir: Path) -> float | None:
     return float(sum((b - a) / rows[b] for a, b in zip([0] + steps, steps))) if steps else None
 
 
-def _models(table, store, plan) -> dict:
-    """Per model behind the table's stored cells: what it is, its training steps and compute, where it lives."""
+def _models(recs: list[tuple]) -> dict:
+    """Per model behind the table's stored cells ((entry, record) pairs): what it is, its training steps and
+    compute, where it lives."""
     out: dict = {}
-    for e in table.entries:
-        for k in plan.entry_cells.get((table.name, e.row, e.col)) or ():
-            r = store.get(k)
-            if r is None or not r.get("model_key") or r["model_key"] in out:
-                continue
-            run_dir = Path((r.get("train") or {}).get("run_dir") or "")
-            marker = {}
-            if (run_dir / "TRAINED.json").is_file():
-                try:
-                    marker = json.loads((run_dir / "TRAINED.json").read_text())
-                except ValueError:
-                    marker = {}
-            meta = marker.get("meta") or {}
-            out[r["model_key"]] = {
-                "trained_for": f"{r.get('method', e.method)} on {r.get('task', e.task)}",
-                "planner_family": meta.get("method_id"),
-                "steps": marker.get("step"), "finished_utc": marker.get("finished_utc"),
-                "train_compute_s": _train_compute_s(run_dir), "dataset": r.get("dataset"),
-                "machine": r.get("machine"), "run_dir": str(run_dir)}
+    for e, r in recs:
+        if not r.get("model_key") or r["model_key"] in out:
+            continue
+        run_dir = Path((r.get("train") or {}).get("run_dir") or "")
+        marker = {}
+        if (run_dir / "TRAINED.json").is_file():
+            try:
+                marker = json.loads((run_dir / "TRAINED.json").read_text())
+            except ValueError:
+                marker = {}
+        meta = marker.get("meta") or {}
+        out[r["model_key"]] = {
+            "trained_for": f"{r.get('method', e.method)} on {r.get('task', e.task)}",
+            "planner_family": meta.get("method_id"),
+            "steps": marker.get("step"), "finished_utc": marker.get("finished_utc"),
+            "train_compute_s": _train_compute_s(run_dir), "dataset": r.get("dataset"),
+            "machine": r.get("machine"), "run_dir": str(run_dir)}
     return out
 
 
@@ -216,8 +215,9 @@ def _provenance(table, preset, store, summary, plan) -> dict:
 
     from bench.run import git_commit, machine, versions
 
-    recs = [r for e in table.entries for r in (store.get(k) for k in plan.entry_cells.get(
+    pairs = [(e, r) for e in table.entries for r in (store.get(k) for k in plan.entry_cells.get(
         (table.name, e.row, e.col)) or ()) if r is not None]
+    recs = [r for _, r in pairs]
     commits = sorted({f"{r['git'].get('commit')}{' (dirty)' if r['git'].get('dirty') else ''}"
                       for r in recs if r.get("git")})
     cell_s = [float((r.get("wall_s") or {}).get("cell") or 0.0) for r in recs]
@@ -226,7 +226,7 @@ def _provenance(table, preset, store, summary, plan) -> dict:
             "command_line": " ".join(["python", "-m", *sys.argv]) if sys.argv else None,
             "cells": {s: int(n) for s, n in summary["status"].value_counts().items()},
             "cell_commits": commits, "eval_wall_s_total": float(sum(cell_s)),
-            "models": _models(table, store, plan),
+            "models": _models(pairs),
             "render_git": git_commit(), "render_machine": machine("cpu"), "versions": versions(),
             "note": "per-cell provenance (commit, machine, wall time, seeds) is in each store record; "
                     f"per-episode records are in {table.name}.episodes.csv"}
