@@ -17,9 +17,11 @@
 
 Identity (goes into the checkpoint key): `dataset_id` is the loaded dataset's id, plus `#<split name>` when a split
 filter applies and `[:N]` when `max_episodes` cuts it; `dataset_hash` is a sha256 of (the dataset's
-`metadata.json`, the size and sha256 of its `main_data.hdf5`, the selection). The file digest is computed once and
-cached in `<dataset>/data/.dexbench_digest.json` keyed by the file's size and mtime (recomputed when either
-changes; when the folder is read-only it is simply recomputed each time).
+`metadata.json` less the fields that say when, where and how fast it was built, the content of its `main_data.hdf5`
+(every array and attribute, not the file's bytes, which carry HDF5 timestamps), the selection), so a set rebuilt
+from the same seed gives the same hash and a results store committed by one machine matches the next one's models.
+The content digest is computed once and cached in `<dataset>/data/.dexbench_digest.json` keyed by the file's size
+and mtime (recomputed when either changes; when the folder is read-only it is simply recomputed each time).
 
 Within a process the last `CACHE_SIZE` loads are kept (keyed by the dataset file's path, size and mtime and by
 everything of the task that selects or labels episodes), so a sweep that runs many door cells in one worker reads
@@ -59,21 +61,50 @@ class DataError(RuntimeError):
 
 
 # ---------------------------------------------------------------------------------------------------------------
+# Metadata that records how and where a set was built, not what it holds: left out of the identity, so the same
+# episodes regenerated on another day, machine or worker count give the same dataset hash (and model keys).
+VOLATILE_METADATA = ("dataset_size",)
+VOLATILE_PROVENANCE = ("created_utc", "command_line", "machine", "collection_seconds", "chunks_reused",
+                       "chunks_generated", "workers", "chunk_size", "wall_s", "git")
+DIGEST_VERSION = "content-v1"
+
+
+def _hdf5_content_digest(path: Path) -> str:
+    """sha256 over every group's attributes and every dataset's name, dtype, shape and bytes, in sorted order: the
+    file's content, independent of HDF5's object timestamps and layout (which differ between identical rebuilds)."""
+    import h5py
+
+    h = hashlib.sha256()
+
+    def visit(group, prefix=""):
+        for k in sorted(group.attrs):
+            h.update(f"{prefix}@{k}={np.asarray(group.attrs[k]).tolist()!r};".encode())
+        for name in sorted(group):
+            obj = group[name]
+            if isinstance(obj, h5py.Group):
+                visit(obj, f"{prefix}/{name}")
+            else:
+                arr = np.ascontiguousarray(obj[()])
+                h.update(f"{prefix}/{name}:{arr.dtype.str}:{arr.shape};".encode())
+                h.update(arr.tobytes())
+
+    with h5py.File(path, "r") as f:
+        visit(f)
+    return h.hexdigest()
+
+
 def _file_digest(path: Path) -> str:
+    """The content digest of `path`, cached beside it keyed by size and mtime."""
     st = path.stat()
     cache = path.parent / DIGEST_CACHE
-    key = {"file": path.name, "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+    key = {"file": path.name, "size": st.st_size, "mtime_ns": st.st_mtime_ns, "version": DIGEST_VERSION}
     try:
         cached = json.loads(cache.read_text())
         if {k: cached.get(k) for k in key} == key and isinstance(cached.get("sha256"), str):
             return cached["sha256"]
     except (OSError, ValueError):
         pass
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 22), b""):
-            h.update(chunk)
-    digest = h.hexdigest()
+    digest = _hdf5_content_digest(path)
     try:
         tmp = cache.with_name(cache.name + f".tmp{os.getpid()}")
         tmp.write_text(json.dumps({**key, "sha256": digest}))
@@ -83,16 +114,30 @@ def _file_digest(path: Path) -> str:
     return digest
 
 
+def _stable_metadata(meta_path: Path) -> bytes:
+    try:
+        meta = json.loads(meta_path.read_text())
+    except ValueError:
+        return meta_path.read_bytes()  # not JSON: Minari will refuse it anyway; hash what is there
+    if isinstance(meta, dict):
+        meta = {k: v for k, v in meta.items() if k not in VOLATILE_METADATA}
+        prov = meta.get("dexbench_provenance")
+        if isinstance(prov, dict):
+            meta["dexbench_provenance"] = {k: v for k, v in prov.items() if k not in VOLATILE_PROVENANCE}
+    return json.dumps(meta, sort_keys=True, separators=(",", ":"), default=str).encode()
+
+
 def dataset_digest(data_dir: str | os.PathLike, selection: str = "") -> str:
-    """sha256 over metadata.json, main_data.hdf5 (size + content digest) and `selection` (16 hex digits)."""
+    """sha256 over metadata.json (less how it was built: `VOLATILE_*`), the content of main_data.hdf5 and
+    `selection` (16 hex digits). Rebuilding a set with the same generator, seed and versions gives the same digest."""
     data_dir = Path(data_dir)
     main = data_dir / "main_data.hdf5"
     h = hashlib.sha256()
     meta = data_dir / "metadata.json"
     if meta.is_file():
-        h.update(meta.read_bytes())
+        h.update(_stable_metadata(meta))
     if main.is_file():
-        h.update(f"{main.stat().st_size}:{_file_digest(main)}".encode())
+        h.update(f"{DIGEST_VERSION}:{_file_digest(main)}".encode())
     h.update(selection.encode())
     return h.hexdigest()[:16]
 
