@@ -65,16 +65,17 @@ efficiency:
 
 tables: table1 table2 table3 table4 ablation efficiency-table
 
-# The door reproduction at CPU scale (preset cpu: paper architecture, 8000 steps per model): table 1, the ablation
-# and the door columns of table 3 on the 5000-episode regenerated expert set. 7 models, about an hour each with 2
-# threads; resumable (rerun the same command); tables and per-episode records go to results/cpu/.
+# The door reproduction at CPU scale (preset cpu: paper architecture, 3000 steps per model): table 1, the ablation
+# and the door columns of table 3 on the 5000-episode regenerated expert set. 7 models, up to about 70 minutes each
+# with 2 threads; resumable (rerun the same command). The store is results/cpu/store (committed: finished cells
+# survive a new machine), tables and per-episode records go to results/cpu/.
 DOOR_TASKS = door_open30,door_open50,door_open70,door_open90,door_open110,door_close
 data-door-full:
 	$(PY) -m data_collection.adroit --task door --source dapg --episodes 5000
 
 door-cpu: data-door-full
 	$(PY) -m bench.sweep table1 ablation table3 --tasks $(DOOR_TASKS) --preset cpu --workers 1 --threads 2 \
-	  --data-source dapg --out results/cpu
+	  --data-source dapg --store results/cpu/store --out results/cpu
 
 clean:
 	rm -rf .pytest_cache build *.egg-info

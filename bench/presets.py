@@ -4,7 +4,7 @@
 |---|---|---|---|---|---|---|---|
 | smoke | 8, (1, 2) | 8 | 5 | 20 | 32 | 1 x 2 | `max_episode_steps` 24 (3 plans) |
 | quick | 32, (1, 2, 4, 8) | 32 | 20 | 2000 | 64 | 1 x 5 | full length |
-| cpu | 32, (1, 2, 4, 8) | 32 | 20 | 8 000 | 256 | 3 x 10 | full length |
+| cpu | 32, (1, 2, 4, 8) | 32 | 20 | 3 000 | 256 | 3 x 10 | full length |
 | paper | 32, (1, 2, 4, 8) | 32 | 20 | 500 000 | 256 | 3 x 10 | full length |
 
 `smoke` checks the mechanics only (well under a minute per method on a door task, 2 CPU cores); `quick` is a
@@ -12,8 +12,10 @@ run of minutes on this CPU: the paper's architecture, only fewer steps at a smal
 and its success rates mean little. It keeps the paper's width on purpose: the U-Net's first level maps the
 transition (28-67 dims here) onto `dim` channels, and a dim-16 net could not even learn to copy its input (an
 identity fit on 28-dim windows reached mean error 0.19 against 0.22 for predicting the mean; dim 64: 0.08);
-`cpu` keeps everything of `paper` but the step count (8000 at ~2.2-2.8 it/s with 2 threads: about an hour per
-model; the same budget for every method), for reproducing the door tables on this machine; `paper` is the appendix
+`cpu` keeps everything of `paper` but the step count, for reproducing the door tables on a 2-core machine: 3000
+steps, the same for every method, sized so the heaviest model (the joint DexHandDiff model, 0.71 it/s with 2 threads
+on an AVX2-only EPYC; diffuser 0.86, diffusion policy 1.05) trains in about 70 minutes, so that one session trains
+a model and evaluates its cells (it was 8000 steps, sized on an AVX-512 Xeon where the same step is ~2.5x faster); `paper` is the appendix
 (Adam 2e-4, batch 256, 5e5 steps, K = 20, train horizon 32, 3 tries x 10 seeds).
 The planning horizon and replanning period are per task (`bench.evaluate.TASK_HORIZONS`), capped at the preset's
 training horizon (a smoke model trained on 8-step windows plans 8 steps).
@@ -85,8 +87,8 @@ PRESETS: dict[str, Preset] = {
     "cpu": Preset(
         name="cpu",
         description="the door tables at CPU scale: paper architecture, batch 256, Adam 2e-4, K=20, 3 tries x 10 "
-                    "seeds; only the step count shrinks (8000, about an hour per model on 2 cores)",
-        train=TrainConfig(steps=8000, batch_size=256, lr=2e-4, ema_start_step=1000, log_every=100,
+                    "seeds; only the step count shrinks (3000, about an hour per model on 2 AVX2 cores)",
+        train=TrainConfig(steps=3000, batch_size=256, lr=2e-4, ema_start_step=1000, log_every=100,
                           checkpoint_every=500, keep_checkpoints=2, seed=0, progress=True),
         planner={"dim": 32, "dim_mults": (1, 2, 4, 8), "horizon": 32, "n_diffusion_steps": 20},
         protocol=Protocol(tries=3, seeds=10, timing_episodes=1),
