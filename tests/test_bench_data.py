@@ -111,3 +111,22 @@ def test_loads_are_cached_per_file_and_selection(root):
     fresh = training_episodes("door_open30", root=root)
     assert fresh.observations[0] is not a.observations[0]
     assert np.array_equal(fresh.observations[0], a.observations[0])
+
+
+@needs_dapg
+def test_rebuilt_dataset_keeps_its_identity(root, tmp_path):
+    """A set rebuilt from the same seed (other day, worker count, chunking) has the same hash, so models and stored
+    cells keyed by it stay valid on a new machine; the HDF5 file's bytes differ (its timestamps), the content not."""
+    from bench.data import dataset_identity
+    from data_collection import adroit
+
+    adroit.build_dapg("door", episodes=8, seed=0, root=tmp_path, dapg_dir=DAPG_DIR, workers=2, chunk_size=3,
+                      progress=False)
+    a = Path(root) / "dexbench/door/dapg-expert-v0/data/main_data.hdf5"
+    b = tmp_path / "dexbench/door/dapg-expert-v0/data/main_data.hdf5"
+    assert a.read_bytes() != b.read_bytes()
+    assert dataset_identity("door_open90", root=tmp_path) == dataset_identity("door_open90", root=root)
+    other = tmp_path / "seed1"
+    adroit.build_dapg("door", episodes=8, seed=1, root=other, dapg_dir=DAPG_DIR, workers=1, chunk_size=8,
+                      progress=False)
+    assert dataset_identity("door_open90", root=other)[1] != dataset_identity("door_open90", root=root)[1]
