@@ -168,6 +168,7 @@ def run_batch(planner, task, seeds: list[int], cfg: EvalConfig, *, scale: np.nda
         # diagnostics: where the goal quantity ended, how close the hand came to the contact point
         goal_dims, offset_dims = _role_dims(task, "goal_quantity"), _role_dims(task, "contact_offset")
         min_contact = np.full(B, np.inf)
+        goal_trace: list[list[list[float]]] = [[] for _ in range(B)]
         plan_ms: list[float] = []
         plan_calls = 0
         lock_steps = 0
@@ -186,6 +187,13 @@ def run_batch(planner, task, seeds: list[int], cfg: EvalConfig, *, scale: np.nda
                 raise RuntimeError(f"planner returned actions of shape {tuple(actions.shape)} for a batch of {B}")
             pred = None if plan.states is None else plan.states.detach().to("cpu", torch.float64).numpy()
             n_exec = min(cfg.replan_every, actions.shape[1])
+            if pred is not None and goal_dims:
+                g0 = goal_dims[0]
+                for b in range(B):
+                    if not done[b]:  # what the plan promised for the goal quantity: after this chunk, at its end
+                        goal_trace[b].append([lock_steps, round(float(cur[b][g0]), 4),
+                                              round(float(pred[b, min(n_exec, pred.shape[1] - 1), g0]), 4),
+                                              round(float(pred[b, -1, g0]), 4)])
             if on_step is not None:
                 on_step(step=lock_steps, k=0, envs=envs, plan=plan, states=cur, done=done)
             reached: list[list[np.ndarray]] = [[] for _ in range(B)]
@@ -242,6 +250,7 @@ def run_batch(planner, task, seeds: list[int], cfg: EvalConfig, *, scale: np.nda
             "goal": [float(x) for x in goal_vecs[b]],
             "final_goal_quantity": [float(x) for x in cur[b][goal_dims]] if goal_dims else None,
             "min_contact_distance": float(min_contact[b]) if offset_dims and np.isfinite(min_contact[b]) else None,
+            "goal_trace": goal_trace[b] or None,
         })
     return BatchResult(records, plan_calls, plan_ms, wall, int(steps.sum()))
 

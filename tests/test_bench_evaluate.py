@@ -61,6 +61,9 @@ def test_batched_lockstep_mechanics():
         assert r["ghost_l2"] is not None and r["ghost_l2"] > 0
         assert len(r["final_goal_quantity"]) == 1 and 0.0 <= r["final_goal_quantity"][0] < 1.6  # hinge, rad
         assert 0.0 < r["min_contact_distance"] < 1.0  # palm to handle, m
+        # one goal_trace row per plan call; the stub's plan holds the current state, so it promises "now"
+        assert [row[0] for row in r["goal_trace"]] == [0, 5, 10]
+        assert all(row[1] == row[2] == row[3] for row in r["goal_trace"])
     assert res.summary["success_std"] == pytest.approx(np.std(res.summary["success_per_try"]))
     assert res.summary["control_hz"] > 0 and res.timing["episodes"][0]["steps"] == 12
     # goals differ per seed for a task with random goals, and are recorded
@@ -72,7 +75,8 @@ def test_ghost_absent_without_states_and_zero_for_a_perfect_predictor():
     task = get_task("door_open30")
     cfg = EvalConfig(tries=1, seeds=2, plan_horizon=4, replan_every=4, max_episode_steps=8, timing_episodes=0)
     res = evaluate(StubPlanner(28, with_states=False), task, cfg, method_id="stub")
-    assert all(r["ghost_l2"] is None for r in res.records) and res.summary["ghost_l2"] is None
+    assert all(r["ghost_l2"] is None and r["goal_trace"] is None for r in res.records)
+    assert res.summary["ghost_l2"] is None
     assert res.summary["control_hz"] is None
 
 
