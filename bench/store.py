@@ -4,7 +4,8 @@
 
 A cell's key is a sha256 over everything that decides its numbers (`cell_key`): method, task, try, the preset
 (training config, planner overrides, protocol), the trained model's key (method config + dataset id and hash), the
-evaluation config, the guide file's sha256 and the device. A file is written under a temporary name in the same
+method's sampling-time settings (`bench.sweep.sampling_settings`: a changed default guidance scale is a new cell),
+the evaluation config, the guide file's sha256 and the device. A file is written under a temporary name in the same
 folder, fsynced, then renamed, so a reader sees either nothing or a complete record: a sweep killed at any moment
 leaves only finished cells, a rerun redoes the rest, and a cell can never be stored twice (one key, one file).
 A file that does not parse, or whose stored key differs from its name, is reported as corrupt and ignored (the cell
@@ -17,7 +18,7 @@ import json
 import os
 from pathlib import Path
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the key includes the planner's sampling-time settings
 
 
 def _canonical(obj) -> str:

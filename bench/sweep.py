@@ -86,6 +86,17 @@ def cell_preset_spec(preset) -> dict:
             "planner": dict(preset.planner), "protocol": dataclasses.asdict(preset.protocol)}
 
 
+def sampling_settings(config) -> dict:
+    """The planner's sampling-time settings (guidance scale, term weights, caps, ...): they decide a cell's numbers
+    but not its model, so they are part of the cell key and not of the model key."""
+    import json
+
+    from methods.checkpoint import to_jsonable
+
+    d = to_jsonable(config.to_dict())
+    return json.loads(json.dumps({f: d[f] for f in getattr(type(config), "SAMPLING_FIELDS", ()) if f in d}))
+
+
 def plan_sweep(tables, preset, *, data_source="auto", data_root=None, device="cpu") -> SweepPlan:
     import dataclasses
 
@@ -122,10 +133,11 @@ def plan_sweep(tables, preset, *, data_source="auto", data_root=None, device="cp
                     continue
                 cfg = eval_config_for(task, preset, config, device=device, progress=False, **e.eval_overrides)
                 eval_spec = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("progress", "tries")}
+                sampling = sampling_settings(config)
                 keys = []
                 for t in range(cfg.tries):
                     spec = {"method": e.method, "task": task.id, "try": t, "preset": preset_spec, "model_key": mkey,
-                            "eval": eval_spec, "guide_sha256": guide_sha, "device": device}
+                            "sampling": sampling, "eval": eval_spec, "guide_sha256": guide_sha, "device": device}
                     c = PlannedCell(cell_key(spec), spec, e.method, task.id, t, mkey,
                                     str(_repo_path(e.guide)) if e.guide else None, dict(e.eval_overrides))
                     plan.cells.append(c)

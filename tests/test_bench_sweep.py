@@ -253,3 +253,19 @@ def test_one_worker_evaluates_each_model_right_after_training_it():
     seq = [(kind, job["model_key"]) for kind, job in order_jobs(train, evals, workers=1)]
     assert seq == [("eval", "c"), ("train", "a"), ("eval", "a"), ("train", "b"), ("eval", "b"), ("eval", "b")]
     assert order_jobs(train, evals, workers=2) == train + evals
+
+
+def test_cell_keys_follow_sampling_settings_but_models_do_not(data_root, monkeypatch):
+    """A changed default guidance cap (a sampling-time setting) keeps the model and makes new cells, so stored
+    results of the old setting are never reported as the new one's."""
+    from methods import registry
+
+    table = _table(("dexhanddiff",), ("door_open30",))
+    base = plan_sweep([table], SMOKE, data_root=data_root)
+    entry = registry.METHODS["dexhanddiff"]
+    monkeypatch.setitem(registry.METHODS, "dexhanddiff",
+                        dataclasses.replace(entry, config={**entry.config, "guide_max_step": 0.2}))
+    capped = plan_sweep([table], SMOKE, data_root=data_root)
+    assert [c.model_key for c in base.cells] == [c.model_key for c in capped.cells]
+    assert not {c.key for c in base.cells} & {c.key for c in capped.cells}
+    assert capped.cells[0].spec["sampling"]["guide_max_step"] == 0.2
