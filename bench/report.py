@@ -186,27 +186,39 @@ def _train_compute_s(run_dir: Path) -> float | None:
     return float(sum((b - a) / rows[b] for a, b in zip([0] + steps, steps))) if steps else None
 
 
-def _models(recs: list[tuple]) -> dict:
+def _models(recs: list[tuple], store=None) -> dict:
     """Per model behind the table's stored cells ((entry, record) pairs): what it is, its training steps and
-    compute, where it lives."""
+    compute, where it lives. Read from the model's run folder and kept in ``<store>/models/<key>.json``, so the
+    provenance survives the checkpoints (a committed store rendered on another machine still has it)."""
     out: dict = {}
     for e, r in recs:
-        if not r.get("model_key") or r["model_key"] in out:
+        key = r.get("model_key")
+        if not key or key in out:
             continue
         run_dir = Path((r.get("train") or {}).get("run_dir") or "")
+        kept = None if store is None else store.root / "models" / f"{key}.json"
         marker = {}
         if (run_dir / "TRAINED.json").is_file():
             try:
                 marker = json.loads((run_dir / "TRAINED.json").read_text())
             except ValueError:
                 marker = {}
+        if not marker and kept is not None and kept.is_file():
+            try:
+                out[key] = json.loads(kept.read_text())
+                continue
+            except ValueError:
+                pass  # unreadable: describe the model from the cell alone
         meta = marker.get("meta") or {}
-        out[r["model_key"]] = {
+        out[key] = {
             "trained_for": f"{r.get('method', e.method)} on {r.get('task', e.task)}",
             "planner_family": meta.get("method_id"),
             "steps": marker.get("step"), "finished_utc": marker.get("finished_utc"),
             "train_compute_s": _train_compute_s(run_dir), "dataset": r.get("dataset"),
             "machine": r.get("machine"), "run_dir": str(run_dir)}
+        if marker and kept is not None:
+            kept.parent.mkdir(parents=True, exist_ok=True)
+            _atomic_write(kept, json.dumps(out[key], indent=1, default=str))
     return out
 
 
@@ -226,7 +238,7 @@ def _provenance(table, preset, store, summary, plan) -> dict:
             "command_line": " ".join(["python", "-m", *sys.argv]) if sys.argv else None,
             "cells": {s: int(n) for s, n in summary["status"].value_counts().items()},
             "cell_commits": commits, "eval_wall_s_total": float(sum(cell_s)),
-            "models": _models(pairs),
+            "models": _models(pairs, store),
             "render_git": git_commit(), "render_machine": machine("cpu"), "versions": versions(),
             "note": "per-cell provenance (commit, machine, wall time, seeds) is in each store record; "
                     f"per-episode records are in {table.name}.episodes.csv"}

@@ -76,7 +76,8 @@ def eval_job(job: dict) -> list[str]:
     from bench.data import state_scale
     from bench.evaluate import measure_control_frequency
     from bench.run import git_commit, machine, versions
-    from bench.store import Store
+    from bench.store import FORMAT_VERSION, Store
+    from bench.sweep import sampling_settings
     from methods.checkpoint import to_jsonable
 
     store = Store(job["store"])
@@ -88,6 +89,11 @@ def eval_job(job: dict) -> list[str]:
     if prep.model_key != job["model_key"]:
         raise RuntimeError(f"model key mismatch for {job['method']} on {job['task']}: planned {job['model_key']}, "
                            f"built {prep.model_key}")
+    built = sampling_settings(prep.planner.config)
+    for cell in todo:  # the key promised these sampling settings: evaluate nothing under others
+        if cell["spec"].get("sampling") != built:
+            raise RuntimeError(f"sampling settings mismatch for {job['method']} on {job['task']}: planned "
+                               f"{cell['spec'].get('sampling')}, built {built}")
     train_info = prep.ensure_trained(job.get("device", "cpu"))
     guide = None
     if job.get("guide"):
@@ -107,7 +113,7 @@ def eval_job(job: dict) -> list[str]:
         timing = measure_control_frequency(prep.planner, prep.task, cfg, try_idx=cell["try"]) \
             if cell["try"] == 0 and cfg.timing_episodes > 0 else {}
         record = {
-            "kind": "dexbench.cell", "format_version": 1,
+            "kind": "dexbench.cell", "format_version": FORMAT_VERSION,
             "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
             "spec": cell["spec"], "method": job["method"], "task": prep.task.id, "try": cell["try"],
             "model_key": prep.model_key, "eval_config": to_jsonable(cfg), "guide_file": guide,

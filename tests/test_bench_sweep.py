@@ -66,6 +66,12 @@ def test_sweep_trains_each_model_once_and_resumes_without_redoing(data_root, tmp
     models = json.loads((tmp_path / "out" / "mini.provenance.json").read_text())["models"]
     assert len(models) == 2 and all(m["steps"] == preset.train.steps and m["train_compute_s"] > 0
                                     for m in models.values())
+    # the checkpoints gone (another machine, the committed store): the model provenance is kept in the store
+    import shutil
+
+    shutil.rmtree(tmp_path / "ckpt")
+    render_table(table, preset, store, tmp_path / "out2", again["plan"], n_boot=50)
+    assert json.loads((tmp_path / "out2" / "mini.provenance.json").read_text())["models"] == models
 
 
 def test_cell_equals_bench_run_for_the_same_try(data_root, tmp_path):
