@@ -15,8 +15,8 @@ identity fit on 28-dim windows reached mean error 0.19 against 0.22 for predicti
 `cpu` keeps everything of `paper` but the step count, for reproducing the door tables on a 2-core machine: 3000
 steps, the same for every method, sized so the heaviest model (the joint DexHandDiff model, 0.71 it/s with 2 threads
 on an AVX2-only EPYC; diffuser 0.86, diffusion policy 1.05) trains in about 70 minutes, so that one session trains
-a model and evaluates its cells (it was 8000 steps, sized on an AVX-512 Xeon where the same step is ~2.5x faster); `paper` is the appendix
-(Adam 2e-4, batch 256, 5e5 steps, K = 20, train horizon 32, 3 tries x 10 seeds).
+a model and evaluates its cells (it was 8000 steps, sized on an AVX-512 Xeon where the same step is ~2.5x faster);
+`paper` is the appendix (Adam 2e-4, batch 256, 5e5 steps, K = 20, train horizon 32, 3 tries x 10 seeds).
 The planning horizon and replanning period are per task (`bench.evaluate.TASK_HORIZONS`), capped at the preset's
 training horizon (a smoke model trained on 8-step windows plans 8 steps).
 """
