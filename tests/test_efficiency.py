@@ -34,8 +34,10 @@ def test_compiled_denoiser_plans_like_eager_and_leaves_the_state_dict():
     planner.diffusion.compile_for_inference()
     fast = _plan(planner, og)
     assert sorted(planner.state_dict()) == keys, "the compiled module must not enter the checkpoint"
-    torch.testing.assert_close(fast.actions, ref.actions, atol=1e-4, rtol=1e-4)
-    torch.testing.assert_close(fast.states, ref.states, atol=1e-4, rtol=1e-4)
+    # inductor's kernels reorder reductions by ISA: 20 guided denoising steps differ by up to 1.3e-4 on an AVX2
+    # EPYC (under 1e-4 on an AVX-512 Xeon); the jit backend, the default, is bitwise (tests/test_fast_infer.py)
+    torch.testing.assert_close(fast.actions, ref.actions, atol=5e-4, rtol=1e-3)
+    torch.testing.assert_close(fast.states, ref.states, atol=5e-4, rtol=1e-3)
     planner.train()  # training mode never uses the compiled path
     assert planner.diffusion._denoiser() is planner.diffusion.model
     planner.diffusion.compile_for_inference(False)
