@@ -93,8 +93,15 @@ def sampling_settings(config) -> dict:
 
     from methods.checkpoint import to_jsonable
 
+    import dataclasses
+
+    cls = type(config)
+    defaults = {f.name: f.default for f in dataclasses.fields(cls)}
+    # fields added after cells were stored: left out of the key while at their default (which reproduces the
+    # behaviour from before the field existed), so adding one keeps the finished cells
+    omit = {f for f in getattr(cls, "KEY_OMIT_AT_DEFAULT", ()) if getattr(config, f) == defaults.get(f)}
     d = to_jsonable(config.to_dict())
-    return json.loads(json.dumps({f: d[f] for f in getattr(type(config), "SAMPLING_FIELDS", ()) if f in d}))
+    return json.loads(json.dumps({f: d[f] for f in getattr(cls, "SAMPLING_FIELDS", ()) if f in d and f not in omit}))
 
 
 def plan_sweep(tables, preset, *, data_source="auto", data_root=None, device="cpu") -> SweepPlan:

@@ -56,6 +56,7 @@ from typing import Any, Callable, ClassVar
 import torch
 
 from methods.backbone import DiffusionConfig, GaussianDiffusion, Guidance, GuideContext, Normalizer, TemporalUnet
+from methods.backbone.hooks import GUIDE_TARGETS
 from methods.backbone import make_loss_weights
 from methods.base import EpisodeBatch, Plan, PlanningProblem
 from methods.common import (
@@ -106,7 +107,9 @@ class DexHandDiffConfig(PlannerConfig):
     term_weights: tuple[tuple[str, float], ...] = ()  # e.g. (("align", 2.0),)
     guidance_scale: float | None = None  # alpha; None: problem.guidance_scale
     scale_by_variance: bool = False  # the Sigma of Eq. 5 (see the module docstring for why it is off)
+    guide_target: str = "x0"  # "x0" (the predicted clean plan), "mean" (Eq. 5's posterior mean) or "x_t"
     guide_max_step: float | None = 0.1  # per-entry cap of one guidance step, in normalised units
+    guide_max_norm: float | None = None  # cap of the L2 norm of one guidance step per plan (keeps its direction)
     guide_clip_grad_norm: float | None = None
     n_guide_steps: int = 1
     stop_grad_timestep: int = 0
@@ -123,8 +126,11 @@ class DexHandDiffConfig(PlannerConfig):
 
     SAMPLING_FIELDS: ClassVar[tuple[str, ...]] = (
         "plan_horizon", "guide", "dynamics_guide", "soft_goal", "align_phase", "phase_width", "object_delta",
-        "finger_delta", "adaptive_scale", "term_weights", "guidance_scale", "scale_by_variance", "guide_max_step",
-        "guide_clip_grad_norm", "n_guide_steps", "stop_grad_timestep", "guide_file", "clip_actions")
+        "finger_delta", "adaptive_scale", "term_weights", "guidance_scale", "scale_by_variance", "guide_target",
+        "guide_max_step", "guide_max_norm", "guide_clip_grad_norm", "n_guide_steps", "stop_grad_timestep",
+        "guide_file", "clip_actions")
+
+    KEY_OMIT_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("guide_target", "guide_max_norm")  # see bench.sweep
 
     def training_identity(self) -> dict:
         d = super().training_identity()
@@ -140,6 +146,10 @@ class DexHandDiffConfig(PlannerConfig):
             raise ValueError(f"plan_horizon must be >= 2, got {self.plan_horizon}")
         if self.guide_max_step is not None and self.guide_max_step <= 0:
             raise ValueError(f"guide_max_step must be positive or None, got {self.guide_max_step}")
+        if self.guide_max_norm is not None and self.guide_max_norm <= 0:
+            raise ValueError(f"guide_max_norm must be positive or None, got {self.guide_max_norm}")
+        if self.guide_target not in GUIDE_TARGETS:
+            raise ValueError(f"guide_target must be one of {', '.join(GUIDE_TARGETS)}, got {self.guide_target!r}")
 
 
 class DexHandDiff(Planner):
@@ -325,10 +335,11 @@ class DexHandDiff(Planner):
         c = self.config
         alpha = float(self.problem.guidance_scale if c.guidance_scale is None else c.guidance_scale)
         return Guidance(
-            fn=self._guide_fn(goal, user), scale=alpha, target="x0", n_steps=c.n_guide_steps,
+            fn=self._guide_fn(goal, user), scale=alpha, target=c.guide_target, n_steps=c.n_guide_steps,
             scale_by_variance=c.scale_by_variance,
             clip_grad_value=None if c.guide_max_step is None else c.guide_max_step / alpha,
             clip_grad_norm=c.guide_clip_grad_norm, stop_grad_timestep=c.stop_grad_timestep,
+            max_step_norm=c.guide_max_norm,
         )
 
     @torch.no_grad()

@@ -13,7 +13,8 @@ Goal, two registered variants of this one module (``goal_mode``):
   (``Normalizer.unnormalize`` is differentiable, so ``g`` is taken through it), ``alpha`` is
   ``problem.guidance_scale`` unless ``guidance_scale`` overrides it, and ``Sigma`` is the step's posterior variance
   (``scale_by_variance``). The gradient is applied to the predicted x0 (the backbone's default for x0 models; set
-  ``guide_target="x_t"`` for Janner's gradient at the noisy sample). The inpainted ``s_0`` receives no gradient.
+  ``guide_target="mean"`` for the gradient at Eq. 5's posterior mean, ``"x_t"`` for Janner's at the noisy
+  sample). The inpainted ``s_0`` receives no gradient.
 * ``"inpaint"`` (id ``diffuser_inpaint``): no guidance; the goal dims ``problem.goal_inpaint(goal)`` are fixed in
   the *final* planned state (normalised with the state normaliser), next to ``s_0`` -- Diffuser's maze2d
   start/goal conditioning. Training inpaints the same dims of each window's last state with their data values, so
@@ -26,6 +27,7 @@ from dataclasses import dataclass
 import torch
 
 from methods.backbone import Guidance, GuideContext
+from methods.backbone.hooks import GUIDE_TARGETS
 from methods.base import Plan, PlanningProblem
 from methods.common import (
     StateDiffusionConfig,
@@ -45,7 +47,7 @@ GOAL_MODES = ("guide", "inpaint")
 class DiffuserConfig(StateDiffusionConfig):
     goal_mode: str = "guide"  # "guide": reward-gradient guidance; "inpaint": goal dims fixed at the last step
     guidance_scale: float | None = None  # alpha; None: problem.guidance_scale (the paper's {500, 1000, 2000})
-    guide_target: str = "x0"  # gradient at the predicted x0 (default) or at the noisy sample x_t (Janner)
+    guide_target: str = "x0"  # at the predicted x0 (default), the step's posterior mean ("mean", Eq. 5) or x_t (Janner)
     scale_by_variance: bool = True  # the Sigma in mu + alpha Sigma g
     n_guide_steps: int = 1  # gradient steps per denoising step (Janner's repo: 2 at scale 0.1, on x_t)
     guide_clip_grad_norm: float | None = None
@@ -55,8 +57,8 @@ class DiffuserConfig(StateDiffusionConfig):
         super().__post_init__()
         if self.goal_mode not in GOAL_MODES:
             raise ValueError(f"goal_mode must be one of {', '.join(GOAL_MODES)}, got {self.goal_mode!r}")
-        if self.guide_target not in ("x0", "x_t"):
-            raise ValueError(f"guide_target must be 'x0' or 'x_t', got {self.guide_target!r}")
+        if self.guide_target not in GUIDE_TARGETS:
+            raise ValueError(f"guide_target must be one of {', '.join(GUIDE_TARGETS)}, got {self.guide_target!r}")
 
 
 class Diffuser(StateDiffusionPlanner):

@@ -292,7 +292,7 @@ def test_inpainting_holds_exactly(trained, sampler):
 
 
 @pytest.mark.parametrize("sampler", SAMPLERS)
-@pytest.mark.parametrize("target", ["x0", "x_t"])
+@pytest.mark.parametrize("target", ["x0", "x_t", "mean"])
 def test_guide_moves_coordinate_up(trained, sampler, target):
     diff, _ = trained
     k = 1
@@ -305,7 +305,7 @@ def test_guide_moves_coordinate_up(trained, sampler, target):
     base = diff.sample(8, H, sampler=sampler, generator=torch.Generator().manual_seed(0)).trajectory
     # x0 guidance moves the prediction itself; x_t guidance (Diffuser-style) is re-denoised by an x0 model at every
     # step, so its effect is much weaker per unit of scale
-    scale, min_shift, ratio = (0.1, 0.05, 5.0) if target == "x0" else (1.0, 0.008, 1.5)
+    scale, min_shift, ratio = {"x0": (0.1, 0.05, 5.0), "x_t": (1.0, 0.008, 1.5), "mean": (0.1, 0.05, 5.0)}[target]
     guided_out = diff.sample(8, H, sampler=sampler, generator=torch.Generator().manual_seed(0),
                              guide=Guidance(reward, scale=scale, target=target))
     guided = guided_out.trajectory
@@ -315,7 +315,62 @@ def test_guide_moves_coordinate_up(trained, sampler, target):
     assert shift[k].item() > ratio * others.item(), shift  # the other coordinates are not pushed the same way
     assert len(guided_out.guide_values) == 20 and guided_out.guide_values[0].shape == (8,)
     assert [c[0] for c in calls] == list(range(20)) and calls[0][1] == 19
-    assert all(c[2] == target and c[3] == (target == "x0") for c in calls)
+    assert all(c[2] == target and c[3] == (target != "x_t") for c in calls)
+
+
+def test_mean_guidance_is_the_posterior_mean_plus_the_step(trained):
+    """target="mean" guides the reverse step's mean: x_{t-1} - mu is the sampler's noise alone (mean 0, the
+    posterior variance), and the guide is called with mu, not with x0 or x_t."""
+    diff, _ = trained
+    seen = []
+
+    def record(x, ctx):
+        seen.append((ctx.step, x.detach().clone(), ctx.x0.clone(), ctx.x_t.clone()))
+        return (x * 0.0).sum(dim=(1, 2))  # zero reward: the step is unguided, only mu is observed
+
+    n = 4096
+    out = diff.sample(n, H, generator=torch.Generator().manual_seed(0), return_trace=True,
+                      guide=Guidance(record, scale=1.0, target="mean"))
+    sched = diff.make_sampler("ddpm")
+    for step in (2, 10, 18):
+        _, mu, x0, x_t = seen[step]
+        assert not torch.allclose(mu, x0) and not torch.allclose(mu, x_t)
+        noise = out.trace[step + 1] - mu
+        var = diff._posterior_variance(sched.timesteps, step, torch.float32)
+        assert noise.mean().abs() < 4 * var ** 0.5 / (n * H * D) ** 0.5
+        assert abs(noise.std().item() - var ** 0.5) < 0.03 * var ** 0.5
+    _, mu, x0, _ = seen[-1]
+    assert torch.allclose(mu, x0, atol=1e-6)  # the last step's mean is the clean prediction
+    # deterministic samplers: the sample is the mean; DDIM with noise refuses
+    for s in ("ddim", "dpmsolver++"):
+        seen.clear()
+        out = diff.sample(4, H, sampler=s, generator=torch.Generator().manual_seed(0), return_trace=True,
+                          guide=Guidance(record, scale=1.0, target="mean"))
+        assert all(torch.equal(mu, out.trace[i + 1]) for i, mu, _, _ in seen)
+    with pytest.raises(ValueError, match="eta = 0"):
+        diff.sample(2, H, sampler="ddim", eta=1.0, guide=Guidance(record, target="mean"))
+
+
+def test_max_step_norm_caps_the_step_and_keeps_its_direction(trained):
+    diff, _ = trained
+    w = torch.tensor([1.0, -3.0, 0.0, 0.5])
+    got = []
+
+    def rew(x, ctx):
+        got.append(x.detach().clone())
+        return (x * w).sum(dim=(1, 2))  # gradient w everywhere: step direction w, norm scale * |w| * sqrt(H)
+
+    diff = GaussianDiffusion(diff.model, DiffusionConfig(clip_sample=False))  # the data-range clip changes steps
+    out = diff.sample(3, H, generator=torch.Generator().manual_seed(0), return_trace=True,
+                      guide=Guidance(rew, scale=100.0, target="x0", max_step_norm=0.25))
+    step = out.x0_trace - torch.stack(got)  # guided x0 minus the x0 the guide saw, per sampling step
+    assert torch.allclose(step.flatten(2).norm(dim=2), torch.full((20, 3), 0.25), atol=1e-5)
+    direction = step / step.flatten(2).norm(dim=2)[..., None, None]
+    assert torch.allclose(direction, (w / (w.norm() * H ** 0.5)).expand_as(direction), atol=1e-5)
+    with pytest.raises(ValueError, match="max_step_norm"):
+        Guidance(rew, max_step_norm=0.0)
+    with pytest.raises(ValueError, match="x0, x_t, mean"):
+        Guidance(rew, target="eps")
 
 
 def test_guide_options(trained):

@@ -78,6 +78,26 @@ def test_goal_guidance_moves_object_toward_goal(trained):
     assert err["full"] < err["none"], err
 
 
+def test_direction_keeping_cap_and_mean_target(trained):
+    """guide_max_norm (a cap on the step's norm, not on each entry) and Eq. 5 on the posterior mean both still
+    guide toward the goal; bad values are refused."""
+    planner, p, data, *_ = trained
+    near, _ = _contact_obs(data)
+    goal = torch.full((8, 1), 0.9)
+    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    ref = _clone(planner, p, guide="none").plan(near, goal, generator=gen())
+    none_err = (ref.states[:, 1:, 4] - 0.9).abs().mean().item()
+    for kw in (dict(guide_max_step=None, guide_max_norm=0.5),
+               dict(guide_target="mean", guide_max_step=None, guide_max_norm=0.5)):
+        plan = _clone(planner, p, guide="goal", **kw).plan(near, goal, generator=gen())
+        err = (plan.states[:, 1:, 4] - 0.9).abs().mean().item()
+        assert err < none_err - 0.01, (kw, err, none_err)
+    with pytest.raises(ValueError, match="guide_target"):
+        DexHandDiffConfig(guide_target="eps")
+    with pytest.raises(ValueError, match="guide_max_norm"):
+        DexHandDiffConfig(guide_max_norm=0.0)
+
+
 def test_align_guidance_moves_palm_to_contact(trained):
     planner, p, data, *_ = trained
     _, far = _contact_obs(data)

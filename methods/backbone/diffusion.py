@@ -344,6 +344,24 @@ class GaussianDiffusion(nn.Module):
             var = (1 - abar[0]) / (1 - abar[1]) * (1 - abar[1] / abar[0]) if len(abar) > 1 else 1 - abar[0]
         return float(var)
 
+    @staticmethod
+    def _posterior_mean(sched, sampler: str, x0: torch.Tensor, x_t: torch.Tensor, t: int, prev: torch.Tensor,
+                        eta: float) -> torch.Tensor:
+        """The mean of the reverse step the scheduler just sampled (``prev`` = this mean + noise)."""
+        if sampler != "ddpm":  # DDIM with eta = 0 and DPM-Solver++ are deterministic: the sample is the mean
+            if sampler == "ddim" and eta:
+                raise ValueError("guidance on the posterior mean needs a deterministic DDIM (eta = 0)")
+            return prev
+        # diffusers' DDPM posterior mean (Ho et al. Eq. 7) over the scheduler's own (possibly strided) timesteps
+        prev_t = int(sched.previous_timestep(t))
+        abar = sched.alphas_cumprod
+        a_t = abar[t]
+        a_prev = abar[prev_t] if prev_t >= 0 else sched.one
+        alpha, beta = a_t / a_prev, 1 - a_t / a_prev
+        c_x0 = (a_prev ** 0.5) * beta / (1 - a_t)
+        c_xt = (alpha ** 0.5) * (1 - a_prev) / (1 - a_t)
+        return c_x0.to(x0) * x0 + c_xt.to(x0) * x_t
+
     def _guide(
         self, g: Guidance, x: torch.Tensor, ctx: GuideContext, inp: Inpaint | None, variance: float,
     ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -352,10 +370,10 @@ class GaussianDiffusion(nn.Module):
         for _ in range(g.n_steps):
             with torch.enable_grad():
                 xg = x.detach().requires_grad_(True)
-                if ctx.target == "x0":
-                    ctx.x0 = xg.detach()
-                else:
+                if ctx.target == "x_t":
                     ctx.x_t = xg.detach()
+                elif ctx.target == "x0":
+                    ctx.x0 = xg.detach()
                 reward = g.fn(xg, ctx)
                 if reward.ndim == 0:
                     reward = reward.expand(b)
@@ -375,7 +393,11 @@ class GaussianDiffusion(nn.Module):
                 grad = grad * (g.clip_grad_norm / norm).clamp(max=1.0).reshape(b, 1, 1)
             if g.scale_by_variance:
                 grad = grad * variance
-            x = x + g.scale * grad
+            step = g.scale * grad
+            if g.max_step_norm is not None:
+                norm = step.flatten(1).norm(dim=1).clamp_min(1e-12)
+                step = step * (g.max_step_norm / norm).clamp(max=1.0).reshape(b, 1, 1)
+            x = x + step
             if inp is not None:
                 x = inp.apply(x)
         return x, reward.detach()
@@ -454,7 +476,14 @@ class GaussianDiffusion(nn.Module):
                     x0 = x0.clamp(-lim, lim)
                 if inp is not None:
                     x0 = inp.apply(x0)
-            x = sched.step(x0, t_int, x, **step_kwargs).prev_sample
+            prev = sched.step(x0, t_int, x, **step_kwargs).prev_sample
+            if guided and guide.target == "mean":  # Eq. 5: x_{t-1} = mu + step(mu) + sigma z = prev + step(mu)
+                mu = self._posterior_mean(sched, sampler, x0, x, t_int, prev, eta)
+                ctx = GuideContext(i, n, t_int, x.detach(), x0.detach(), "mean")
+                mu_guided, r = self._guide(guide, mu, ctx, inp, var)
+                prev = prev + (mu_guided - mu)
+                guide_values.append(r)
+            x = prev
             if inp is not None:
                 x = inp.apply(x)
             if return_trace:

@@ -83,6 +83,9 @@ def make_inpaint(spec: InpaintSpec, shape: tuple[int, int, int], device, dtype=t
 # ---------------------------------------------------------------------------------------------------------------
 # Guidance
 # ---------------------------------------------------------------------------------------------------------------
+GUIDE_TARGETS = ("x0", "x_t", "mean")
+
+
 @dataclass
 class GuideContext:
     step: int  # 0 = first (noisiest) sampling step
@@ -90,21 +93,28 @@ class GuideContext:
     timestep: int  # diffusion timestep of this step (training-schedule index, K-1 ... 0)
     x_t: torch.Tensor  # current noisy sample (detached)
     x0: torch.Tensor | None  # current x0 prediction (detached); None when guiding on x_t before the network call
-    target: str  # "x0" or "x_t": what the guide's first argument is
+    target: str  # "x0", "x_t" or "mean": what the guide's first argument is
 
 
 @dataclass
 class Guidance:
     fn: Callable[[torch.Tensor, GuideContext], torch.Tensor]  # reward per batch item, to maximise
     scale: float = 1.0
-    target: str = "x0"  # "x0": gradient at the predicted x0, added to it; "x_t": at the noisy sample (Diffuser)
+    # "x0": gradient at the predicted x0, added to it; "x_t": at the noisy sample (Diffuser); "mean": at the posterior
+    # mean mu of the reverse step, added to it: x_{t-1} ~ N(mu + scale * g, Sigma) (DexHandDiff Eq. 5, with
+    # scale_by_variance for its Sigma)
+    target: str = "x0"
     n_steps: int = 1
     scale_by_variance: bool = False
     clip_grad_value: float | None = None
     clip_grad_norm: float | None = None  # per batch item, L2 over the whole trajectory
     stop_grad_timestep: int = 0  # no guidance at diffusion timesteps t < this
     grad_mask: torch.Tensor | None = None  # bool/0-1, broadcastable to (B, H, D): entries the guide may move
+    # per batch item, L2 over the trajectory, of the whole step (after scale and variance): the direction is kept
+    max_step_norm: float | None = None
 
     def __post_init__(self):
-        if self.target not in ("x0", "x_t"):
-            raise ValueError(f"guidance target must be 'x0' or 'x_t', got {self.target!r}")
+        if self.target not in GUIDE_TARGETS:
+            raise ValueError(f"guidance target must be one of {', '.join(GUIDE_TARGETS)}, got {self.target!r}")
+        if self.max_step_norm is not None and not self.max_step_norm > 0:
+            raise ValueError(f"max_step_norm must be positive or None, got {self.max_step_norm}")
