@@ -331,6 +331,9 @@ def main(argv=None) -> int:
         methods = set(a.methods.split(",")) if a.methods else None
         tasks = set(a.tasks.split(",")) if a.tasks else None
         _check_ids(methods, tasks)
+        # the tables are rendered whole (every cell the store has, the rest marked not run): running a few
+        # methods must not overwrite a table with fewer rows than the store holds
+        render = [restrict(t, None, tasks) for t in tables]
         tables = [restrict(t, methods, tasks) for t in tables]
         if not any(t.entries for t in tables):
             raise SweepError("--methods / --tasks leave no entries in the chosen tables")
@@ -367,8 +370,8 @@ def main(argv=None) -> int:
         if not a.no_render:
             from bench.report import render_tables
 
-            for path in render_tables(tables, preset, store, out, data_source=a.data_source, data_root=a.data_root,
-                                      device=a.device, plan=res["plan"]):
+            for path in render_tables(render, preset, store, out, data_source=a.data_source, data_root=a.data_root,
+                                      device=a.device, plan=None if methods else res["plan"]):
                 print(f"wrote {path}")
         return 1 if res["errors"] else 0
     except SweepError as e:

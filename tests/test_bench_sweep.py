@@ -174,6 +174,27 @@ def test_render_matches_a_hand_made_store(data_root, tmp_path):
     assert prov["cells"] == {"done": 1, "not run": 1} and prov["models"] == {}
 
 
+def test_sweep_of_some_methods_renders_the_whole_table(data_root, tmp_path, monkeypatch):
+    """`--methods diffuser` runs only diffuser cells but the table it writes keeps the other rows of the store."""
+    from bench import tables as tables_mod
+    from bench.sweep import main
+
+    assert SMOKE.protocol.tries == 1
+    table = _table(("dexhanddiff", "diffuser"), ("door_open30",))
+    monkeypatch.setitem(tables_mod.TABLES, "mini", table)
+    plan = plan_sweep([table], SMOKE, data_root=data_root)
+    store = Store(tmp_path / "store")
+    for c in plan.cells:  # both rows already done: the sweep has nothing to train or run
+        store.put(c.key, {"try": c.try_idx, "timing": {}, "episodes": [
+            {"seed": i, "success": c.method == "dexhanddiff", "ghost_l2": 1.0} for i in range(2)]})
+    rc = main(["mini", "--preset", "smoke", "--methods", "diffuser", "--store", str(tmp_path / "store"),
+               "--data-root", str(data_root), "--ckpt-dir", str(tmp_path / "ckpt"), "--out", str(tmp_path / "out"),
+               "--workers", "1", "--quiet"])
+    assert rc == 0
+    md = (tmp_path / "out" / "mini.md").read_text()
+    assert "| dexhanddiff | 100.0 ± 0.0 |" in md and "| diffuser | 0.0 ± 0.0 |" in md
+
+
 def test_store_ignores_corrupt_and_foreign_files(tmp_path):
     store = Store(tmp_path)
     k = cell_key({"a": 1})
