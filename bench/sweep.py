@@ -89,11 +89,10 @@ def cell_preset_spec(preset) -> dict:
 def sampling_settings(config) -> dict:
     """The planner's sampling-time settings (guidance scale, term weights, caps, ...): they decide a cell's numbers
     but not its model, so they are part of the cell key and not of the model key."""
+    import dataclasses
     import json
 
     from methods.checkpoint import to_jsonable
-
-    import dataclasses
 
     cls = type(config)
     defaults = {f.name: f.default for f in dataclasses.fields(cls)}

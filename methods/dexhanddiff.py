@@ -35,6 +35,12 @@ variance ``Sigma_i`` of the paper's Eq. 5 (0.99 at the first of 20 steps, 0.006 
 because on x0 guidance the late steps are the ones that persist (the scheduler's x0 coefficient grows to 1 while
 Sigma shrinks to ~0), so the Sigma-weighted step had no measurable effect on the toy task of the tests.
 ``guide_max_step=None`` disables the clip (``guide_clip_grad_norm`` can then bound the per-item L2 norm).
+The per-entry clip acts like a sign step: every entry with a non-zero gradient moves by the full cap, so on the door
+the planned actions (whose only gradient is the small dynamics term) move as far as the hinge does.
+``guide_max_norm`` instead caps the L2 norm of the whole step per plan and keeps its direction, and
+``guide_target="mean"`` takes the gradient at the reverse step's posterior mean and adds it there (Eq. 5 as the
+paper writes it). Both are measured on held-out door goals in ``results/cpu/README.md``; neither made the plans
+follow the goal at the CPU training budget, so the defaults stay.
 
 Variants (``guide`` and friends; see ``VARIANTS``, and ``methods.registry``)
 ---------------------------------------------------------------------------
