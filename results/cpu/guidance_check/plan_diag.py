@@ -60,7 +60,8 @@ def main(specs):
             for term in pl.composed.spec.terms:
                 r = term.reward(view)
                 c = pl.composed._factor(term.name, r)
-                gate = 1.0 if term.phase == "always" else (m if term.phase == "contact" else 1 - m)
+                phased = pl.composed.spec.phased  # as ComposedGuide gates its terms (goal-only guides are not)
+                gate = 1.0 if not phased or term.phase == "always" else (m if term.phase == "contact" else 1 - m)
                 (g,) = torch.autograd.grad((gate * term.weight * c * r).sum(), x, retain_graph=True,
                                            allow_unused=True)
                 terms[term.name] = torch.zeros_like(x) if g is None else g.detach()
