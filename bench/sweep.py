@@ -191,6 +191,36 @@ def make_jobs(plan: SweepPlan, store, preset, *, ckpt_dir, data_source, data_roo
     return train, evals
 
 
+def model_status_lines(plan: SweepPlan, store, preset, ckpt_dir=None) -> list:
+    """One line a model: its key, the methods whose cells it serves, its training state and its cells' progress,
+    so a resumed sweep says up front what it will train and from which checkpoint."""
+    from bench.cell import default_ckpt_dir, is_trained
+    from methods.checkpoint import CheckpointError, latest_checkpoint
+
+    methods: dict = {}
+    cells: dict = {}
+    for c in plan.cells:
+        methods.setdefault(c.model_key, set()).add(c.method)
+        cells.setdefault(c.model_key, []).append(c.key)
+    lines = []
+    for mkey in plan.model_of:
+        run_dir = default_ckpt_dir(ckpt_dir) / mkey
+        if is_trained(run_dir, preset.train.steps):
+            state = "trained"
+        else:
+            try:
+                ck = latest_checkpoint(run_dir)
+            except CheckpointError as e:
+                ck, state = None, f"broken checkpoint ({e})"
+            else:
+                state = f"resumes from {ck.name}" if ck else "not started"
+            state = f"to train to step {preset.train.steps}, {state}"
+        done = sum(store.has(k) for k in cells[mkey])
+        lines.append(f"  model {mkey} ({', '.join(sorted(methods[mkey]))}): {state}; "
+                     f"{done}/{len(cells[mkey])} cells done")
+    return lines
+
+
 def order_jobs(train: list, evals: list, workers: int) -> list:
     """One job list. With one worker each model's evaluations follow its training (cells of trained models first),
     so finished cells reach the store, and the tables, while later models still train. With several workers every
@@ -349,6 +379,8 @@ def main(argv=None) -> int:
             plan = plan_sweep(tables, preset, data_source=a.data_source, data_root=a.data_root, device=a.device)
             done = sum(store.has(c.key) for c in plan.cells)
             print(f"{len(plan.cells)} cells ({done} done), {len(plan.model_of)} models, {len(plan.skipped)} skipped")
+            for line in model_status_lines(plan, store, preset, a.ckpt_dir):
+                print(line)
             for (m, t, g, _), why in plan.skipped.items():
                 print(f"  skip {m} on {t}: {why}")
             return 0

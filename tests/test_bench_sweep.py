@@ -17,7 +17,7 @@ import pytest
 from bench.executors import LocalExecutor
 from bench.presets import get_preset
 from bench.store import Store, cell_key
-from bench.sweep import order_jobs, plan_sweep, restrict, run_sweep
+from bench.sweep import model_status_lines, order_jobs, plan_sweep, restrict, run_sweep
 from bench.tables import Entry, TableSpec, get_table
 
 REPO = Path(__file__).resolve().parent.parent
@@ -59,6 +59,8 @@ def test_sweep_trains_each_model_once_and_resumes_without_redoing(data_root, tmp
     mtimes = {k: store.path(k).stat().st_mtime_ns for k in store.keys()}
     again = _run(table, tmp_path, data_root, preset)
     assert again["done_before"] == 8 and again["trained"] == 0
+    status = model_status_lines(again["plan"], store, preset, tmp_path / "ckpt")
+    assert len(status) == 2 and all(line.endswith("trained; 4/4 cells done") for line in status), status
     assert {k: store.path(k).stat().st_mtime_ns for k in store.keys()} == mtimes, "finished cells were redone"
     from bench.report import render_table
 
@@ -90,6 +92,22 @@ def test_cell_equals_bench_run_for_the_same_try(data_root, tmp_path):
     fields = ("seed", "success", "steps", "return", "ghost_l2", "goal")
     assert [{f: e[f] for f in fields} for e in cell["episodes"]] == [{f: e[f] for f in fields}
                                                                       for e in rec["episodes"]]
+
+
+def test_dry_run_status_names_what_each_model_still_needs(data_root, tmp_path):
+    plan = plan_sweep([_table(methods=("diffuser",))], SMOKE, data_root=data_root)
+    (mkey,) = plan.model_of
+    store = Store(tmp_path / "store")
+    (line,) = model_status_lines(plan, store, SMOKE, tmp_path / "ckpt")
+    assert line == f"  model {mkey} (diffuser): to train to step {SMOKE.train.steps}, not started; 0/{len(plan.cells)} cells done"
+    ckdir = tmp_path / "ckpt" / mkey / "checkpoints"
+    (ckdir / "step_00000010").mkdir(parents=True)
+    (ckdir / "LATEST").write_text("step_00000010\n")
+    (line,) = model_status_lines(plan, store, SMOKE, tmp_path / "ckpt")
+    assert "resumes from step_00000010" in line
+    (ckdir / "LATEST").write_text("step_00000020\n")
+    (line,) = model_status_lines(plan, store, SMOKE, tmp_path / "ckpt")
+    assert "broken checkpoint" in line and "step_00000020" in line
 
 
 def test_ablation_variants_share_one_model(data_root):
