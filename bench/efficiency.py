@@ -3,7 +3,7 @@
     python -m bench.efficiency --json FILE [--methods dexhanddiff ...] [--tasks door_open90 ...]
         [--variants ddpm:20 dpmsolver++:10 ...] [--backends eager jit] [--compile] [--episode-steps 64]
         [--threads N] [--device cpu|cuda]
-        [--peers] [--train] [--data-episodes N] [--sweep-scaling]
+        [--peers] [--train] [--data-episodes N] [--sweep-scaling] [--skip-control]
 
 Control frequency (the paper's efficiency table): the paper-size model (`paper` preset architecture, K = 20) with
 UNTRAINED weights (timing does not depend on training; normalisers are fitted on short synthetic episodes around
@@ -17,7 +17,8 @@ module (the reference), `jit` the default traced graph (bitwise the same plans);
 (torch.compile; compile time reported separately as `warmup_s`).
 
 Peers (`--peers`, `bench.peers`), training throughput (`--train`, `bench.train_speed`), expert-data generation
-(`--data-episodes N`: N door episodes from the DAPG policy on all cores) and sweep scaling (`--sweep-scaling`: a
+(`--data-episodes N`: N door episodes from the DAPG policy on all cores, and the share of a step spent in MuJoCo
+itself: the floor no change outside the simulator can beat) and sweep scaling (`--sweep-scaling`: a
 smoke sweep with 1 worker vs all cores) are optional sections. The JSON has one record per (task, method, sampler,
 steps, backend) with `control_hz` and `plan_ms`, the sections' records, the paper's numbers and ratios, the machine
 and the versions. Numbers depend on load: the 1-minute load average is recorded before and after.
@@ -144,7 +145,46 @@ def measure_data(episodes: int, workers: int) -> dict:
 
     shutil.rmtree(root, ignore_errors=True)
     return {"episodes": episodes, "workers": workers, "wall_s": wall, "episodes_per_min": 60 * episodes / wall,
-            "projected_5000_s": wall * 5000 / episodes, "goal_5000_s": 240.0}
+            "projected_5000_s": wall * 5000 / episodes, "goal_5000_s": 240.0,
+            "physics": measure_physics_share(min(episodes, 10), workers)}
+
+
+def measure_physics_share(episodes: int, cores: int) -> dict:
+    """Expert rollouts in this process with `mujoco.mj_step` timed: how much of a step is the simulator itself.
+
+    `physics_floor_5000_s` is what 5000 episodes cost on `cores` cores if everything but MuJoCo took no time: no
+    change to our code can go below it without changing the simulation (and with it the data)."""
+    import mujoco
+
+    from data_collection.adroit_specs import adroit_spec
+    from data_collection.dapg import load_policy
+    from data_collection.rollout import make_env, rollout_episode
+
+    spec, policy, env = adroit_spec("door"), load_policy("door"), make_env("door")
+    rollout_episode(env, policy, spec, 0, False)  # warm-up
+    inner, spent = mujoco.mj_step, [0.0]
+
+    def timed(*args, **kwargs):
+        t = time.perf_counter()
+        try:
+            return inner(*args, **kwargs)
+        finally:
+            spent[0] += time.perf_counter() - t
+
+    mujoco.mj_step = timed  # gymnasium's MujocoEnv looks the function up on the module at every step
+    try:
+        t0 = time.perf_counter()
+        for seed in range(1, episodes + 1):
+            rollout_episode(env, policy, spec, seed, False)
+        total = time.perf_counter() - t0
+    finally:
+        mujoco.mj_step = inner
+        env.close()
+    steps = episodes * spec.max_episode_steps
+    per_ep = 5000 * spec.max_episode_steps / 1e3 / cores
+    return {"episodes": episodes, "ms_per_step": 1e3 * total / steps, "mj_step_ms_per_step": 1e3 * spent[0] / steps,
+            "physics_share": spent[0] / total, "cores": cores,
+            "rollout_5000_s": per_ep * 1e3 * total / steps, "physics_floor_5000_s": per_ep * 1e3 * spent[0] / steps}
 
 
 def measure_sweep_scaling(data_root, workers: int, *, tries: int = 3, seeds: int = 10,
@@ -212,6 +252,8 @@ def main(argv=None) -> int:
     p.add_argument("--peers", action="store_true", help="diffusers ValueGuidedRLPipeline (and lerobot) latency")
     p.add_argument("--train", action="store_true", help="training throughput, eager vs fast paths")
     p.add_argument("--data-episodes", type=int, default=0, help="time N door expert episodes (0: skip)")
+    p.add_argument("--skip-control", action="store_true",
+                   help="leave out the control-frequency section (time only the optional sections asked for)")
     p.add_argument("--sweep-scaling", default=None, metavar="DATA_ROOT",
                    help="time a smoke sweep with 1 vs all workers on the Adroit sets under DATA_ROOT")
     a = p.parse_args(argv)
@@ -238,7 +280,7 @@ def main(argv=None) -> int:
         timespec="seconds"), "command_line": " ".join(["python", "-m", "bench.efficiency", *(argv or sys.argv[1:])]),
         "machine": machine(a.device), "versions": versions(), "git": git_commit(), "load1_before": load0,
         "paper_hz": PAPER_HZ, "episode_steps": a.episode_steps}
-    record["control"] = measure_control(a.methods, a.tasks, variants, episode_steps=a.episode_steps, device=a.device,
+    record["control"] = [] if a.skip_control else measure_control(a.methods, a.tasks, variants, episode_steps=a.episode_steps, device=a.device,
                                         backends=list(dict.fromkeys(a.backends + (["inductor"] if a.compile else []))),
                                         door_horizon=a.door_horizon, log=log)
     if a.peers:
@@ -254,7 +296,13 @@ def main(argv=None) -> int:
     if a.sweep_scaling:
         record["sweep_scaling"] = measure_sweep_scaling(a.sweep_scaling, os.cpu_count() or 1)
     record["load1_after"], record["wall_s"] = load1(), time.perf_counter() - t0
-    print(format_table(record["control"]))
+    if record["control"]:
+        print(format_table(record["control"]))
+    if "data" in record:
+        d, ph = record["data"], record["data"]["physics"]
+        print(f"door expert data: {d['episodes']} episodes in {d['wall_s']:.1f} s on {d['workers']} workers, "
+              f"projected 5000: {d['projected_5000_s']:.0f} s (goal {d['goal_5000_s']:.0f}); MuJoCo is "
+              f"{100 * ph['physics_share']:.0f} % of a step, floor {ph['physics_floor_5000_s']:.0f} s")
     if a.json:
         out = Path(a.json)
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -59,3 +59,19 @@ def test_efficiency_user_errors(args, expect):
     p = subprocess.run([sys.executable, "-m", "bench.efficiency", *args], capture_output=True, text=True,
                        timeout=120, cwd=REPO)
     assert p.returncode == 2 and expect in p.stderr and "Traceback" not in p.stderr
+
+
+def test_physics_share_times_the_simulator_and_puts_mj_step_back(monkeypatch):
+    import os
+
+    import mujoco
+
+    from bench.efficiency import measure_physics_share
+
+    monkeypatch.setenv("HAND_DAPG_DIR", os.environ.get("HAND_DAPG_DIR", str(REPO.parent / "shared" / "data" / "hand_dapg")))
+    before = mujoco.mj_step
+    rec = measure_physics_share(1, cores=2)
+    assert mujoco.mj_step is before
+    assert 0.0 < rec["mj_step_ms_per_step"] < rec["ms_per_step"] and 0.0 < rec["physics_share"] < 1.0
+    assert rec["physics_floor_5000_s"] < rec["rollout_5000_s"]
+    assert rec["rollout_5000_s"] == pytest.approx(5000 * 200 * rec["ms_per_step"] / 1e3 / 2)
