@@ -47,29 +47,50 @@ def model_lock(run_dir: Path):
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
-def is_trained(run_dir: Path, steps: int) -> bool:
+def _trained_step(run_dir: Path) -> int | None:
+    """The step the last finished training run of `run_dir` ended at (None: never finished)."""
     marker = run_dir / TRAINED_MARKER
-    if not marker.is_file():
-        return False
     try:
-        return int(json.loads(marker.read_text()).get("step", -1)) >= steps
-    except (ValueError, OSError):
-        return False
+        return int(json.loads(marker.read_text())["step"])
+    except (ValueError, OSError, KeyError, TypeError):
+        return None
+
+
+def is_trained(run_dir: Path, steps: int) -> bool:
+    step = _trained_step(run_dir)
+    return step is not None and step >= steps
 
 
 def train_or_load(planner, data, preset, meta, run_dir: Path, device: str, retrain: bool = False) -> dict:
     """Reuse a finished model in `run_dir`, else train (resuming from its checkpoints); returns what happened."""
+    from methods.checkpoint import CheckpointError, checkpoint_at, keep_checkpoint
+
     t0 = time.perf_counter()
     with model_lock(run_dir):
         if retrain and run_dir.exists():
             shutil.rmtree(run_dir)
+        finished = _trained_step(run_dir)
+        if finished is not None:  # models finished before KEEP files existed get theirs now
+            try:
+                keep_checkpoint(checkpoint_at(run_dir, finished))
+            except CheckpointError:
+                pass
         if is_trained(run_dir, preset.train.steps):
             planner.fit_normalizers(data)
             planner.to(device)
-            step = planner.load_trained(run_dir, meta)
+            # exactly the preset's step: a model trained further (a training-budget study) keeps this checkpoint
+            # (methods.checkpoint.keep_checkpoint), and results keyed by this step count must come from it
+            try:
+                step = planner.load_trained(run_dir, meta, step=preset.train.steps)
+            except CheckpointError as e:
+                raise CheckpointError(f"model {run_dir.name} was trained past step {preset.train.steps} and the "
+                                      f"checkpoint of that step is gone: {e}. Retrain it (--retrain) or use "
+                                      f"another --ckpt-dir") from None
             return {"trained": False, "loaded_step": step, "run_dir": str(run_dir),
                     "wall_s": time.perf_counter() - t0}
         result = planner.fit(data, preset.train, run_dir, meta, device=device, resume=True)
+        if result.checkpoint is not None:
+            keep_checkpoint(result.checkpoint)
         info = {"trained": True, "step": result.step, "resumed_from": result.resumed_from, "run_dir": str(run_dir),
                 "last_logs": result.last_logs, "wall_s": time.perf_counter() - t0}
         run_dir.mkdir(parents=True, exist_ok=True)

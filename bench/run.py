@@ -58,6 +58,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--data-source", default="auto", help=f"one of {', '.join(DATA_SOURCES)}")
     p.add_argument("--data-root", default=None, help="Minari datasets root (default $MINARI_DATASETS_PATH)")
     p.add_argument("--ckpt-dir", default=None)
+    p.add_argument("--train-steps", type=int, default=None,
+                   help="train the preset's model to this many steps instead of the preset's (the same model: it "
+                        "resumes from its checkpoint; the checkpoint a finished run ended at is kept, so results "
+                        "of the preset's own step count stay reproducible). For training-budget studies")
     p.add_argument("--out", default=None)
     p.add_argument("--json", action="store_true", help="print the result record as JSON on stdout")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
@@ -141,6 +145,8 @@ def _validate(a) -> None:
         get_preset(a.preset)
     except UnknownPresetError as e:
         raise UserError(str(e)) from None
+    if a.train_steps is not None and a.train_steps <= 0:
+        raise UserError(f"--train-steps must be positive (got {a.train_steps})")
     try:
         get_task(a.task)
     except UnknownTaskError as e:
@@ -252,7 +258,15 @@ def run(a) -> dict:
             raise UserError(f"method {a.method} takes no guide file (--guide is for the DexHandDiff family)")
         _prevalidate_guide(a.guide, planning_problem(get_task(a.task)))  # before any data is read or model trained
     try:
-        prep = prepare(a.method, a.task, a.preset, data_source=a.data_source, data_root=a.data_root,
+        preset_arg = a.preset
+        if a.train_steps is not None:
+            import dataclasses
+
+            from bench.presets import get_preset
+
+            base = get_preset(a.preset)
+            preset_arg = dataclasses.replace(base, train=dataclasses.replace(base.train, steps=a.train_steps))
+        prep = prepare(a.method, a.task, preset_arg, data_source=a.data_source, data_root=a.data_root,
                        max_episodes=a.max_episodes, ckpt_dir=a.ckpt_dir, device=a.device,
                        max_episode_steps=a.max_episode_steps, train=False, log=_log,
                        planner_overrides=getattr(a, "planner_overrides", None))

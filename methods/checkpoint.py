@@ -26,7 +26,9 @@ key, so a run can look for ``<cache>/<key>/`` and reuse it.
 
 Run folders: ``save_run_checkpoint(run_dir, step, ...)`` writes ``run_dir/checkpoints/step_XXXXXXXX/``, then points
 ``run_dir/checkpoints/LATEST`` (a one-line file, replaced atomically) at it and prunes older ones;
-``latest_checkpoint(run_dir)`` follows the pointer.
+``latest_checkpoint(run_dir)`` follows the pointer. A folder holding a ``KEEP`` file (``keep_checkpoint``: the
+step a finished training run ended at) is never pruned, so training a model further leaves the checkpoint that
+earlier results were evaluated with; ``checkpoint_at(run_dir, step)`` finds it.
 """
 
 from __future__ import annotations
@@ -61,6 +63,8 @@ __all__ = [
     "load_checkpoint",
     "save_run_checkpoint",
     "latest_checkpoint",
+    "checkpoint_at",
+    "keep_checkpoint",
     "library_versions",
 ]
 
@@ -68,6 +72,7 @@ FORMAT_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 OPTIMIZER_FILE = "optimizer.pt"
+KEEP_FILE = "KEEP"
 TRAINING_STATE_FILE = "training_state.pt"
 LATEST_FILE = "LATEST"
 CHECKPOINTS_DIR = "checkpoints"
@@ -396,10 +401,27 @@ def save_run_checkpoint(run_dir: str | os.PathLike, step: int, groups: Mapping[s
     folder = save_checkpoint(ckdir / f"step_{int(step):08d}", groups, meta, step=step, **kwargs)
     _atomic_write_text(ckdir / LATEST_FILE, folder.name + "\n")
     if keep > 0:
-        done = sorted(p for p in ckdir.glob("step_*") if p.is_dir() and p.name != folder.name)
+        done = sorted(p for p in ckdir.glob("step_*")
+                      if p.is_dir() and p.name != folder.name and not (p / KEEP_FILE).exists())
         for p in done[: max(0, len(done) - (keep - 1))]:
             shutil.rmtree(p, ignore_errors=True)
     return folder
+
+
+def keep_checkpoint(folder: str | os.PathLike) -> None:
+    """Exempt one checkpoint folder from pruning (a finished run's last step)."""
+    _atomic_write_text(Path(folder) / KEEP_FILE, "kept: the step a finished training run ended at\n")
+
+
+def checkpoint_at(run_dir: str | os.PathLike, step: int) -> Path:
+    """The checkpoint folder of exactly `step`; CheckpointError naming the steps there are if it is gone."""
+    ckdir = Path(run_dir) / CHECKPOINTS_DIR
+    p = ckdir / f"step_{int(step):08d}"
+    if not p.is_dir():
+        have = sorted(int(q.name[5:]) for q in ckdir.glob("step_*") if q.is_dir() and q.name[5:].isdigit())
+        raise CheckpointError(f"{ckdir} has no checkpoint of step {step} (it has: "
+                              f"{', '.join(map(str, have)) or 'none'})")
+    return p
 
 
 def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:

@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from methods.base import EpisodeBatch, Plan, PlanningProblem
-from methods.checkpoint import CheckpointMeta, latest_checkpoint, load_checkpoint
+from methods.checkpoint import CheckpointMeta, checkpoint_at, latest_checkpoint, load_checkpoint
 from methods.training import TrainConfig, TrainResult, train
 
 
@@ -114,9 +114,11 @@ class Planner(nn.Module):
         raise NotImplementedError
 
     # ---- persistence ----------------------------------------------------------------------------------------
-    def load_trained(self, run_dir: str | Path, meta: CheckpointMeta, use_ema: bool = True) -> int:
-        """Load the latest checkpoint of `run_dir` (EMA weights by default); returns its training step."""
-        path = latest_checkpoint(Path(run_dir))
+    def load_trained(self, run_dir: str | Path, meta: CheckpointMeta, use_ema: bool = True,
+                     step: int | None = None) -> int:
+        """Load the checkpoint of `step` (default: the latest) of `run_dir`, EMA weights by default; returns its
+        training step."""
+        path = latest_checkpoint(Path(run_dir)) if step is None else checkpoint_at(Path(run_dir), step)
         if path is None:
             raise FileNotFoundError(f"no checkpoint in {run_dir}")
         ck = load_checkpoint(path, expected=meta, map_location=next(self.parameters()).device)

@@ -328,3 +328,27 @@ def test_cell_keys_follow_sampling_settings_but_models_do_not(data_root, monkeyp
     assert [c.model_key for c in base.cells] == [c.model_key for c in capped.cells]
     assert not {c.key for c in base.cells} & {c.key for c in capped.cells}
     assert capped.cells[0].spec["sampling"]["guide_max_step"] == 0.2
+
+
+def test_training_further_keeps_the_checkpoint_earlier_cells_came_from(data_root, tmp_path):
+    import shutil
+
+    from bench.cell import TRAINED_MARKER, prepare
+    from methods.checkpoint import CheckpointError
+
+    longer = dataclasses.replace(SMOKE, train=dataclasses.replace(SMOKE.train, steps=2 * SMOKE.train.steps))
+    kw = dict(data_root=data_root, ckpt_dir=tmp_path / "ckpt", train=False)
+    short = prepare("diffuser", "door_open30", SMOKE, **kw)
+    assert short.ensure_trained()["trained"]
+    more = prepare("diffuser", "door_open30", longer, **kw)
+    assert more.run_dir == short.run_dir, "the step count is not part of the model's identity"
+    info = more.ensure_trained()
+    assert info["trained"] and info["resumed_from"] == SMOKE.train.steps
+    # keep_checkpoints is 1 in smoke: without the KEEP file the short run's checkpoint would be pruned
+    again = prepare("diffuser", "door_open30", SMOKE, **kw)
+    assert again.ensure_trained()["loaded_step"] == SMOKE.train.steps
+    assert prepare("diffuser", "door_open30", longer, **kw).ensure_trained()["loaded_step"] == 2 * SMOKE.train.steps
+    shutil.rmtree(short.run_dir / "checkpoints" / f"step_{SMOKE.train.steps:08d}")
+    with pytest.raises(CheckpointError, match=f"trained past step {SMOKE.train.steps}.*it has: {2 * SMOKE.train.steps}"):
+        prepare("diffuser", "door_open30", SMOKE, **kw).ensure_trained()
+    assert json.loads((short.run_dir / TRAINED_MARKER).read_text())["step"] == 2 * SMOKE.train.steps
