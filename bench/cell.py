@@ -63,7 +63,7 @@ def is_trained(run_dir: Path, steps: int) -> bool:
 
 def train_or_load(planner, data, preset, meta, run_dir: Path, device: str, retrain: bool = False) -> dict:
     """Reuse a finished model in `run_dir`, else train (resuming from its checkpoints); returns what happened."""
-    from methods.checkpoint import CheckpointError, checkpoint_at, keep_checkpoint
+    from methods.checkpoint import CheckpointError, checkpoint_at, keep_checkpoint, latest_checkpoint
 
     t0 = time.perf_counter()
     with model_lock(run_dir):
@@ -88,6 +88,11 @@ def train_or_load(planner, data, preset, meta, run_dir: Path, device: str, retra
                                       f"another --ckpt-dir") from None
             return {"trained": False, "loaded_step": step, "run_dir": str(run_dir),
                     "wall_s": time.perf_counter() - t0}
+        latest = latest_checkpoint(run_dir)
+        if latest is not None and int(latest.name[5:]) > preset.train.steps:  # an unfinished longer run
+            raise CheckpointError(f"model {run_dir.name} has a checkpoint past step {preset.train.steps} "
+                                  f"({latest.name}) but no finished run of that step; train it to "
+                                  f"{int(latest.name[5:])} or more, or use another --ckpt-dir")
         result = planner.fit(data, preset.train, run_dir, meta, device=device, resume=True)
         if result.checkpoint is not None:
             keep_checkpoint(result.checkpoint)

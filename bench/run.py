@@ -272,7 +272,12 @@ def run(a) -> dict:
                        planner_overrides=getattr(a, "planner_overrides", None))
     except MethodUnavailable as e:
         raise UserError(str(e)) from None
-    train_info = prep.ensure_trained(a.device, a.retrain, _log)
+    from methods.checkpoint import CheckpointError
+
+    try:
+        train_info = prep.ensure_trained(a.device, a.retrain, _log)
+    except CheckpointError as e:  # e.g. the preset's step of a model trained further is gone
+        raise UserError(str(e)) from None
     task, preset, planner, data, problem, meta = prep.task, prep.preset, prep.planner, prep.data, prep.problem, prep.meta
     guide_info = None
     if a.guide is not None:  # a sampling-time choice: the trained model (and its checkpoint key) stay the same

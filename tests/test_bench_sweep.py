@@ -330,7 +330,7 @@ def test_cell_keys_follow_sampling_settings_but_models_do_not(data_root, monkeyp
     assert capped.cells[0].spec["sampling"]["guide_max_step"] == 0.2
 
 
-def test_training_further_keeps_the_checkpoint_earlier_cells_came_from(data_root, tmp_path):
+def test_training_further_keeps_the_checkpoint_earlier_cells_came_from(data_root, tmp_path, capsys):
     import shutil
 
     from bench.cell import TRAINED_MARKER, prepare
@@ -352,3 +352,11 @@ def test_training_further_keeps_the_checkpoint_earlier_cells_came_from(data_root
     with pytest.raises(CheckpointError, match=f"trained past step {SMOKE.train.steps}.*it has: {2 * SMOKE.train.steps}"):
         prepare("diffuser", "door_open30", SMOKE, **kw).ensure_trained()
     assert json.loads((short.run_dir / TRAINED_MARKER).read_text())["step"] == 2 * SMOKE.train.steps
+    (short.run_dir / TRAINED_MARKER).unlink()  # as if the longer run had been killed after its last checkpoint
+    with pytest.raises(CheckpointError, match="checkpoint past step"):
+        prepare("diffuser", "door_open30", SMOKE, **kw).ensure_trained()
+    from bench.run import main as run_main
+
+    rc = run_main(["--method", "diffuser", "--task", "door_open30", "--preset", "smoke", "--data-root", str(data_root),
+                   "--ckpt-dir", str(tmp_path / "ckpt")])
+    assert rc == 2 and "checkpoint past step" in capsys.readouterr().err
