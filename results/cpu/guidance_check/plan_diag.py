@@ -9,7 +9,9 @@ NAME=FIELD=VALUE[;FIELD=VALUE...]. Per setting and goal it records the plan's me
 entries, with the share of entries whose step hit the per-entry cap.
 
 Usage (from the repository root):
-  .venv/bin/python results/cpu/guidance_check/plan_diag.py [NAME=SETTINGS ...] > results/cpu/guidance_check/plan_diag.json
+  .venv/bin/python results/cpu/guidance_check/plan_diag.py [--train-steps N] [NAME=SETTINGS ...] \
+      > results/cpu/guidance_check/plan_diag.json
+`--train-steps N`: the same model trained to N steps (bench.run --train-steps), for the training-budget question.
 """
 from __future__ import annotations
 
@@ -40,8 +42,14 @@ def start_states(data, n=16, seed=0):
 
 
 def main(specs):
+    from bench.presets import get_preset
+
     torch.set_num_threads(1)
-    prep = prepare("dexhanddiff", "door_open@40", "cpu", data_source="dapg", train=False)
+    preset = get_preset("cpu")
+    if specs[:1] == ["--train-steps"]:
+        preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, steps=int(specs[1])))
+        specs = specs[2:] or DEFAULT
+    prep = prepare("dexhanddiff", "door_open@40", preset, data_source="dapg", train=False)
     prep.ensure_trained()
     pl = prep.planner.eval()
     s0 = start_states(prep.data)
@@ -91,7 +99,7 @@ def main(specs):
 
     ref, _ = plan(["guide=none"], 40)
     ref_a = pl.action_normalizer.normalize(ref.actions)
-    out = {"model": prep.model_key, "start_hinge_deg": [round(math.degrees(v)) for v in s0[:, OBS_HINGE].tolist()],
+    out = {"model": prep.model_key, "train_steps": preset.train.steps, "start_hinge_deg": [round(math.degrees(v)) for v in s0[:, OBS_HINGE].tolist()],
            "git": git_commit(), "settings": {}}
     for spec in specs:
         name, _, sets = spec.partition("=")
