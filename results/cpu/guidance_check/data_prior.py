@@ -1,0 +1,50 @@
+"""How often the door demonstrations themselves end at each table goal: the success a perfect imitation would get.
+
+The expert set is open-90 only. For each goal angle this counts the episodes whose last `hold_steps` hinge angles
+are all within the task's tolerance of the goal (the door tasks' own success rule, HoldAtEnd(HingeNear), read off
+the stored observations), and the longest stretch each episode spends within tolerance. Usage (repository root):
+  .venv/bin/python results/cpu/guidance_check/data_prior.py [MAX_EPISODES] > results/cpu/guidance_check/data_prior.json
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
+from bench.data import training_episodes  # noqa: E402
+from bench.run import git_commit  # noqa: E402
+from bench.tasks import get_task  # noqa: E402
+from bench.tasks.door import OBS_HINGE, PAPER_ANGLES  # noqa: E402
+
+
+def longest_run(flags: np.ndarray) -> int:
+    best = cur = 0
+    for f in flags:
+        cur = cur + 1 if f else 0
+        best = max(best, cur)
+    return best
+
+
+def main(max_episodes=None):
+    task = get_task("door_open90")
+    rule = task.rule
+    tol, hold = rule.predicate.angle_tol, rule.hold_steps
+    data = training_episodes(task, source="dapg", max_episodes=max_episodes)
+    hinges = [np.asarray(o)[:, OBS_HINGE] for o in data.observations]
+    out = {"dataset": data.dataset_id, "dataset_hash": data.dataset_hash, "episodes": len(hinges),
+           "angle_tol_deg": math.degrees(tol), "hold_steps": hold, "git": git_commit(), "goals": {}}
+    for ang in PAPER_ANGLES:
+        near = [np.abs(h - math.radians(ang)) <= tol for h in hinges]
+        runs = np.array([longest_run(n) for n in near])
+        out["goals"][f"open{ang}"] = {
+            "share_ending_at_goal": float(np.mean([n[-hold:].all() for n in near])),
+            "longest_stay_steps_median": float(np.median(runs)), "longest_stay_steps_max": int(runs.max())}
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main(int(sys.argv[1]) if len(sys.argv) > 1 else None)
