@@ -2,7 +2,9 @@
 
 The expert set is open-90 only. For each goal angle this counts the episodes whose last `hold_steps` hinge angles
 are all within the task's tolerance of the goal (the door tasks' own success rule, HoldAtEnd(HingeNear), read off
-the stored observations), and the longest stretch each episode spends within tolerance. Usage (repository root):
+the stored observations), and the longest stretch each episode spends within tolerance. `reach_windows` asks what
+goal inpainting at the end of a plan conditions on: of the training windows (train horizon 32) that start with the
+door shut and the palm away from the handle, how many end with the door within tolerance of 90 degrees. Usage:
   .venv/bin/python results/cpu/guidance_check/data_prior.py [MAX_EPISODES] > results/cpu/guidance_check/data_prior.json
 """
 from __future__ import annotations
@@ -43,6 +45,21 @@ def main(max_episodes=None):
         out["goals"][f"open{ang}"] = {
             "share_ending_at_goal": float(np.mean([n[-hold:].all() for n in near])),
             "longest_stay_steps_median": float(np.median(runs)), "longest_stay_steps_max": int(runs.max())}
+    horizon, far, shut = 32, 0.10, 0.1  # palm-handle distance (m) and hinge (rad) of "not yet at the handle"
+    starts = ends = 0
+    first = []
+    for o in data.observations:
+        o = np.asarray(o)
+        h, dist = o[:, OBS_HINGE], np.linalg.norm(o[:, 35:38], axis=1)  # palm - handle
+        at90 = np.abs(h - math.pi / 2) <= tol
+        if at90.any():
+            first.append(int(np.argmax(at90)))
+        t = np.where((dist[:-horizon + 1] > far) & (h[:-horizon + 1] < shut))[0]
+        starts += len(t)
+        ends += int(at90[t + horizon - 1].sum())
+    out["reach_windows"] = {"horizon": horizon, "palm_handle_m_above": far, "hinge_rad_below": shut,
+                            "windows": starts, "ending_within_tol_of_90": ends,
+                            "first_step_within_tol_of_90_median": float(np.median(first))}
     print(json.dumps(out, indent=1))
 
 
