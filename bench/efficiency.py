@@ -181,10 +181,11 @@ def measure_physics_share(episodes: int, cores: int) -> dict:
         mujoco.mj_step = inner
         env.close()
     steps = episodes * spec.max_episode_steps
-    per_ep = 5000 * spec.max_episode_steps / 1e3 / cores
+    steps_per_core_5000 = 5000 * spec.max_episode_steps / cores
     return {"episodes": episodes, "ms_per_step": 1e3 * total / steps, "mj_step_ms_per_step": 1e3 * spent[0] / steps,
             "physics_share": spent[0] / total, "cores": cores,
-            "rollout_5000_s": per_ep * 1e3 * total / steps, "physics_floor_5000_s": per_ep * 1e3 * spent[0] / steps}
+            "rollout_5000_s": steps_per_core_5000 * total / steps,
+            "physics_floor_5000_s": steps_per_core_5000 * spent[0] / steps}
 
 
 def measure_sweep_scaling(data_root, workers: int, *, tries: int = 3, seeds: int = 10,
@@ -280,9 +281,10 @@ def main(argv=None) -> int:
         timespec="seconds"), "command_line": " ".join(["python", "-m", "bench.efficiency", *(argv or sys.argv[1:])]),
         "machine": machine(a.device), "versions": versions(), "git": git_commit(), "load1_before": load0,
         "paper_hz": PAPER_HZ, "episode_steps": a.episode_steps}
-    record["control"] = [] if a.skip_control else measure_control(a.methods, a.tasks, variants, episode_steps=a.episode_steps, device=a.device,
-                                        backends=list(dict.fromkeys(a.backends + (["inductor"] if a.compile else []))),
-                                        door_horizon=a.door_horizon, log=log)
+    backends = list(dict.fromkeys(a.backends + (["inductor"] if a.compile else [])))
+    record["control"] = [] if a.skip_control else measure_control(
+        a.methods, a.tasks, variants, episode_steps=a.episode_steps, device=a.device, backends=backends,
+        door_horizon=a.door_horizon, log=log)
     if a.peers:
         from bench.peers import measure_peers
 
