@@ -195,7 +195,7 @@ def model_status_lines(plan: SweepPlan, store, preset, ckpt_dir=None) -> list:
     """One line a model: its key, the methods whose cells it serves, its training state and its cells' progress,
     so a resumed sweep says up front what it will train and from which checkpoint."""
     from bench.cell import default_ckpt_dir, is_trained
-    from methods.checkpoint import CheckpointError, latest_checkpoint
+    from methods.checkpoint import CheckpointError, checkpoint_at, latest_checkpoint
 
     methods: dict = {}
     cells: dict = {}
@@ -206,7 +206,11 @@ def model_status_lines(plan: SweepPlan, store, preset, ckpt_dir=None) -> list:
     for mkey in plan.model_of:
         run_dir = default_ckpt_dir(ckpt_dir) / mkey
         if is_trained(run_dir, preset.train.steps):
-            state = "trained"
+            try:
+                checkpoint_at(run_dir, preset.train.steps)
+                state = "trained"
+            except CheckpointError:
+                state = f"trained past step {preset.train.steps}, whose checkpoint is gone (retrain it)"
         else:
             try:
                 ck = latest_checkpoint(run_dir)

@@ -349,6 +349,9 @@ def test_training_further_keeps_the_checkpoint_earlier_cells_came_from(data_root
     assert again.ensure_trained()["loaded_step"] == SMOKE.train.steps
     assert prepare("diffuser", "door_open30", longer, **kw).ensure_trained()["loaded_step"] == 2 * SMOKE.train.steps
     shutil.rmtree(short.run_dir / "checkpoints" / f"step_{SMOKE.train.steps:08d}")
+    plan = plan_sweep([_table(methods=("diffuser",), tasks=("door_open30",))], SMOKE, data_root=data_root)
+    (line,) = model_status_lines(plan, Store(tmp_path / "store"), SMOKE, tmp_path / "ckpt")
+    assert "whose checkpoint is gone" in line
     with pytest.raises(CheckpointError, match=f"trained past step {SMOKE.train.steps}.*it has: {2 * SMOKE.train.steps}"):
         prepare("diffuser", "door_open30", SMOKE, **kw).ensure_trained()
     assert json.loads((short.run_dir / TRAINED_MARKER).read_text())["step"] == 2 * SMOKE.train.steps
