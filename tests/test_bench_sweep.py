@@ -99,7 +99,8 @@ def test_dry_run_status_names_what_each_model_still_needs(data_root, tmp_path):
     (mkey,) = plan.model_of
     store = Store(tmp_path / "store")
     (line,) = model_status_lines(plan, store, SMOKE, tmp_path / "ckpt")
-    assert line == f"  model {mkey} (diffuser): to train to step {SMOKE.train.steps}, not started; 0/{len(plan.cells)} cells done"
+    assert line == (f"  model {mkey} (diffuser): to train to step {SMOKE.train.steps}, not started; "
+                    f"0/{len(plan.cells)} cells done")
     ckdir = tmp_path / "ckpt" / mkey / "checkpoints"
     (ckdir / "step_00000010").mkdir(parents=True)
     (ckdir / "LATEST").write_text("step_00000010\n")
@@ -352,7 +353,8 @@ def test_training_further_keeps_the_checkpoint_earlier_cells_came_from(data_root
     plan = plan_sweep([_table(methods=("diffuser",), tasks=("door_open30",))], SMOKE, data_root=data_root)
     (line,) = model_status_lines(plan, Store(tmp_path / "store"), SMOKE, tmp_path / "ckpt")
     assert "whose checkpoint is gone" in line
-    with pytest.raises(CheckpointError, match=f"trained past step {SMOKE.train.steps}.*it has: {2 * SMOKE.train.steps}"):
+    gone = f"trained past step {SMOKE.train.steps}.*it has: {2 * SMOKE.train.steps}"
+    with pytest.raises(CheckpointError, match=gone):
         prepare("diffuser", "door_open30", SMOKE, **kw).ensure_trained()
     assert json.loads((short.run_dir / TRAINED_MARKER).read_text())["step"] == 2 * SMOKE.train.steps
     (short.run_dir / TRAINED_MARKER).unlink()  # as if the longer run had been killed after its last checkpoint

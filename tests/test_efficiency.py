@@ -68,7 +68,8 @@ def test_physics_share_times_the_simulator_and_puts_mj_step_back(monkeypatch):
 
     from bench.efficiency import measure_physics_share
 
-    monkeypatch.setenv("HAND_DAPG_DIR", os.environ.get("HAND_DAPG_DIR", str(REPO.parent / "shared" / "data" / "hand_dapg")))
+    dapg = os.environ.get("HAND_DAPG_DIR", str(REPO.parent / "shared" / "data" / "hand_dapg"))
+    monkeypatch.setenv("HAND_DAPG_DIR", dapg)
     before = mujoco.mj_step
     rec = measure_physics_share(1, cores=2)
     assert mujoco.mj_step is before
