@@ -63,7 +63,7 @@ def is_trained(run_dir: Path, steps: int) -> bool:
 
 def train_or_load(planner, data, preset, meta, run_dir: Path, device: str, retrain: bool = False) -> dict:
     """Reuse a finished model in `run_dir`, else train (resuming from its checkpoints); returns what happened."""
-    from methods.checkpoint import CheckpointError, checkpoint_at, keep_checkpoint, latest_checkpoint
+    from methods.checkpoint import CheckpointError, checkpoint_at, checkpoint_step, keep_checkpoint, latest_checkpoint
 
     t0 = time.perf_counter()
     with model_lock(run_dir):
@@ -75,7 +75,7 @@ def train_or_load(planner, data, preset, meta, run_dir: Path, device: str, retra
                 keep_checkpoint(checkpoint_at(run_dir, finished))
             except CheckpointError:
                 pass
-        if is_trained(run_dir, preset.train.steps):
+        if finished is not None and finished >= preset.train.steps:
             planner.fit_normalizers(data)
             planner.to(device)
             # exactly the preset's step: a model trained further (a training-budget study) keeps this checkpoint
@@ -89,10 +89,11 @@ def train_or_load(planner, data, preset, meta, run_dir: Path, device: str, retra
             return {"trained": False, "loaded_step": step, "run_dir": str(run_dir),
                     "wall_s": time.perf_counter() - t0}
         latest = latest_checkpoint(run_dir)
-        if latest is not None and int(latest.name[5:]) > preset.train.steps:  # an unfinished longer run
+        latest_step = checkpoint_step(latest) if latest is not None else None
+        if latest_step is not None and latest_step > preset.train.steps:  # an unfinished longer run
             raise CheckpointError(f"model {run_dir.name} has a checkpoint past step {preset.train.steps} "
                                   f"({latest.name}) but no finished run of that step; train it to "
-                                  f"{int(latest.name[5:])} or more, or use another --ckpt-dir")
+                                  f"{latest_step} or more, or use another --ckpt-dir")
         result = planner.fit(data, preset.train, run_dir, meta, device=device, resume=True)
         if result.checkpoint is not None:
             keep_checkpoint(result.checkpoint)

@@ -57,6 +57,10 @@ class Preset:
         train = {k: v for k, v in dataclasses.asdict(self.train).items() if k not in RESUMABLE_CHANGES}
         return {"name": self.name, "train": train}
 
+    def with_train_steps(self, steps: int) -> "Preset":
+        """The same preset (hence the same model key) trained to `steps`: a budget study continues its model."""
+        return dataclasses.replace(self, train=dataclasses.replace(self.train, steps=int(steps)))
+
     def with_protocol(self, **changes) -> "Preset":
         changes = {k: v for k, v in changes.items() if v is not None}
         return dataclasses.replace(self, protocol=dataclasses.replace(self.protocol, **changes))

@@ -258,14 +258,9 @@ def run(a) -> dict:
             raise UserError(f"method {a.method} takes no guide file (--guide is for the DexHandDiff family)")
         _prevalidate_guide(a.guide, planning_problem(get_task(a.task)))  # before any data is read or model trained
     try:
-        preset_arg = a.preset
-        if a.train_steps is not None:
-            import dataclasses
+        from bench.presets import get_preset
 
-            from bench.presets import get_preset
-
-            base = get_preset(a.preset)
-            preset_arg = dataclasses.replace(base, train=dataclasses.replace(base.train, steps=a.train_steps))
+        preset_arg = a.preset if a.train_steps is None else get_preset(a.preset).with_train_steps(a.train_steps)
         prep = prepare(a.method, a.task, preset_arg, data_source=a.data_source, data_root=a.data_root,
                        max_episodes=a.max_episodes, ckpt_dir=a.ckpt_dir, device=a.device,
                        max_episode_steps=a.max_episode_steps, train=False, log=_log,

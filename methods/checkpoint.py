@@ -64,6 +64,7 @@ __all__ = [
     "save_run_checkpoint",
     "latest_checkpoint",
     "checkpoint_at",
+    "checkpoint_step",
     "keep_checkpoint",
     "library_versions",
 ]
@@ -413,12 +414,18 @@ def keep_checkpoint(folder: str | os.PathLike) -> None:
     _atomic_write_text(Path(folder) / KEEP_FILE, "kept: the step a finished training run ended at\n")
 
 
+def checkpoint_step(folder: str | os.PathLike) -> int | None:
+    """The training step a ``step_XXXXXXXX`` folder holds (None for any other name)."""
+    digits = Path(folder).name.removeprefix("step_")
+    return int(digits) if digits.isdigit() and Path(folder).name.startswith("step_") else None
+
+
 def checkpoint_at(run_dir: str | os.PathLike, step: int) -> Path:
     """The checkpoint folder of exactly `step`; CheckpointError naming the steps there are if it is gone."""
     ckdir = Path(run_dir) / CHECKPOINTS_DIR
     p = ckdir / f"step_{int(step):08d}"
     if not p.is_dir():
-        have = sorted(int(q.name[5:]) for q in ckdir.glob("step_*") if q.is_dir() and q.name[5:].isdigit())
+        have = sorted(s for q in ckdir.glob("step_*") if q.is_dir() and (s := checkpoint_step(q)) is not None)
         raise CheckpointError(f"{ckdir} has no checkpoint of step {step} (it has: "
                               f"{', '.join(map(str, have)) or 'none'})")
     return p

@@ -337,7 +337,7 @@ def test_training_further_keeps_the_checkpoint_earlier_cells_came_from(data_root
     from bench.cell import TRAINED_MARKER, prepare
     from methods.checkpoint import CheckpointError
 
-    longer = dataclasses.replace(SMOKE, train=dataclasses.replace(SMOKE.train, steps=2 * SMOKE.train.steps))
+    longer = SMOKE.with_train_steps(2 * SMOKE.train.steps)
     kw = dict(data_root=data_root, ckpt_dir=tmp_path / "ckpt", train=False)
     short = prepare("diffuser", "door_open30", SMOKE, **kw)
     assert short.ensure_trained()["trained"]

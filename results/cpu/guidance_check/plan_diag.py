@@ -47,7 +47,7 @@ def main(specs):
     torch.set_num_threads(1)
     preset = get_preset("cpu")
     if specs[:1] == ["--train-steps"]:
-        preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, steps=int(specs[1])))
+        preset = preset.with_train_steps(int(specs[1]))
         specs = specs[2:] or DEFAULT
     prep = prepare("dexhanddiff", "door_open@40", preset, data_source="dapg", train=False)
     prep.ensure_trained()
