@@ -3,7 +3,7 @@
     python -m bench.efficiency --json FILE [--methods dexhanddiff ...] [--tasks door_open90 ...]
         [--variants ddpm:20 dpmsolver++:10 ...] [--backends eager jit] [--compile] [--episode-steps 64]
         [--threads N] [--device cpu|cuda]
-        [--peers] [--train] [--data-episodes N] [--sweep-scaling] [--skip-control]
+        [--peers] [--train] [--guide-cost] [--data-episodes N] [--sweep-scaling] [--skip-control]
 
 Control frequency (the paper's efficiency table): the paper-size model (`paper` preset architecture, K = 20) with
 UNTRAINED weights (timing does not depend on training; normalisers are fitted on short synthetic episodes around
@@ -16,7 +16,8 @@ Each variant runs once per denoiser backend (`--backends`, `methods.backbone.fas
 module (the reference), `jit` the default traced graph (bitwise the same plans); `--compile` adds `inductor`
 (torch.compile; compile time reported separately as `warmup_s`).
 
-Peers (`--peers`, `bench.peers`), training throughput (`--train`, `bench.train_speed`), expert-data generation
+Peers (`--peers`, `bench.peers`), training throughput (`--train`, `bench.train_speed`), the guidance's share of a
+plan and each term's cost (`--guide-cost`, `bench.guide_cost`), expert-data generation
 (`--data-episodes N`: N door episodes from the DAPG policy on all cores, and the share of a step spent in MuJoCo
 itself: the floor no change outside the simulator can beat) and sweep scaling (`--sweep-scaling`: a
 smoke sweep with 1 worker vs all cores) are optional sections. The JSON has one record per (task, method, sampler,
@@ -56,8 +57,9 @@ def _variants(specs) -> list[tuple[str, int]]:
     return out
 
 
-def build_timing_planner(method: str, task, preset, device: str):
-    """The preset's planner with untrained weights and normalisers fitted on synthetic episodes."""
+def build_timing_planner(method: str, task, preset, device: str, **overrides):
+    """The preset's planner (config ``overrides`` on top) with untrained weights and normalisers fitted on
+    synthetic episodes."""
     import torch
 
     from bench.problem import planning_problem
@@ -66,7 +68,7 @@ def build_timing_planner(method: str, task, preset, device: str):
 
     problem = planning_problem(task)
     torch.manual_seed(preset.train.seed)
-    planner = registry.build_planner(method, problem, **dict(preset.planner))
+    planner = registry.build_planner(method, problem, **{**dict(preset.planner), **overrides})
     obs, _ = reset_state(task)
     planner.fit_normalizers(synthetic_episodes(task, problem, obs, 4, 40, 0))
     return planner.to(device).eval()
@@ -255,6 +257,8 @@ def main(argv=None) -> int:
     p.add_argument("--data-episodes", type=int, default=0, help="time N door expert episodes (0: skip)")
     p.add_argument("--skip-control", action="store_true",
                    help="leave out the control-frequency section (time only the optional sections asked for)")
+    p.add_argument("--guide-cost", action="store_true",
+                   help="DexHandDiff's guidance share of a plan and each guidance term's cost (bench.guide_cost)")
     p.add_argument("--sweep-scaling", default=None, metavar="DATA_ROOT",
                    help="time a smoke sweep with 1 vs all workers on the Adroit sets under DATA_ROOT")
     a = p.parse_args(argv)
@@ -293,6 +297,11 @@ def main(argv=None) -> int:
         from bench.train_speed import measure
 
         record["training"] = measure(threads=torch.get_num_threads(), device=a.device)
+    if a.guide_cost:
+        from bench.guide_cost import measure_guide_cost
+
+        steps = next((k for name, k in variants if name == "ddpm"), 20)
+        record["guide_cost"] = measure_guide_cost(a.tasks, steps=steps, device=a.device, log=log)
     if a.data_episodes:
         record["data"] = measure_data(a.data_episodes, os.cpu_count() or 1)
     if a.sweep_scaling:

@@ -76,3 +76,19 @@ def test_physics_share_times_the_simulator_and_puts_mj_step_back(monkeypatch):
     assert 0.0 < rec["mj_step_ms_per_step"] < rec["ms_per_step"] and 0.0 < rec["physics_share"] < 1.0
     assert rec["physics_floor_5000_s"] < rec["rollout_5000_s"]
     assert rec["rollout_5000_s"] == pytest.approx(5000 * 200 * rec["ms_per_step"] / 1e3 / 2)
+
+
+def test_guide_cost_times_the_guided_and_unguided_plan_and_every_term():
+    from bench.guide_cost import measure_guide_cost
+
+    (rec,) = measure_guide_cost(["door_open30"], steps=2, plan_reps=1, guide_reps=2, preset="smoke", log=lambda m: None)
+    assert set(rec["term_step_ms"]) == {"align", "goal", "object_change", "dynamics"}
+    assert all(v > 0 for v in rec["term_step_ms"].values())
+    assert rec["guided_plan_ms"] > 0 and rec["unguided_plan_ms"] > 0 and rec["guide_share"] < 1
+    assert rec["guide_steps_ms"] == pytest.approx(2 * rec["guide_step_ms"])
+
+
+def test_timing_planner_takes_config_overrides():
+    planner = build_timing_planner("dexhanddiff", get_task("door_open30"), get_preset("smoke"), "cpu", guide="none",
+                                   dynamics_guide=False)
+    assert planner.config.guide == "none" and planner.composed is None
