@@ -15,6 +15,7 @@ import argparse
 import json
 import math
 import os
+import shlex
 import sys
 from pathlib import Path
 
@@ -222,6 +223,18 @@ def _models(recs: list[tuple], store=None) -> dict:
     return out
 
 
+def _invocation() -> str | None:
+    """This process's command line as `python -m MODULE ARGS` (``python -m`` puts the file's path in argv[0])."""
+    if not sys.argv or not sys.argv[0]:
+        return None
+    prog = Path(sys.argv[0]).resolve()
+    try:
+        module = ".".join(prog.relative_to(Path(__file__).resolve().parents[1]).with_suffix("").parts)
+    except ValueError:
+        return " ".join(map(shlex.quote, sys.argv))
+    return " ".join(["python", "-m", module, *map(shlex.quote, sys.argv[1:])])
+
+
 def _provenance(table, preset, store, summary, plan) -> dict:
     import datetime as _dt
 
@@ -235,7 +248,7 @@ def _provenance(table, preset, store, summary, plan) -> dict:
     cell_s = [float((r.get("wall_s") or {}).get("cell") or 0.0) for r in recs]
     return {"table": table.name, "preset": preset.as_dict(), "store": str(store.root),
             "rendered_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-            "command_line": " ".join(["python", "-m", *sys.argv]) if sys.argv else None,
+            "command_line": _invocation(),
             "cells": {s: int(n) for s, n in summary["status"].value_counts().items()},
             "cell_commits": commits, "eval_wall_s_total": float(sum(cell_s)),
             "models": _models(pairs, store),

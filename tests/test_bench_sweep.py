@@ -365,3 +365,13 @@ def test_training_further_keeps_the_checkpoint_earlier_cells_came_from(data_root
     rc = run_main(["--method", "diffuser", "--task", "door_open30", "--preset", "smoke", "--data-root", str(data_root),
                    "--ckpt-dir", str(tmp_path / "ckpt")])
     assert rc == 2 and "checkpoint past step" in capsys.readouterr().err
+
+
+def test_table_provenance_names_the_module_not_its_path(monkeypatch):
+    from bench import report
+
+    repo = Path(report.__file__).resolve().parents[1]
+    monkeypatch.setattr(sys, "argv", [str(repo / "bench" / "sweep.py"), "table1", "--tasks", "door_open30,door_close"])
+    assert report._invocation() == "python -m bench.sweep table1 --tasks door_open30,door_close"
+    monkeypatch.setattr(sys, "argv", ["/usr/bin/somewhere-else", "x y"])
+    assert report._invocation() == "/usr/bin/somewhere-else 'x y'"
