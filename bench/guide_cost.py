@@ -73,7 +73,8 @@ def measure_guide_cost(task_ids, *, steps: int = 20, plan_reps: int = 10, guide_
                "threads": torch.get_num_threads(), "guided_plan_ms": guided,
                "unguided_plan_ms": unguided, "guide_share": 1.0 - unguided / guided,
                "guide_step_ms": per_step, "guide_steps_ms": per_step * steps, "term_step_ms": terms}
-        log(f"{task_id}: guided plan {guided:.1f} ms, unguided {unguided:.1f} ms (guidance {100 * rec['guide_share']:.0f} %"
-            f"); one guide step {per_step:.2f} ms: " + ", ".join(f"{k} {v:.2f}" for k, v in terms.items()))
+        share = 100 * rec["guide_share"]
+        log(f"{task_id}: guided plan {guided:.1f} ms, unguided {unguided:.1f} ms (guidance {share:.0f} %); "
+            f"one guide step {per_step:.2f} ms: " + ", ".join(f"{k} {v:.2f}" for k, v in terms.items()))
         out.append(rec)
     return out
