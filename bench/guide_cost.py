@@ -1,11 +1,11 @@
 """What DexHandDiff's guidance costs inside one plan, term by term (the `--guide-cost` section of bench.efficiency).
 
-For each task: the median plan call of the paper-size model (untrained weights, batch 1, K steps, the task's plan
-horizon) with the full composed guide and with guidance off (``guide="none"``, no dynamics term), so
-``guide_share = 1 - unguided / guided`` is the part of a plan that guidance takes; then one guide evaluation as the
-sampler does it (the composed reward and its autograd gradient w.r.t. the plan, on a random normalised plan) and
-each term alone (its reward and gradient, through the same unnormalising view). Per-step figures times K give the
-guidance's share of a plan without the sampler's clipping and bookkeeping.
+For each task: the median plan call (`bench.profile_methods.profile_planning`) of the paper-size model (untrained
+weights, batch 1, K steps, the task's plan horizon) with the full composed guide and with guidance off
+(``guide="none"``, no dynamics term), so ``guide_share = 1 - unguided / guided`` is the part of a plan that guidance
+takes; then one guide evaluation as the sampler does it (the composed reward and its autograd gradient w.r.t. the
+plan, on a random normalised plan) and each term alone (its reward and gradient, through the same unnormalising
+view). Per-step figures times K give the guidance's share of a plan without the sampler's clipping and bookkeeping.
 """
 from __future__ import annotations
 
@@ -13,62 +13,63 @@ import statistics
 import time
 
 
-def _median_ms(fn, reps: int) -> float:
+def _median_ms(fn, reps: int, device) -> float:
+    import torch
+
     fn()  # warm-up
     ts = []
     for _ in range(reps):
         t0 = time.perf_counter()
         fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
         ts.append(time.perf_counter() - t0)
     return 1e3 * statistics.median(ts)
 
 
-def _grad_call(fn, x, gt, planner):
+def _reward_and_grad(reward_fn, x, goal, planner):
+    """One guide evaluation as the sampler does it: the reward of the plan's view and its gradient w.r.t. x."""
     import torch
 
     def call():
         with torch.enable_grad():
             xg = x.detach().requires_grad_(True)
-            reward = fn(xg, planner._view(xg, gt))
-            torch.autograd.grad(reward.sum(), xg, allow_unused=True)
+            torch.autograd.grad(reward_fn(planner._view(xg, goal)).sum(), xg, allow_unused=True)
 
     return call
 
 
 def measure_guide_cost(task_ids, *, steps: int = 20, plan_reps: int = 10, guide_reps: int = 50,
                        device: str = "cpu", preset: str = "paper", log=print) -> list[dict]:
-    import numpy as np
     import torch
 
     from bench.efficiency import build_timing_planner
     from bench.evaluate import horizons_for
     from bench.presets import get_preset
-    from bench.profile_methods import reset_state
+    from bench.profile_methods import profile_planning, reset_state
     from bench.tasks import get_task
 
-    preset = get_preset(preset)
+    preset, dev = get_preset(preset), torch.device(device)
     out = []
     for task_id in task_ids:
         task = get_task(task_id)
         planner = build_timing_planner("dexhanddiff", task, preset, device)
         h = horizons_for(task, train_horizon=planner.config.horizon).plan_horizon
         obs, goal = reset_state(task)
-        obs_t, goal_t = (torch.as_tensor(np.asarray(v)[None], device=device) for v in (obs, goal))
 
         def plan_ms(p):
-            return _median_ms(lambda: (p.reset(), p.plan(obs_t, goal_t, horizon=h, steps=steps)), plan_reps)
+            return profile_planning(p, obs, goal, h, "ddpm", steps, 1, plan_reps, dev, 0)["plan_ms_median"]
 
         guided = plan_ms(planner)
         unguided = plan_ms(build_timing_planner("dexhanddiff", task, preset, device, guide="none",
                                                 dynamics_guide=False))
-        x = torch.randn(1, h, planner.transition_dim, device=device)
+        x = torch.randn(1, h, planner.transition_dim, device=dev)
+        goal_t = torch.as_tensor(goal, device=dev)[None]
         composed = planner.composed
         composed.reset()
-        per_step = _median_ms(_grad_call(lambda xg, view: composed(view), x, goal_t, planner), guide_reps)
-        terms = {}
-        for term in composed.spec.terms:
-            terms[term.name] = _median_ms(_grad_call(lambda xg, view, t=term: t.reward(view), x, goal_t, planner),
-                                          guide_reps)
+        per_step = _median_ms(_reward_and_grad(composed, x, goal_t, planner), guide_reps, dev)
+        terms = {t.name: _median_ms(_reward_and_grad(t.reward, x, goal_t, planner), guide_reps, dev)
+                 for t in composed.spec.terms}
         rec = {"task": task_id, "plan_horizon": h, "steps": steps, "backend": planner.diffusion.inference_backend,
                "threads": torch.get_num_threads(), "guided_plan_ms": guided,
                "unguided_plan_ms": unguided, "guide_share": 1.0 - unguided / guided,
