@@ -191,35 +191,55 @@ def measure_physics_share(episodes: int, cores: int) -> dict:
 
 
 def measure_sweep_scaling(data_root, workers: int, *, tries: int = 3, seeds: int = 10,
-                          episode_steps: int = 200) -> dict:
-    """Evaluation-only sweep wall time, 1 worker vs ``workers``: smoke-size models (trained once, untimed) on the
-    door table's diffuser and dexhanddiff rows under the full protocol shape (3 tries x 10 seeds, full 200-step
-    episodes), so each cell takes seconds and worker start-up is amortised as in a real sweep."""
+                          episode_steps: int | None = 200, preset: str = "smoke",
+                          methods=("diffuser", "dexhanddiff"), tasks=None, ckpt_dir=None,
+                          data_source: str = "auto", train_models: bool | None = None) -> dict:
+    """Evaluation-only sweep wall time, 1 worker vs ``workers`` (1 torch thread each), on table 1's cells of
+    ``methods`` x ``tasks``. ``train_models`` (default: only for the ``smoke`` preset) trains the models once first,
+    untimed, into a temporary folder: smoke models are small enough that each cell takes seconds. Otherwise the
+    cells are real ones: the preset's models must already be trained in ``ckpt_dir`` (an error names the missing
+    ones, so the benchmark never starts an hour of training), and ``episode_steps`` None keeps each task's own
+    episode length, as a real sweep evaluates it."""
     from bench.executors import LocalExecutor
     from bench.presets import get_preset
     from bench.store import Store
-    from bench.sweep import restrict, run_sweep
+    from bench.sweep import plan_sweep, restrict, run_sweep
     from bench.tables import get_table
 
-    table = restrict(get_table("table1"), methods={"diffuser", "dexhanddiff"})
-    preset = get_preset("smoke").with_protocol(tries=tries, seeds=seeds, max_episode_steps=episode_steps)
+    table = restrict(get_table("table1"), methods=set(methods), tasks=set(tasks) if tasks else None)
+    if not table.entries:
+        raise ValueError(f"no table1 cells for methods {sorted(methods)} and tasks {sorted(tasks or [])}")
+    preset_obj = get_preset(preset).with_protocol(tries=tries, seeds=seeds, max_episode_steps=episode_steps)
+    if train_models is None:
+        train_models = preset == "smoke"
     tmp = Path(tempfile.mkdtemp(prefix="dexbench_eff_sweep_"))
-    ck = tmp / "ckpt"
+    ck = tmp / "ckpt" if train_models else ckpt_dir
+    if not train_models:
+        from bench.cell import default_ckpt_dir, is_trained
+
+        plan = plan_sweep([table], preset_obj, data_source=data_source, data_root=data_root, device="cpu")
+        missing = [k for k in plan.model_of if not is_trained(default_ckpt_dir(ck) / k, preset_obj.train.steps)]
+        if missing:
+            raise ValueError(f"sweep scaling on preset {preset!r} evaluates trained models; not trained in "
+                             f"{default_ckpt_dir(ck)}: {', '.join(f'{k} ({plan.model_of[k][0]})' for k in missing)}")
 
     def sweep(store: str, n: int):
-        res = run_sweep([table], preset, store=Store(tmp / store), executor=LocalExecutor(n), ckpt_dir=ck,
-                        data_root=data_root, workers=n, progress=False, log=lambda m: None)
+        res = run_sweep([table], preset_obj, store=Store(tmp / store), executor=LocalExecutor(n), ckpt_dir=ck,
+                        data_source=data_source, data_root=data_root, workers=n, progress=False, log=lambda m: None)
         if res["errors"]:
             raise RuntimeError(f"sweep failed: {res['errors'][0]}")
         return res
 
-    sweep("warm", 1)  # trains the models once, so both timed runs evaluate only
+    if train_models:
+        sweep("warm", 1)  # trains the models once, so both timed runs evaluate only
     times = {}
     for n in (1, workers):
         t0 = time.perf_counter()
         res = sweep(f"store{n}", n)
         times[n] = time.perf_counter() - t0
-    return {"cells": res["cells"], "protocol": {"tries": tries, "seeds": seeds, "episode_steps": episode_steps},
+    return {"preset": preset, "data_source": data_source, "methods": sorted(methods),
+            "tasks": sorted({e.task for e in table.entries}),
+            "cells": res["cells"], "protocol": {"tries": tries, "seeds": seeds, "episode_steps": episode_steps},
             "wall_s_1_worker": times[1], f"wall_s_{workers}_workers": times[workers],
             "speedup": times[1] / times[workers], "goal_speedup": 1.8}
 
@@ -260,7 +280,14 @@ def main(argv=None) -> int:
     p.add_argument("--guide-cost", action="store_true",
                    help="DexHandDiff's guidance share of a plan and each guidance term's cost (bench.guide_cost)")
     p.add_argument("--sweep-scaling", default=None, metavar="DATA_ROOT",
-                   help="time a smoke sweep with 1 vs all workers on the Adroit sets under DATA_ROOT")
+                   help="time an evaluation-only sweep with 1 vs all workers on the Adroit sets under DATA_ROOT")
+    p.add_argument("--sweep-preset", default="smoke",
+                   help="preset of the --sweep-scaling cells (smoke: tiny models trained first; any other: real "
+                        "cells of models already trained in --sweep-ckpt-dir)")
+    p.add_argument("--sweep-methods", nargs="+", default=["diffuser", "dexhanddiff"], help="table1 methods")
+    p.add_argument("--sweep-tasks", nargs="+", default=None, help="table1 tasks (default: all six door goals)")
+    p.add_argument("--sweep-tries", type=int, default=3)
+    p.add_argument("--sweep-ckpt-dir", default=None, help="checkpoints of a non-smoke --sweep-preset")
     a = p.parse_args(argv)
     import torch
 
@@ -305,7 +332,18 @@ def main(argv=None) -> int:
     if a.data_episodes:
         record["data"] = measure_data(a.data_episodes, os.cpu_count() or 1)
     if a.sweep_scaling:
-        record["sweep_scaling"] = measure_sweep_scaling(a.sweep_scaling, os.cpu_count() or 1)
+        try:
+            record["sweep_scaling"] = measure_sweep_scaling(
+                a.sweep_scaling, os.cpu_count() or 1, tries=a.sweep_tries, preset=a.sweep_preset,
+                methods=a.sweep_methods, tasks=a.sweep_tasks, ckpt_dir=a.sweep_ckpt_dir,
+                episode_steps=200 if a.sweep_preset == "smoke" else None)
+        except (ValueError, KeyError) as e:
+            print(f"error: --sweep-scaling: {e}", file=sys.stderr)
+            return 2
+        s = record["sweep_scaling"]
+        print(f"sweep scaling ({s['preset']}, {s['cells']} cells): 1 worker {s['wall_s_1_worker']:.1f} s, "
+              f"{os.cpu_count() or 1} workers {s[f'wall_s_{os.cpu_count() or 1}_workers']:.1f} s, "
+              f"{s['speedup']:.2f}x (goal {s['goal_speedup']}x)")
     record["load1_after"], record["wall_s"] = load1(), time.perf_counter() - t0
     if record["control"]:
         print(format_table(record["control"]))

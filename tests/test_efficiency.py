@@ -1,6 +1,7 @@
 """bench.efficiency and the compiled-denoiser fast path (same plans as eager; checkpoints untouched)."""
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -92,3 +93,30 @@ def test_timing_planner_takes_config_overrides():
     planner = build_timing_planner("dexhanddiff", get_task("door_open30"), get_preset("smoke"), "cpu", guide="none",
                                    dynamics_guide=False)
     assert planner.config.guide == "none" and planner.composed is None
+
+
+def test_sweep_scaling_on_trained_models_never_trains_and_names_missing_ones(tmp_path):
+    from bench.efficiency import measure_sweep_scaling
+    from bench.executors import LocalExecutor
+    from bench.store import Store
+    from bench.sweep import restrict, run_sweep
+    from bench.tables import get_table
+    from data_collection import adroit
+
+    dapg_dir = os.environ.get("HAND_DAPG_DIR", str(REPO.parent / "shared" / "data" / "hand_dapg"))
+    root = tmp_path / "data"
+    adroit.build_dapg("door", episodes=2, seed=0, root=root, dapg_dir=dapg_dir, workers=1, chunk_size=2,
+                      progress=False)
+    kw = dict(tries=1, seeds=2, episode_steps=16, methods=["diffuser"], tasks=["door_open30", "door_open90"],
+              train_models=False)
+    with pytest.raises(ValueError, match="not trained in .*\\(diffuser\\)"):
+        measure_sweep_scaling(root, 2, ckpt_dir=tmp_path / "empty", **kw)
+    assert not (tmp_path / "empty").exists() or not any((tmp_path / "empty").iterdir()), "it started training"
+    with pytest.raises(ValueError, match="no table1 cells"):
+        measure_sweep_scaling(root, 2, ckpt_dir=tmp_path / "empty", **{**kw, "methods": ["nope"]})
+    preset = get_preset("smoke").with_protocol(tries=1, seeds=2, max_episode_steps=16)
+    run_sweep([restrict(get_table("table1"), {"diffuser"}, {"door_open30"})], preset, store=Store(tmp_path / "s"),
+              executor=LocalExecutor(1), ckpt_dir=tmp_path / "ck", data_root=root, progress=False, log=lambda m: None)
+    rec = measure_sweep_scaling(root, 2, ckpt_dir=tmp_path / "ck", **kw)
+    assert rec["cells"] == 2 and rec["tasks"] == ["door_open30", "door_open90"] and rec["preset"] == "smoke"
+    assert rec["wall_s_1_worker"] > 0 and rec["wall_s_2_workers"] > 0 and rec["speedup"] > 0
