@@ -63,6 +63,7 @@ def is_trained(run_dir: Path, steps: int) -> bool:
 
 def train_or_load(planner, data, preset, meta, run_dir: Path, device: str, retrain: bool = False) -> dict:
     """Reuse a finished model in `run_dir`, else train (resuming from its checkpoints); returns what happened."""
+    from methods.base import EpisodeBatch
     from methods.checkpoint import CheckpointError, checkpoint_at, checkpoint_step, keep_checkpoint, latest_checkpoint
 
     t0 = time.perf_counter()
@@ -76,7 +77,8 @@ def train_or_load(planner, data, preset, meta, run_dir: Path, device: str, retra
             except CheckpointError:
                 pass
         if finished is not None and finished >= preset.train.steps:
-            planner.fit_normalizers(data)
+            if isinstance(data, EpisodeBatch):  # the checkpoint's normalisers replace these: only a safe default
+                planner.fit_normalizers(data)
             planner.to(device)
             # exactly the preset's step: a model trained further (a training-budget study) keeps this checkpoint
             # (methods.checkpoint.keep_checkpoint), and results keyed by this step count must come from it
@@ -88,6 +90,9 @@ def train_or_load(planner, data, preset, meta, run_dir: Path, device: str, retra
                                       f"another --ckpt-dir") from None
             return {"trained": False, "loaded_step": step, "run_dir": str(run_dir),
                     "wall_s": time.perf_counter() - t0}
+        if not isinstance(data, EpisodeBatch):
+            raise CheckpointError(f"model {run_dir.name} is not trained to step {preset.train.steps}, and only "
+                                  f"a summary of its training data was loaded")
         latest = latest_checkpoint(run_dir)
         latest_step = checkpoint_step(latest) if latest is not None else None
         if latest_step is not None and latest_step > preset.train.steps:  # an unfinished longer run
@@ -137,12 +142,18 @@ class Prepared:
     meta: Any
     run_dir: Path
     train_info: dict = field(default_factory=dict)
+    load_episodes: Any = None  # () -> EpisodeBatch, when `data` is only a DatasetSummary
 
     @property
     def model_key(self) -> str:
         return self.meta.key()
 
     def ensure_trained(self, device: str = "cpu", retrain: bool = False, log=None) -> dict:
+        from methods.base import EpisodeBatch
+
+        if self.load_episodes is not None and not isinstance(self.data, EpisodeBatch) and (
+                retrain or not is_trained(self.run_dir, self.preset.train.steps)):  # the model has gone since
+            self.data = self.load_episodes()
         self.train_info = train_or_load(self.planner, self.data, self.preset, self.meta, self.run_dir, device,
                                         retrain)
         if log:
@@ -157,12 +168,15 @@ class Prepared:
 def prepare(method: str, task, preset, *, data_source: str = "auto", data_root=None, max_episodes=None,
             ckpt_dir=None, device: str = "cpu", retrain: bool = False, train: bool = True,
             max_episode_steps: int | None = None, data=None, log=None,
-            planner_overrides: dict | None = None) -> Prepared:
+            planner_overrides: dict | None = None, lazy_data: bool = False) -> Prepared:
     """Load data, build the planner and (if `train`) train or reuse its model. Raises DataError or
-    MethodUnavailable for user-facing problems. `data` may pass an already loaded `EpisodeBatch`."""
+    MethodUnavailable for user-facing problems. `data` may pass an already loaded `EpisodeBatch`. `lazy_data`:
+    when the model is already trained (and not `retrain`), `data` is only the dataset's `DatasetSummary`
+    (identity, size, ghost-L2 scale; cached on disk) instead of every episode: evaluating a trained model needs
+    nothing more, since its normalisers come from the checkpoint."""
     import torch
 
-    from bench.data import training_episodes
+    from bench.data import dataset_identity, dataset_summary, training_episodes
     from bench.presets import get_preset
     from bench.problem import planning_problem
     from bench.tasks import get_task
@@ -176,18 +190,27 @@ def prepare(method: str, task, preset, *, data_source: str = "auto", data_root=N
         registry.get_method(method).resolve(problem)
     except (ImportError, ValueError, KeyError) as e:
         raise MethodUnavailable(f"method {method} is not available: {e}") from None
-    if data is None:
-        data = training_episodes(task, source=data_source, root=data_root, max_episodes=max_episodes)
-        if log:
-            log(f"{task.id}: {len(data)} training episodes from {data.dataset_id} (hash {data.dataset_hash})")
     torch.manual_seed(preset.train.seed)
     try:
         planner = registry.build_planner(method, problem, **{**dict(preset.planner), **(planner_overrides or {})})
     except TypeError as e:
         raise MethodUnavailable(f"method {method} does not take these settings ({e})") from None
+    if data is None and lazy_data and not retrain:
+        dataset_id, dataset_hash = dataset_identity(task, data_source, data_root, max_episodes)
+        meta = checkpoint_meta(type(planner), planner.config, dataset_id, dataset_hash, preset.key())
+        if is_trained(default_ckpt_dir(ckpt_dir) / meta.key(), preset.train.steps):
+            data = dataset_summary(task, data_source, data_root, max_episodes)
+            if log:
+                log(f"{task.id}: model {meta.key()} is trained; its data is read as a summary ({len(data)} "
+                    f"episodes of {data.dataset_id}, hash {data.dataset_hash})")
+    if data is None:
+        data = training_episodes(task, source=data_source, root=data_root, max_episodes=max_episodes)
+        if log:
+            log(f"{task.id}: {len(data)} training episodes from {data.dataset_id} (hash {data.dataset_hash})")
     meta = checkpoint_meta(type(planner), planner.config, data.dataset_id, data.dataset_hash, preset.key())
     run_dir = default_ckpt_dir(ckpt_dir) / meta.key()
-    prep = Prepared(method, task, preset, problem, planner, data, meta, run_dir)
+    prep = Prepared(method, task, preset, problem, planner, data, meta, run_dir,
+                    load_episodes=lambda: training_episodes(task, data_source, data_root, max_episodes))
     if train:
         prep.ensure_trained(device, retrain, log)
     return prep

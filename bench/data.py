@@ -33,6 +33,7 @@ import hashlib
 import json
 import os
 from collections import OrderedDict
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -294,14 +295,86 @@ def dataset_identity(task, source: str = "auto", root=None, max_episodes: int | 
         task = get_task(task)
     ds = _load_dataset(task, source, root)
     selection = _selection(task, max_episodes)
-    return ds.spec.dataset_id + selection, dataset_digest(Path(ds.storage.data_path), selection)
+    try:
+        return ds.spec.dataset_id + selection, dataset_digest(Path(ds.storage.data_path), selection)
+    except OSError as e:
+        raise _unreadable(task, root, e) from None
 
 
-def state_scale(data: EpisodeBatch, floor: float = 1e-3) -> np.ndarray:
-    """Per-dimension std of the training observations, floored (constant dims get 1): the ghost-L2 normaliser."""
+def state_scale(data, floor: float = 1e-3) -> np.ndarray:
+    """Per-dimension std of the training observations, floored (constant dims get 1): the ghost-L2 normaliser.
+    `data` is an `EpisodeBatch` or a `DatasetSummary` (which carries the same array, computed once)."""
+    if isinstance(data, DatasetSummary):
+        if data.floor != floor:
+            raise ValueError(f"the summary's state scale has floor {data.floor}, not {floor}")
+        return data.state_scale.copy()
     rows = np.concatenate(data.observations, axis=0).astype(np.float64)
     std = rows.std(axis=0)
     return np.where(std < floor, 1.0, std)
 
 
-__all__ = ["DATA_TASKS", "DataError", "data_task", "dataset_digest", "dataset_identity", "state_scale", "training_episodes"]
+@dataclass(frozen=True)
+class DatasetSummary:
+    """What evaluating an already trained model needs of its training set, without the episodes: the identity
+    that keys the model, the episode count and the ghost-L2 state scale. `dataset_summary` caches it on disk, so
+    an evaluation-only run (a sweep worker, `bench.run` on a trained model) does not read the whole dataset."""
+
+    dataset_id: str
+    dataset_hash: str
+    n_episodes: int
+    state_scale: np.ndarray
+    floor: float = 1e-3
+
+    def __len__(self) -> int:
+        return self.n_episodes
+
+
+SUMMARY_FORMAT = 1
+
+
+def summarize(data: EpisodeBatch, floor: float = 1e-3) -> DatasetSummary:
+    return DatasetSummary(data.dataset_id, data.dataset_hash, len(data), state_scale(data, floor), floor)
+
+
+def _summary_path(dataset_hash: str, cache_dir=None) -> Path:
+    from bench.cell import dexbench_home
+
+    return (Path(cache_dir) if cache_dir else dexbench_home() / "data_summaries") / f"{dataset_hash}.json"
+
+
+def dataset_summary(task, source: str = "auto", root=None, max_episodes: int | None = None, *,
+                    cache_dir=None) -> DatasetSummary:
+    """`summarize(training_episodes(...))`, from a cache file keyed by the dataset hash (content + selection)
+    when one exists; else the episodes are read once and the cache written (best effort: a read-only home only
+    costs the read each time). A cache file that does not parse or does not match is recomputed and replaced."""
+    if isinstance(task, str):
+        from bench.tasks import get_task
+
+        task = get_task(task)
+    dataset_id, dataset_hash = dataset_identity(task, source, root, max_episodes)
+    path = _summary_path(dataset_hash, cache_dir)
+    try:
+        d = json.loads(path.read_text())
+        if (d["format"], d["dataset_id"], d["dataset_hash"], d["obs_key"]) == (
+                SUMMARY_FORMAT, dataset_id, dataset_hash, task.layout.obs_key):
+            scale = np.asarray(d["state_scale"], dtype=np.float64)
+            if scale.shape == (task.layout.obs_dim,):
+                return DatasetSummary(dataset_id, dataset_hash, int(d["n_episodes"]), scale, float(d["floor"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    summary = summarize(training_episodes(task, source, root, max_episodes))
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({"format": SUMMARY_FORMAT, "dataset_id": summary.dataset_id,
+                                   "dataset_hash": summary.dataset_hash, "obs_key": task.layout.obs_key,
+                                   "n_episodes": summary.n_episodes, "floor": summary.floor,
+                                   "state_scale": summary.state_scale.tolist()}))
+        os.replace(tmp, path)
+    except OSError:
+        pass
+    return summary
+
+
+__all__ = ["DATA_TASKS", "DataError", "DatasetSummary", "data_task", "dataset_digest", "dataset_identity",
+           "dataset_summary", "state_scale", "summarize", "training_episodes"]

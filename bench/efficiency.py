@@ -222,6 +222,10 @@ def measure_sweep_scaling(data_root, workers: int, *, tries: int = 3, seeds: int
         if missing:
             raise ValueError(f"sweep scaling on preset {preset!r} evaluates trained models; not trained in "
                              f"{default_ckpt_dir(ck)}: {', '.join(f'{k} ({plan.model_of[k][0]})' for k in missing)}")
+        from bench.data import dataset_summary
+
+        for task in {e.task for e in table.entries}:  # computed once per dataset ever, then read: not timed
+            dataset_summary(task, data_source, data_root)
 
     def sweep(store: str, n: int):
         res = run_sweep([table], preset_obj, store=Store(tmp / store), executor=LocalExecutor(n), ckpt_dir=ck,

@@ -558,7 +558,7 @@ def render(a) -> dict:
     task = a.task_spec
     try:
         prep = prepare(a.method, task, a.preset, data_root=a.data_root, ckpt_dir=a.ckpt_dir, device=a.device,
-                       max_episode_steps=a.max_steps, train=False, log=_log)
+                       max_episode_steps=a.max_steps, train=False, log=_log, lazy_data=True)
     except MethodUnavailable as e:
         raise UserError(str(e)) from None
     except DataError as e:

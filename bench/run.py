@@ -264,7 +264,7 @@ def run(a) -> dict:
         prep = prepare(a.method, a.task, preset_arg, data_source=a.data_source, data_root=a.data_root,
                        max_episodes=a.max_episodes, ckpt_dir=a.ckpt_dir, device=a.device,
                        max_episode_steps=a.max_episode_steps, train=False, log=_log,
-                       planner_overrides=getattr(a, "planner_overrides", None))
+                       planner_overrides=getattr(a, "planner_overrides", None), lazy_data=not a.retrain)
     except MethodUnavailable as e:
         raise UserError(str(e)) from None
     from methods.checkpoint import CheckpointError

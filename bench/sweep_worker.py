@@ -29,12 +29,12 @@ def init_worker(threads: int = 1) -> None:
     torch.set_num_threads(threads)
 
 
-def _prepare(job: dict, train: bool = True):
+def _prepare(job: dict, train: bool = True, lazy_data: bool = False):
     from bench.cell import prepare
 
     return prepare(job["method"], job["task"], job["preset"], data_source=job.get("data_source", "auto"),
                    data_root=job.get("data_root"), ckpt_dir=job.get("ckpt_dir"), device=job.get("device", "cpu"),
-                   train=train)
+                   train=train, lazy_data=lazy_data)
 
 
 def train_job(job: dict) -> dict:
@@ -85,7 +85,7 @@ def eval_job(job: dict) -> list[str]:
     if not todo:
         return []
     t0 = time.perf_counter()
-    prep = _prepare(job, train=False)
+    prep = _prepare(job, train=False, lazy_data=True)  # a trained model's cells need only the data's summary
     if prep.model_key != job["model_key"]:
         raise RuntimeError(f"model key mismatch for {job['method']} on {job['task']}: planned {job['model_key']}, "
                            f"built {prep.model_key}")

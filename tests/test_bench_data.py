@@ -130,3 +130,35 @@ def test_rebuilt_dataset_keeps_its_identity(root, tmp_path):
     adroit.build_dapg("door", episodes=8, seed=1, root=other, dapg_dir=DAPG_DIR, workers=1, chunk_size=8,
                       progress=False)
     assert dataset_identity("door_open90", root=other)[1] != dataset_identity("door_open90", root=root)[1]
+
+
+@needs_dapg
+def test_dataset_summary_matches_the_episodes_and_is_read_from_its_cache(root, tmp_path, monkeypatch):
+    import json
+
+    import bench.data as data_mod
+    from bench.data import DatasetSummary, dataset_summary
+
+    full = training_episodes("door_open30", root=root)
+    s = dataset_summary("door_open30", root=root, cache_dir=tmp_path)
+    assert isinstance(s, DatasetSummary) and len(s) == len(full) == 8
+    assert (s.dataset_id, s.dataset_hash) == (full.dataset_id, full.dataset_hash)
+    assert np.array_equal(state_scale(s), state_scale(full)), "ghost L2 must not change by a single bit"
+    (cached,) = tmp_path.glob("*.json")
+    assert cached.name == f"{full.dataset_hash}.json"
+
+    def no_read(*a, **k):
+        raise AssertionError("the episodes were read although the summary is cached")
+
+    monkeypatch.setattr(data_mod, "training_episodes", no_read)
+    again = dataset_summary("door_close", root=root, cache_dir=tmp_path)  # same data, same selection
+    assert np.array_equal(again.state_scale, s.state_scale) and len(again) == 8
+    monkeypatch.undo()
+    for bad in ("{not json", json.dumps({"format": 1}), json.dumps({**json.loads(cached.read_text()),
+                                                                    "state_scale": [1.0, 2.0]})):
+        cached.write_text(bad)
+        fixed = dataset_summary("door_open30", root=root, cache_dir=tmp_path)
+        assert np.array_equal(fixed.state_scale, state_scale(full)), f"a bad cache file was trusted: {bad[:40]}"
+        assert json.loads(cached.read_text())["n_episodes"] == 8, "the bad cache file was not replaced"
+    with pytest.raises(ValueError, match="floor"):
+        state_scale(s, floor=0.5)

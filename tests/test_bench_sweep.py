@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -375,3 +376,27 @@ def test_table_provenance_names_the_module_not_its_path(monkeypatch):
     assert report._invocation() == "python -m bench.sweep table1 --tasks door_open30,door_close"
     monkeypatch.setattr(sys, "argv", ["/usr/bin/somewhere-else", "x y"])
     assert report._invocation() == "/usr/bin/somewhere-else 'x y'"
+
+
+def test_evaluating_a_trained_model_reads_only_its_data_summary(data_root, tmp_path):
+    import shutil
+
+    import torch
+
+    from bench.cell import prepare
+    from bench.data import DatasetSummary, state_scale
+    from methods.base import EpisodeBatch
+
+    kw = dict(data_root=data_root, ckpt_dir=tmp_path / "ckpt")
+    cold = prepare("dexhanddiff", "door_open30", SMOKE, lazy_data=True, **kw)
+    assert isinstance(cold.data, EpisodeBatch) and cold.train_info["trained"], "an untrained model needs the episodes"
+    lazy = prepare("dexhanddiff", "door_open90", SMOKE, lazy_data=True, **kw)
+    full = prepare("dexhanddiff", "door_open90", SMOKE, **kw)
+    assert isinstance(lazy.data, DatasetSummary) and isinstance(full.data, EpisodeBatch)
+    assert lazy.model_key == full.model_key == cold.model_key and not lazy.train_info["trained"]
+    assert np.array_equal(state_scale(lazy.data), state_scale(full.data))
+    a, b = lazy.planner.state_dict(), full.planner.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), "the loaded models differ"
+    gone = prepare("dexhanddiff", "door_open30", SMOKE, lazy_data=True, train=False, **kw)
+    shutil.rmtree(gone.run_dir)  # the model disappears between planning and training: the episodes are read then
+    assert gone.ensure_trained()["trained"] and isinstance(gone.data, EpisodeBatch)
