@@ -183,8 +183,11 @@ def make_jobs(plan: SweepPlan, store, preset, *, ckpt_dir, data_source, data_roo
     for c in todo:
         groups.setdefault((c.method, c.task, c.guide, c.model_key), []).append(c)
     lists = list(groups.items())
-    if len(lists) < workers:  # few groups: split each by tries so every worker has something to do
-        lists = [(g, [c]) for g, cs in lists for c in cs]
+    if workers > 1:
+        # one job a cell, try-0 cells (which carry the timing episode) first: whole (method, task) groups would
+        # leave a worker idle whenever the groups do not divide evenly (3 groups on 2 workers: 1.5x at best), and a
+        # job's set-up is cheap now that evaluation reads only the data summary (bench.data.dataset_summary)
+        lists = sorted(((g, [c]) for g, cs in lists for c in cs), key=lambda gc: gc[1][0].try_idx)
     evals = [("eval", {**base, "method": m, "task": t, "guide": g, "model_key": mk,
                        "cells": [{"key": c.key, "try": c.try_idx, "spec": c.spec, "eval": c.eval} for c in cs]})
              for (m, t, g, mk), cs in lists]

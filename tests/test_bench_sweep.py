@@ -400,3 +400,18 @@ def test_evaluating_a_trained_model_reads_only_its_data_summary(data_root, tmp_p
     gone = prepare("dexhanddiff", "door_open30", SMOKE, lazy_data=True, train=False, **kw)
     shutil.rmtree(gone.run_dir)  # the model disappears between planning and training: the episodes are read then
     assert gone.ensure_trained()["trained"] and isinstance(gone.data, EpisodeBatch)
+
+
+def test_several_workers_get_one_job_a_cell_timing_tries_first(data_root, tmp_path):
+    from bench.sweep import make_jobs
+
+    preset = SMOKE.with_protocol(tries=3)
+    plan = plan_sweep([_table(("diffuser",), ("door_open30", "door_open50", "door_open90"))], preset,
+                      data_root=data_root)
+    kw = dict(ckpt_dir=tmp_path / "ckpt", data_source="auto", data_root=data_root, device="cpu")
+    _, one = make_jobs(plan, Store(tmp_path / "s"), preset, workers=1, **kw)
+    assert [len(job["cells"]) for _, job in one] == [3, 3, 3], "one worker keeps each (method, task) together"
+    _, two = make_jobs(plan, Store(tmp_path / "s"), preset, workers=2, **kw)
+    assert all(len(job["cells"]) == 1 for _, job in two) and len(two) == 9
+    assert [job["cells"][0]["try"] for _, job in two] == [0, 0, 0, 1, 1, 1, 2, 2, 2]
+    assert sorted(c["key"] for _, j in two for c in j["cells"]) == sorted(c["key"] for _, j in one for c in j["cells"])
