@@ -25,25 +25,34 @@ def _timed(cmd, **kw) -> float:
     return time.perf_counter() - t0
 
 
-def _kill_until_done(cmd, tmp: Path, seed: int, ref_s: float, attempts: int = 10, **kw) -> int:
-    """Start `cmd`, SIGKILL it after a random 20-80% of the uninterrupted run's time `ref_s`, repeat; finally let
-    it finish. Returns the number of kills."""
+def _kill_at_progress(cmd, progress, targets, seed: int, **kw) -> int:
+    """Start `cmd` and SIGKILL it once `progress()` reaches the next of `targets` (plus a random 0-0.3 s, so the
+    kill lands anywhere in the work that follows), again for each target; finally let it finish. Returns the number
+    of kills. Progress, not a share of a reference run's time: on a shared machine one run can be 1.6x faster than
+    the next, and a run that finished before its kill made the test fail."""
     rng = random.Random(seed)
     kills = 0
-    for _ in range(attempts):
+    for target in targets:
         p = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, **kw)
-        try:
-            p.wait(timeout=rng.uniform(0.2, 0.8) * ref_s)
-        except subprocess.TimeoutExpired:
-            p.send_signal(signal.SIGKILL)
-            p.wait()
-            kills += 1
-            continue
-        assert p.returncode == 0, p.stderr.read()
-        return kills
+        while p.poll() is None and progress() < target:
+            time.sleep(0.02)
+        time.sleep(rng.uniform(0.0, 0.3))
+        if p.poll() is not None:
+            assert p.returncode == 0, p.stderr.read()
+            return kills
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        kills += 1
     final = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600, **kw)
     assert final.returncode == 0, final.stderr
     return kills
+
+
+def _checkpointed_step(run_dir: Path) -> int:
+    from methods.checkpoint import checkpoint_step
+
+    steps = [checkpoint_step(p) for p in (run_dir / "checkpoints").glob("step_*")]
+    return max((s for s in steps if s is not None), default=0)
 
 
 def _episodes(root: Path):
@@ -60,8 +69,9 @@ def test_killed_dataset_generation_resumes_to_the_same_dataset(tmp_path):
                 "12", "--chunk-size", "2", "--workers", "1", "--seed", "3", "--dapg-dir", DAPG_DIR, "--out",
                 str(out), "--no-progress"]
 
-    ref_s = _timed(cmd(tmp_path / "ref"))
-    kills = _kill_until_done(cmd(tmp_path / "k"), tmp_path, seed=1, ref_s=ref_s)
+    _timed(cmd(tmp_path / "ref"))
+    kills = _kill_at_progress(cmd(tmp_path / "k"), lambda: sum(1 for _ in (tmp_path / "k").rglob("chunk_*.npz")),
+                              targets=(2, 4), seed=1)
     assert kills >= 1
     a, b = _episodes(tmp_path / "ref"), _episodes(tmp_path / "k")
     assert len(a) == len(b) == 12
@@ -100,10 +110,10 @@ def test_killed_training_resumes_to_the_same_weights(tmp_path):
     script = tmp_path / "train_toy.py"
     script.write_text(TRAIN_SCRIPT)
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    ref_s = _timed([sys.executable, str(script), str(tmp_path / "ref")], env=env)
-    kills = _kill_until_done([sys.executable, str(script), str(tmp_path / "k")], tmp_path, seed=2, ref_s=ref_s,
-                             env=env)
-    assert kills >= 1
+    _timed([sys.executable, str(script), str(tmp_path / "ref")], env=env)
+    kills = _kill_at_progress([sys.executable, str(script), str(tmp_path / "k")],
+                              lambda: _checkpointed_step(tmp_path / "k"), targets=(700, 1600, 2500), seed=2, env=env)
+    assert kills >= 2
     a = load_checkpoint(latest_checkpoint(tmp_path / "ref"))
     b = load_checkpoint(latest_checkpoint(tmp_path / "k"))
     assert a.training_state()["step"] == b.training_state()["step"] == 3000
