@@ -3,7 +3,8 @@
     python -m bench.efficiency --json FILE [--methods dexhanddiff ...] [--tasks door_open90 ...]
         [--variants ddpm:20 dpmsolver++:10 ...] [--backends eager jit] [--compile] [--episode-steps 64]
         [--threads N] [--device cpu|cuda]
-        [--peers] [--train] [--guide-cost] [--data-episodes N] [--sweep-scaling] [--skip-control]
+        [--peers] [--train] [--guide-cost] [--data-episodes N] [--skip-control]
+        [--sweep-scaling DATA_ROOT [--sweep-preset P --sweep-methods M.. --sweep-tasks T.. --sweep-ckpt-dir D]]
 
 Control frequency (the paper's efficiency table): the paper-size model (`paper` preset architecture, K = 20) with
 UNTRAINED weights (timing does not depend on training; normalisers are fitted on short synthetic episodes around
@@ -19,8 +20,9 @@ module (the reference), `jit` the default traced graph (bitwise the same plans);
 Peers (`--peers`, `bench.peers`), training throughput (`--train`, `bench.train_speed`), the guidance's share of a
 plan and each term's cost (`--guide-cost`, `bench.guide_cost`), expert-data generation
 (`--data-episodes N`: N door episodes from the DAPG policy on all cores, and the share of a step spent in MuJoCo
-itself: the floor no change outside the simulator can beat) and sweep scaling (`--sweep-scaling`: a
-smoke sweep with 1 worker vs all cores) are optional sections. The JSON has one record per (task, method, sampler,
+itself: the floor no change outside the simulator can beat) and sweep scaling (`--sweep-scaling`: an
+evaluation-only sweep with 1 worker vs all cores, of smoke models trained first, or with `--sweep-preset cpu` of
+real cells whose models are already trained) are optional sections. The JSON has one record per (task, method, sampler,
 steps, backend) with `control_hz` and `plan_ms`, the sections' records, the paper's numbers and ratios, the machine
 and the versions. Numbers depend on load: the 1-minute load average is recorded before and after.
 """
