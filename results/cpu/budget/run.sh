@@ -3,11 +3,11 @@
 # seeds): the cpu-preset DexHandDiff model evaluated at each step count in STEPS, trained on from one to the next
 # (bench.run --train-steps resumes the same model; each finished run's last checkpoint is kept), plus the sim-free
 # plan diagnostics (does a plan's end follow the goal?) at each step count.
-# Usage: results/cpu/budget/run.sh            (STEPS="3000 6000" by default; THREADS=2)
+# Usage: results/cpu/budget/run.sh            (STEPS="3000 4500 6000" by default; THREADS=2)
 # Needs the 5000-episode DAPG door set: `make data-door-full`. Resumable: finished records are skipped.
 cd "$(dirname "$0")/../../.."
 OUT=${OUT:-results/cpu/budget}
-STEPS=${STEPS:-3000 6000}
+STEPS=${STEPS:-3000 4500 6000}
 THREADS=${THREADS:-2}
 mkdir -p "$OUT"
 for n in $STEPS; do
