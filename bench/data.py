@@ -358,7 +358,7 @@ def dataset_summary(task, source: str = "auto", root=None, max_episodes: int | N
         if (d["format"], d["dataset_id"], d["dataset_hash"], d["obs_key"]) == (
                 SUMMARY_FORMAT, dataset_id, dataset_hash, task.layout.obs_key):
             scale = np.asarray(d["state_scale"], dtype=np.float64)
-            if scale.shape == (task.layout.obs_dim,):
+            if scale.shape == (task.layout.obs_dim,) and np.isfinite(scale).all() and (scale > 0).all():
                 return DatasetSummary(dataset_id, dataset_hash, int(d["n_episodes"]), scale, float(d["floor"]))
     except (OSError, ValueError, KeyError, TypeError):
         pass

@@ -155,7 +155,8 @@ def test_dataset_summary_matches_the_episodes_and_is_read_from_its_cache(root, t
     assert np.array_equal(again.state_scale, s.state_scale) and len(again) == 8
     monkeypatch.undo()
     for bad in ("{not json", json.dumps({"format": 1}), json.dumps({**json.loads(cached.read_text()),
-                                                                    "state_scale": [1.0, 2.0]})):
+                                                                    "state_scale": [1.0, 2.0]}),
+                json.dumps({**json.loads(cached.read_text()), "state_scale": [float("nan")] * 39})):
         cached.write_text(bad)
         fixed = dataset_summary("door_open30", root=root, cache_dir=tmp_path)
         assert np.array_equal(fixed.state_scale, state_scale(full)), f"a bad cache file was trusted: {bad[:40]}"
