@@ -77,9 +77,7 @@ def train_or_load(planner, data, preset, meta, run_dir: Path, device: str, retra
             except CheckpointError:
                 pass
         if finished is not None and finished >= preset.train.steps:
-            if isinstance(data, EpisodeBatch):  # the checkpoint's normalisers replace these: only a safe default
-                planner.fit_normalizers(data)
-            planner.to(device)
+            planner.to(device)  # no fit_normalizers: the normalisers are submodules, loaded from the checkpoint
             # exactly the preset's step: a model trained further (a training-budget study) keeps this checkpoint
             # (methods.checkpoint.keep_checkpoint), and results keyed by this step count must come from it
             try:

@@ -338,9 +338,10 @@ def main(argv=None) -> int:
     if a.data_episodes:
         record["data"] = measure_data(a.data_episodes, os.cpu_count() or 1)
     if a.sweep_scaling:
+        workers = os.cpu_count() or 1
         try:
             record["sweep_scaling"] = measure_sweep_scaling(
-                a.sweep_scaling, os.cpu_count() or 1, tries=a.sweep_tries, preset=a.sweep_preset,
+                a.sweep_scaling, workers, tries=a.sweep_tries, preset=a.sweep_preset,
                 methods=a.sweep_methods, tasks=a.sweep_tasks, ckpt_dir=a.sweep_ckpt_dir,
                 episode_steps=200 if a.sweep_preset == "smoke" else None)
         except (ValueError, KeyError) as e:
@@ -348,7 +349,7 @@ def main(argv=None) -> int:
             return 2
         s = record["sweep_scaling"]
         print(f"sweep scaling ({s['preset']}, {s['cells']} cells): 1 worker {s['wall_s_1_worker']:.1f} s, "
-              f"{os.cpu_count() or 1} workers {s[f'wall_s_{os.cpu_count() or 1}_workers']:.1f} s, "
+              f"{workers} workers {s[f'wall_s_{workers}_workers']:.1f} s, "
               f"{s['speedup']:.2f}x (goal {s['goal_speedup']}x)")
     record["load1_after"], record["wall_s"] = load1(), time.perf_counter() - t0
     if record["control"]:
