@@ -1,7 +1,7 @@
 """Speed, measured side by side: control frequency per task, peers' planning latency, training throughput, data.
 
     python -m bench.efficiency --json FILE [--methods dexhanddiff ...] [--tasks door_open90 ...]
-        [--variants ddpm:20 dpmsolver++:10 ...] [--backends eager jit] [--compile] [--episode-steps 64]
+        [--variants ddpm:20 dpmsolver++:10 ...] [--backends eager jit gemm] [--compile] [--episode-steps 64]
         [--threads N] [--device cpu|cuda]
         [--peers] [--train] [--guide-cost] [--data-episodes N] [--skip-control]
         [--sweep-scaling DATA_ROOT [--sweep-preset P --sweep-methods M.. --sweep-tasks T.. --sweep-ckpt-dir D]]
@@ -14,7 +14,8 @@ gives the paper's efficiency setting for the door), full guidance (DexHandDiff: 
 warm-up plan, then an episode of `--episode-steps` env steps through `bench.evaluate.run_batch`:
 `control_hz` = executed actions / wall seconds (planning and env stepping included), `plan_ms` = median plan call.
 Each variant runs once per denoiser backend (`--backends`, `methods.backbone.fast_infer`): `eager` is the plain
-module (the reference), `jit` the default traced graph (bitwise the same plans); `--compile` adds `inductor`
+module (the reference), `jit` the default traced graph (bitwise the same plans), `gemm` the named option with wide
+convolutions as time-major matrix products (plans equal to float rounding; `bench.conv_gemm`); `--compile` adds `inductor`
 (torch.compile; compile time reported separately as `warmup_s`).
 
 Peers (`--peers`, `bench.peers`), training throughput (`--train`, `bench.train_speed`), the guidance's share of a
@@ -108,7 +109,7 @@ def control_frequency(planner, task, *, sampler: str, steps: int, episode_steps:
             "ratio_vs_paper": (res.env_steps / res.wall_s) / PAPER_HZ[fam] if fam in PAPER_HZ else None}
 
 
-def measure_control(methods, tasks, variants, *, episode_steps: int, device: str, backends=("eager", "jit"),
+def measure_control(methods, tasks, variants, *, episode_steps: int, device: str, backends=("eager", "jit", "gemm"),
                     door_horizon: int | None, log=print) -> list[dict]:
     from bench.presets import get_preset
     from bench.tasks import get_task
@@ -271,7 +272,7 @@ def main(argv=None) -> int:
     p.add_argument("--methods", nargs="+", default=["dexhanddiff"])
     p.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS))
     p.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS), help="SAMPLER:STEPS")
-    p.add_argument("--backends", nargs="+", default=["eager", "jit"], choices=list(BACKENDS),
+    p.add_argument("--backends", nargs="+", default=["eager", "jit", "gemm"], choices=list(BACKENDS),
                    help="denoiser inference backends to time (methods.backbone.fast_infer)")
     p.add_argument("--compile", action="store_true", help="also time the torch.compile'd denoiser (= backend inductor)")
     p.add_argument("--episode-steps", type=int, default=64)

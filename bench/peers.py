@@ -181,8 +181,13 @@ def _ours_rows(problem, task, data, obs, goal, *, horizon, steps, batch, model, 
          "registered No-guide ablation: state-only diffusion (39 dims) + inverse-dynamics actions"),
     ]
     # the same two main rows with the plain eager denoiser (the default is the traced graph, bitwise the same plans)
+    # and with the named "gemm" backend (the traced graph with wide convolutions as matrix products; float-rounding
+    # equal plans)
+    main_rows = variants[:2]
     variants += [(rid + "[eager]", mid, extra, variant, desc + "; eager denoiser")
-                 for rid, mid, extra, variant, desc in variants[:2]]
+                 for rid, mid, extra, variant, desc in main_rows]
+    variants += [(rid + "[gemm]", mid, extra, variant, desc + "; gemm denoiser backend (named option)")
+                 for rid, mid, extra, variant, desc in main_rows]
     o = torch.as_tensor(obs, device=device)[None].expand(batch, -1).contiguous()
     g = torch.as_tensor(goal, device=device)[None].expand(batch, -1).contiguous()
     hist = o[:, None]
@@ -191,7 +196,8 @@ def _ours_rows(problem, task, data, obs, goal, *, horizon, steps, batch, model, 
         planner = registry.build_planner(mid, problem, **dict(model), n_diffusion_steps=steps, **extra)
         planner.fit_normalizers(data)
         planner.to(device).eval()
-        planner.diffusion.set_inference_backend("eager" if rid.endswith("[eager]") else None)
+        backend = rid[rid.index("[") + 1:-1] if rid.endswith("]") else None
+        planner.diffusion.set_inference_backend(backend)
         denoiser = planner.diffusion.model
         counter = [0]
 
@@ -292,6 +298,9 @@ RATIO_PAIRS = (  # (ours id, peer id prefix): the comparisons the issue asks for
     ("ours/dexhanddiff_unguided", "diffusers/ValueGuidedRLPipeline_unguided"),
     ("ours/dexhanddiff_unguided", "lerobot/DiffusionPolicy"),
     ("ours/dexhanddiff", "lerobot/DiffusionPolicy"),
+    ("ours/dexhanddiff[gemm]", "diffusers/ValueGuidedRLPipeline"),
+    ("ours/dexhanddiff_unguided[gemm]", "diffusers/ValueGuidedRLPipeline_unguided"),
+    ("ours/dexhanddiff_unguided[gemm]", "lerobot/DiffusionPolicy"),
 )
 
 

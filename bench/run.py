@@ -68,9 +68,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's choice; use 1 when other jobs share the cores: "
                         "2 threads competing with another busy process ran ~20x slower here)")
-    p.add_argument("--denoiser", default=None, choices=["eager", "jit", "inductor"],
+    p.add_argument("--denoiser", default=None, choices=["eager", "jit", "gemm", "inductor"],
                    help="how planning runs the denoiser (default jit: a traced graph, bitwise the same plans as "
-                        "eager; inductor: torch.compile, float-tolerance equal, compiles per shape)")
+                        "eager; gemm: jit with wide convolutions as time-major matrix products, equal to float "
+                        "rounding, up to ~1.8x faster at batch 1; inductor: torch.compile, float-tolerance "
+                        "equal, compiles per shape)")
     p.add_argument("--compile", action="store_true", help="same as --denoiser inductor")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="a sampling-time planner setting, e.g. guidance_scale=2000 (JSON values; repeatable). Only "

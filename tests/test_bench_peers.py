@@ -50,8 +50,9 @@ def test_measure_peers_tiny_and_lerobot_absent(tmp_path):
         ours_model={"dim": 8, "dim_mults": (1, 2), "horizon": 8}, diffusers_channels=TINY_CHANNELS,
         lerobot_venv=tmp_path / "no-such-venv", episodes=2, episode_len=20, comparisons=comps)
     by_id = {r["id"]: r for r in records}
-    for rid in ("ours/dexhanddiff", "ours/dexhanddiff_unguided", "ours/noguide", "ours/dexhanddiff[eager]",
-                "ours/dexhanddiff_unguided[eager]", "diffusers/ValueGuidedRLPipeline", "diffusers/ValueGuidedRLPipeline_unguided"):
+    ours_ids = ("ours/dexhanddiff", "ours/dexhanddiff_unguided", "ours/noguide", "ours/dexhanddiff[eager]",
+                "ours/dexhanddiff_unguided[eager]", "ours/dexhanddiff[gemm]", "ours/dexhanddiff_unguided[gemm]")
+    for rid in ours_ids + ("diffusers/ValueGuidedRLPipeline", "diffusers/ValueGuidedRLPipeline_unguided"):
         r = by_id[rid]
         assert r["status"] == "ok"
         assert r["plan_ms_median"] > 0 and r["plan_ms_iqr"] >= 0
@@ -63,13 +64,13 @@ def test_measure_peers_tiny_and_lerobot_absent(tmp_path):
     assert by_id["ours/dexhanddiff"]["transition_dim"] == 67
     assert by_id["ours/dexhanddiff"]["config"]["denoiser_backend"] == "jit"
     assert by_id["ours/dexhanddiff[eager]"]["config"]["denoiser_backend"] == "eager"
+    assert by_id["ours/dexhanddiff_unguided[gemm]"]["config"]["denoiser_backend"] == "gemm"
     assert by_id["diffusers/ValueGuidedRLPipeline"]["transition_dim"] == 67
     for rid in ("diffusers/ValueGuidedRLPipeline", "diffusers/ValueGuidedRLPipeline_unguided"):
         r = by_id[rid]
         assert r["ratio_ours_over_peer"] > 0
         assert isinstance(r["meets_target"], bool)
-        assert set(r["ratios"]) == {"ours/dexhanddiff/this", "ours/dexhanddiff_unguided/this", "ours/noguide/this",
-                                    "ours/dexhanddiff[eager]/this", "ours/dexhanddiff_unguided[eager]/this"}
+        assert set(r["ratios"]) == {f"{rid}/this" for rid in ours_ids}
     assert by_id["diffusers/ValueGuidedRLPipeline"]["ratio_ours_id"] == "ours/dexhanddiff"
     assert by_id["diffusers/ValueGuidedRLPipeline_unguided"]["ratio_ours_id"] == "ours/dexhanddiff_unguided"
     le = by_id["lerobot/DiffusionPolicy"]
@@ -77,6 +78,7 @@ def test_measure_peers_tiny_and_lerobot_absent(tmp_path):
     assert le["plan_ms_median"] is None and le["ratio_ours_over_peer"] is None
     pairs = {(c["ours"], c["peer"]) for c in comps}
     assert ("ours/dexhanddiff", "diffusers/ValueGuidedRLPipeline") in pairs
+    assert ("ours/dexhanddiff_unguided[gemm]", "diffusers/ValueGuidedRLPipeline_unguided") in pairs
     assert all(c["ratio"] > 0 for c in comps if c["peer"].startswith("diffusers/"))
     table = peers.format_table(records)
     assert "not installed" in table and "diffusers/ValueGuidedRLPipeline" in table

@@ -1,5 +1,7 @@
 """The denoiser's inference backends: the default traced graph gives the eager module's outputs bit for bit, follows
-weight changes, stays out of checkpoints and copies, and bad backend names are refused."""
+weight changes, stays out of checkpoints and copies, and bad backend names are refused; the named "gemm" backend
+(convolutions as time-major matrix products) gives them to float rounding, and its size rule picks the wide, short
+layers."""
 from __future__ import annotations
 
 import copy
@@ -11,7 +13,8 @@ from bench.efficiency import build_timing_planner
 from bench.presets import get_preset
 from bench.profile_methods import reset_state
 from bench.tasks import get_task
-from methods.backbone.fast_infer import ENV_VAR, TracedDenoiser, default_backend
+from methods.backbone import gemm_conv
+from methods.backbone.fast_infer import ENV_VAR, TracedDenoiser, default_backend, make_backend
 from methods.backbone.unet import TemporalUnet
 
 
@@ -104,8 +107,99 @@ def test_backend_names_are_checked(monkeypatch):
     monkeypatch.setenv(ENV_VAR, "eager")
     assert default_backend() == "eager"
     monkeypatch.setenv(ENV_VAR, "turbo")
-    with pytest.raises(ValueError, match="valid: eager, jit, inductor"):
+    with pytest.raises(ValueError, match="valid: eager, jit, gemm, inductor"):
         default_backend()
     with pytest.raises(ValueError, match="unknown denoiser backend 'fast'"):
         _ = build_timing_planner("diffuser", get_task("door_open30"), get_preset("smoke"), "cpu") \
             .diffusion.set_inference_backend("fast")
+
+
+@pytest.fixture
+def gemm_everywhere(monkeypatch):
+    """The size rule switched off: every convolution call runs as the product."""
+    monkeypatch.setattr(gemm_conv, "MIN_WEIGHT", 0)
+    monkeypatch.setattr(gemm_conv, "MIN_WEIGHT_ONE_ROW", 0)
+    monkeypatch.setattr(gemm_conv, "MAX_ROWS", 1 << 30)
+
+
+@torch.no_grad()
+def test_gemm_layers_equal_the_convolutions(gemm_everywhere):
+    torch.manual_seed(0)
+    layers = [torch.nn.Conv1d(5, 7, 5, padding=2), torch.nn.Conv1d(6, 4, 3, stride=2, padding=1),
+              torch.nn.Conv1d(8, 3, 1), torch.nn.Conv1d(3, 5, 5, stride=2, padding=2), torch.nn.Conv1d(4, 4, 4),
+              torch.nn.Conv1d(4, 2, 3, bias=False), torch.nn.ConvTranspose1d(4, 5, 4, stride=2, padding=1),
+              torch.nn.ConvTranspose1d(3, 3, 3, stride=1, padding=1, bias=False)]
+    checked = 0
+    for layer in layers:
+        fast = gemm_conv.gemm_copy(torch.nn.Sequential(layer))[0]
+        assert type(fast) in (gemm_conv.GemmConv1d, gemm_conv.GemmConvTranspose1d)
+        for b in (1, 3):
+            for length in (1, 2, 3, 4, 7, 8, 16):
+                x = torch.randn(b, layer.in_channels, length)
+                try:
+                    ref = layer(x)
+                except RuntimeError:  # too short for this kernel: nothing to compare
+                    continue
+                out = fast(x)
+                assert out.shape == ref.shape
+                torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
+                checked += gemm_conv.uses_gemm(fast, x.shape)  # (one row without padding-only taps: native)
+    assert checked > 60
+    with pytest.raises(ValueError, match="groups=1"):
+        gemm_conv.GemmConv1d(torch.nn.Conv1d(4, 4, 3, groups=2))
+    grouped = torch.nn.Sequential(torch.nn.Conv1d(4, 4, 3, groups=2))
+    assert type(gemm_conv.gemm_copy(grouped)[0]) is torch.nn.Conv1d, "unsupported layers stay as they are"
+
+
+def test_gemm_rule_picks_wide_short_layers():
+    net = gemm_conv.gemm_copy(TemporalUnet(67, dim=32, dim_mults=(1, 2, 4, 8)))
+    mods = dict(net.named_modules())
+    mid, head, res = mods["mid1.block1.conv"], mods["head.0.conv"], mods["ups.0.0.residual"]
+    assert gemm_conv.uses_gemm(mid, (1, 256, 4))  # 256 x 256 x 5 at 4 rows: the biggest win measured
+    assert gemm_conv.uses_gemm(mid, (1, 256, 1))  # one row, but 4 of the 5 taps only read padding
+    assert not gemm_conv.uses_gemm(mid, (1, 256, 16)), "many rows: the native convolution"
+    assert not gemm_conv.uses_gemm(head, (1, 32, 8)), "a narrow layer: the native convolution"
+    assert gemm_conv.uses_gemm(res, (1, 512, 4)) and not gemm_conv.uses_gemm(res, (1, 512, 1))
+    assert not gemm_conv.uses_gemm(torch.nn.Conv1d(256, 256, 5), (1, 256, 4)), "only wrapped layers"
+
+
+@torch.no_grad()
+def test_gemm_backend_matches_eager_and_follows_weights(gemm_everywhere):
+    net = _unet(cond_dim=5)
+    fast = make_backend("gemm", net)
+    assert isinstance(fast, TracedDenoiser) and fast.name == "gemm"
+    for b, h in [(1, 8), (3, 16)]:
+        x, t, cond = torch.randn(b, h, 12), torch.arange(b), torch.randn(b, 5)
+        torch.testing.assert_close(fast(x, t), net(x, t), rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(fast(x, t, cond=cond), net(x, t, cond=cond), rtol=1e-5, atol=1e-5)
+    plain = TracedDenoiser(net)
+    plain(x, t)
+
+    def kinds(traced):
+        return [n.kind() for n in next(iter(traced._graphs.values())).graph.nodes()]
+
+    assert "aten::addmm" in kinds(fast)
+    assert kinds(fast).count("aten::size") == kinds(plain).count("aten::size"), \
+        "the products' shapes are constants of the per-shape trace, not recorded shape arithmetic"
+    net.load_state_dict(_unet(cond_dim=5, seed=1).state_dict())
+    torch.testing.assert_close(fast(x, t), net(x, t), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("method,task_id", [("dexhanddiff", "door_open30"), ("diffusion_policy", "pen_full")])
+def test_gemm_plans_match_eager_to_float_rounding(method, task_id, gemm_everywhere):
+    task = get_task(task_id)
+    planner = build_timing_planner(method, task, get_preset("smoke"), "cpu")
+    o, g = reset_state(task)
+    og = (torch.as_tensor(o[None], dtype=torch.float32).repeat(2, 1),
+          torch.as_tensor(g[None], dtype=torch.float32).repeat(2, 1))
+    for sampler, steps in [("ddpm", 5), ("dpmsolver++", 3)]:
+        planner.diffusion.set_inference_backend("eager")
+        ref = _plan(planner, og, sampler, steps)
+        planner.diffusion.set_inference_backend("gemm")
+        fast = _plan(planner, og, sampler, steps)
+        # rounding differences pass through the guidance's gradient steps: 2.4e-4 was the largest state
+        # difference seen here (door, physical units), so the tolerance is 1e-3
+        torch.testing.assert_close(fast.actions, ref.actions, rtol=1e-3, atol=1e-3)
+        if ref.states is not None:
+            torch.testing.assert_close(fast.states, ref.states, rtol=1e-3, atol=1e-3)
+    assert planner.diffusion.inference_backend == "gemm"

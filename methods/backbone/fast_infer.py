@@ -11,6 +11,10 @@ through ~100 Python module calls, and at horizon 8 the Python side costs about a
   so the cache is keyed by every parameter's storage and version counter: an optimiser step, `load_state_dict`,
   an EMA swap or `.to()` retraces instead of running stale weights. A module that cannot be traced falls back to
   eager with one warning.
+* ``"gemm"``     -- the ``"jit"`` graph of a copy whose wide, short convolutions run as one time-major matrix product
+  each (`methods.backbone.gemm_conv`: the product MKL does fast on these CPUs, taps that only read zero padding
+  left out). A different summation order, so plans match eager to float rounding (~1e-6), not bit for bit: a named
+  option, not the default.
 * ``"inductor"`` -- `torch.compile` with weight freezing (fused C++ kernels; minutes of compilation per shape,
   float-tolerance equal, not bitwise).
 
@@ -25,7 +29,7 @@ import warnings
 import torch
 from torch import nn
 
-BACKENDS = ("eager", "jit", "inductor")
+BACKENDS = ("eager", "jit", "gemm", "inductor")
 ENV_VAR = "DEXBENCH_DENOISER"  # overrides the default backend ("jit") for every planner built in this process
 
 
@@ -58,8 +62,10 @@ def _meta(v: torch.Tensor | None):
 class TracedDenoiser:
     """Callable like the module (``(x, t, cond=None, cond_mask=None)``), running cached frozen traces."""
 
-    def __init__(self, model: nn.Module, max_graphs: int = 16):
+    def __init__(self, model: nn.Module, max_graphs: int = 16, rewrite=None, name: str = "jit"):
         self.model = model
+        self.rewrite = rewrite  # module -> module applied to the traced copy (None: trace the module itself)
+        self.name = name
         self.max_graphs = int(max_graphs)
         self._graphs: dict = {}
         self._failed: set = set()
@@ -102,11 +108,12 @@ class TracedDenoiser:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", torch.jit.TracerWarning)
-                traced = torch.jit.trace(_Signature(self.model, with_cond, with_mask).eval(), args,
+                module = self.model if self.rewrite is None else self.rewrite(self.model)
+                traced = torch.jit.trace(_Signature(module, with_cond, with_mask).eval(), args,
                                          check_trace=False)
                 graph = torch.jit.freeze(traced)
         except Exception as e:  # noqa: BLE001 - any module the tracer cannot handle runs eagerly
-            warnings.warn(f"denoiser backend 'jit': tracing {type(self.model).__name__} failed ({e}); "
+            warnings.warn(f"denoiser backend {self.name!r}: tracing {type(self.model).__name__} failed ({e}); "
                           "running it eagerly", RuntimeWarning, stacklevel=3)
             self._failed.add(key)
             return None
@@ -124,6 +131,10 @@ def make_backend(name: str, model: nn.Module):
         return None
     if name == "jit":
         return TracedDenoiser(model)
+    if name == "gemm":
+        from methods.backbone.gemm_conv import gemm_copy
+
+        return TracedDenoiser(model, rewrite=gemm_copy, name="gemm")
     return torch.compile(model, dynamic=False, options={"freezing": True})
 
 
