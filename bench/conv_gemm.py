@@ -8,7 +8,7 @@ Layers: every ``Conv1d`` / ``ConvTranspose1d`` call of a paper-size ``TemporalUn
 mults (1, 2, 4, 8)) at each horizon, found by forward hooks with its real input shape; each is traced alone twice,
 as the layer and as ``methods.backbone.gemm_conv``'s product with the size rule switched off (so the product is
 always used), and the two run in alternation, ``--rounds`` times (median microseconds). ``rule_picks_gemm`` says
-what the rule (``MIN_WEIGHT``, ``MIN_WEIGHT_ONE_ROW``, ``MAX_ROWS``) does for that call: the rule was set from these numbers.
+what the rule (``MIN_WEIGHT``, ``MIN_WEIGHT_ONE_ROW``, ``MAX_ROWS``, ``MAX_ROWS_BATCHED``) does for that call: the rule was set from these numbers.
 
 Network: one denoiser forward at batch ``--batch`` under each backend, the backends in alternation round by
 round (``--net-rounds``; median and quartiles, milliseconds), with the largest absolute difference from eager.
@@ -89,15 +89,16 @@ def measure_layers(net, horizon: int, batch: int, rounds: int) -> list[dict]:
         with torch.no_grad():
             rows = batch * (shape[2] if type(layer) is nn.ConvTranspose1d else layer(x).shape[2])
             picks = gc.uses_gemm(wrapped, shape)
-            saved = gc.MIN_WEIGHT, gc.MIN_WEIGHT_ONE_ROW, gc.MAX_ROWS
-            gc.MIN_WEIGHT, gc.MIN_WEIGHT_ONE_ROW, gc.MAX_ROWS = 0, 0, 1 << 62  # always the product, for the timing
+            saved = gc.MIN_WEIGHT, gc.MIN_WEIGHT_ONE_ROW, gc.MAX_ROWS, gc.MAX_ROWS_BATCHED
+            gc.MIN_WEIGHT, gc.MIN_WEIGHT_ONE_ROW = 0, 0  # always the product, for the timing
+            gc.MAX_ROWS = gc.MAX_ROWS_BATCHED = 1 << 62
             try:
                 native = torch.jit.freeze(torch.jit.trace(nn.Sequential(layer).eval(), (x,)))
                 gemm = torch.jit.freeze(torch.jit.trace(wrapped, (x,)))
                 diff = float((native(x) - gemm(x)).abs().max())
                 t = _alternate({"native": lambda: native(x), "gemm": lambda: gemm(x)}, rounds)
             finally:
-                gc.MIN_WEIGHT, gc.MIN_WEIGHT_ONE_ROW, gc.MAX_ROWS = saved
+                gc.MIN_WEIGHT, gc.MIN_WEIGHT_ONE_ROW, gc.MAX_ROWS, gc.MAX_ROWS_BATCHED = saved
         nat, gem = 1e6 * statistics.median(t["native"]), 1e6 * statistics.median(t["gemm"])
         out.append({"horizon": horizon, "batch": batch, "module": name, "kind": type(layer).__name__,
                     "c_in": layer.in_channels, "c_out": layer.out_channels, "kernel": layer.kernel_size[0],
@@ -174,7 +175,8 @@ def main(argv: list[str] | None = None) -> int:
         "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                     "nproc": os.cpu_count(), "threads": a.threads, "torch": torch.__version__,
                     "blas": torch.__config__.show().split("\n")[3].strip() if torch.__config__.show() else None},
-        "rule": {"min_weight": gc.MIN_WEIGHT, "min_weight_one_row": gc.MIN_WEIGHT_ONE_ROW, "max_rows": gc.MAX_ROWS},
+        "rule": {"min_weight": gc.MIN_WEIGHT, "min_weight_one_row": gc.MIN_WEIGHT_ONE_ROW, "max_rows": gc.MAX_ROWS,
+                 "max_rows_batched": gc.MAX_ROWS_BATCHED},
         "load": {"loadavg_1min_before": load_before, "loadavg_1min_after": load1()},
         "wall_s": time.perf_counter() - t0, "network": nets, "layers": layers,
     }

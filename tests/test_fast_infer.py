@@ -120,6 +120,7 @@ def gemm_everywhere(monkeypatch):
     monkeypatch.setattr(gemm_conv, "MIN_WEIGHT", 0)
     monkeypatch.setattr(gemm_conv, "MIN_WEIGHT_ONE_ROW", 0)
     monkeypatch.setattr(gemm_conv, "MAX_ROWS", 1 << 30)
+    monkeypatch.setattr(gemm_conv, "MAX_ROWS_BATCHED", 1 << 30)
 
 
 @torch.no_grad()
@@ -160,6 +161,8 @@ def test_gemm_rule_picks_wide_short_layers():
     assert not gemm_conv.uses_gemm(mid, (1, 256, 16)), "many rows: the native convolution"
     assert not gemm_conv.uses_gemm(head, (1, 32, 8)), "a narrow layer: the native convolution"
     assert gemm_conv.uses_gemm(res, (1, 512, 4)) and not gemm_conv.uses_gemm(res, (1, 512, 1))
+    assert gemm_conv.uses_gemm(head, (10, 32, 8)), "batch > 1 (oneDNN natively): the product up to 128 rows"
+    assert not gemm_conv.uses_gemm(head, (10, 32, 32))
     assert not gemm_conv.uses_gemm(torch.nn.Conv1d(256, 256, 5), (1, 256, 4)), "only wrapped layers"
 
 

@@ -8,11 +8,12 @@ convolution here unfolds its input time-major, ``(batch * L_out, C_in * k)``, an
 once, pre-transposed, as ``(C_in * k, C_out)``. A transposed convolution is the adjoint: one product to
 ``(batch * L_in, C_out * k)``, then ``fold`` adds the overlapping taps (col2im).
 
-The rewrite costs a few extra small ops (pad, unfold, copy, transpose), so it only pays for wide layers with few
-rows (``batch * L_out``; ``batch * L_in`` for a transposed conv): a call uses it when the product reads at least
-``MIN_WEIGHT`` weight entries and has 2 to ``MAX_ROWS`` rows, or has one row and skips padding-only taps of at
-least ``MIN_WEIGHT_ONE_ROW`` entries: the cases where the layer-by-layer measurements favour it. Every other call
-runs the layer's own convolution. The choice depends only on shapes, so
+The rewrite costs a few extra small ops (pad, unfold, copy, transpose). At batch 1 it only pays for wide layers
+with few rows (``batch * L_out``; ``batch * L_in`` for a transposed conv): a call uses it when the product reads
+at least ``MIN_WEIGHT`` weight entries and has 2 to ``MAX_ROWS`` rows, or has one row and skips padding-only taps
+of at least ``MIN_WEIGHT_ONE_ROW`` entries. At batch > 1 PyTorch runs the convolution through oneDNN instead,
+whose fixed cost is higher, and the product pays for every layer up to ``MAX_ROWS_BATCHED`` rows. These are the
+cases where the layer-by-layer measurements favour it; every other call runs the layer's own convolution. The choice depends only on shapes, so
 it is the same on every run. The arithmetic is the same convolution summed in another order: outputs match
 ``nn.Conv1d`` to float rounding (about 1e-6 relative), not bit for bit (tests/test_fast_infer.py checks layers,
 networks and plans).
@@ -28,10 +29,14 @@ from torch import nn
 MIN_WEIGHT = 32768  # weight entries the product reads (taps that only see padding left out): 128 x 256 x 1 and up
 MIN_WEIGHT_ONE_ROW = 65536  # one row is a matrix-vector product, which the native path does well too: the product
 # only pays there when it skips padding-only taps of a wide layer (256 x 256 x 5 at length 1 reads 1 tap of 5)
-MAX_ROWS = 8  # past 8 rows the layers measured run as fast natively (bench/conv_gemm.py)
+MAX_ROWS = 8  # at batch 1, past 8 rows the layers measured run as fast natively (bench/conv_gemm.py)
+MAX_ROWS_BATCHED = 128  # batch > 1 runs natively through oneDNN, whose fixed cost is larger: the product wins
+# for every layer measured up to 80 rows, and loses for the narrow ones from 160
 
 
-def _use_gemm(weight_used: int, rows: int, skips_taps: bool) -> bool:
+def _use_gemm(weight_used: int, rows: int, skips_taps: bool, batch: int) -> bool:
+    if batch > 1:
+        return rows <= MAX_ROWS_BATCHED
     if rows == 1:
         return skips_taps and weight_used >= MIN_WEIGHT_ONE_ROW
     return weight_used >= MIN_WEIGHT and 2 <= rows <= MAX_ROWS
@@ -73,7 +78,7 @@ class GemmConv1d(nn.Module):
     def uses_gemm(self, shape) -> bool:
         b, c_in, length = shape
         _, taps, l_out = self._taps(length)
-        return _use_gemm(taps * c_in * self.c_out, b * l_out, taps < self.k)
+        return _use_gemm(taps * c_in * self.c_out, b * l_out, taps < self.k, b)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, c_in, length = _static_shape(x)
@@ -111,7 +116,7 @@ class GemmConvTranspose1d(nn.Module):
         self.register_buffer("bias", b)
 
     def uses_gemm(self, shape) -> bool:
-        return _use_gemm(self.weight.numel(), shape[0] * shape[2], False)
+        return _use_gemm(self.weight.numel(), shape[0] * shape[2], False, shape[0])
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, c_in, length = _static_shape(x)
@@ -147,4 +152,5 @@ def gemm_copy(module: nn.Module) -> nn.Module:
     return out
 
 
-__all__ = ["GemmConv1d", "GemmConvTranspose1d", "MAX_ROWS", "MIN_WEIGHT", "MIN_WEIGHT_ONE_ROW", "gemm_copy", "uses_gemm"]
+__all__ = ["GemmConv1d", "GemmConvTranspose1d", "MAX_ROWS", "MAX_ROWS_BATCHED", "MIN_WEIGHT", "MIN_WEIGHT_ONE_ROW", "gemm_copy",
+           "uses_gemm"]
