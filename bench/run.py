@@ -71,7 +71,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--denoiser", default=None, choices=["eager", "jit", "gemm", "inductor"],
                    help="how planning runs the denoiser (default jit: a traced graph, bitwise the same plans as "
                         "eager; gemm: jit with wide convolutions as time-major matrix products, equal to float "
-                        "rounding, up to ~1.8x faster at batch 1; inductor: torch.compile, float-tolerance "
+                        "rounding, 1.3-1.5x jit's forward at batch 1 and up to 2.8x at batch 10 on an AMD EPYC "
+                        "(results/benchmarks/README.md); inductor: torch.compile, float-tolerance "
                         "equal, compiles per shape)")
     p.add_argument("--compile", action="store_true", help="same as --denoiser inductor")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
