@@ -44,7 +44,8 @@ def _use_gemm(weight_used: int, rows: int, skips_taps: bool, batch: int) -> bool
 
 def _static_shape(x: torch.Tensor) -> tuple[int, ...]:
     # Python ints: a trace (one per input shape, see fast_infer) then holds the sizes, pads and tap ranges as
-    # constants instead of recording the shape arithmetic as tensor ops (~190 of them per U-Net forward)
+    # constants instead of recording the shape arithmetic as tensor ops (over a hundred per U-Net forward;
+    # dropping them took the horizon-8 gain over jit from 1.08x to 1.3x)
     return tuple(int(v) for v in x.shape)
 
 
@@ -152,5 +153,5 @@ def gemm_copy(module: nn.Module) -> nn.Module:
     return out
 
 
-__all__ = ["GemmConv1d", "GemmConvTranspose1d", "MAX_ROWS", "MAX_ROWS_BATCHED", "MIN_WEIGHT", "MIN_WEIGHT_ONE_ROW", "gemm_copy",
-           "uses_gemm"]
+__all__ = ["GemmConv1d", "GemmConvTranspose1d", "MAX_ROWS", "MAX_ROWS_BATCHED", "MIN_WEIGHT", "MIN_WEIGHT_ONE_ROW",
+           "gemm_copy", "uses_gemm"]
