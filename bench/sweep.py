@@ -103,6 +103,19 @@ def sampling_settings(config) -> dict:
     return json.loads(json.dumps({f: d[f] for f in getattr(cls, "SAMPLING_FIELDS", ()) if f in d and f not in omit}))
 
 
+def denoiser_spec(backend: str | None = None) -> dict:
+    """The denoiser backend's part of a cell key: nothing for eager and jit (bitwise the same records, so existing
+    keys stay valid), the name for the others (gemm, inductor: float-rounding equal, so their cells are kept apart).
+    ``backend`` None: this process's default (``$DEXBENCH_DENOISER``)."""
+    from methods.backbone.fast_infer import default_backend
+
+    name = default_backend() if backend is None else backend
+    return {} if name in BITWISE_BACKENDS else {"denoiser": name}
+
+
+BITWISE_BACKENDS = ("eager", "jit")
+
+
 def plan_sweep(tables, preset, *, data_source="auto", data_root=None, device="cpu") -> SweepPlan:
     import dataclasses
 
@@ -143,7 +156,8 @@ def plan_sweep(tables, preset, *, data_source="auto", data_root=None, device="cp
                 keys = []
                 for t in range(cfg.tries):
                     spec = {"method": e.method, "task": task.id, "try": t, "preset": preset_spec, "model_key": mkey,
-                            "sampling": sampling, "eval": eval_spec, "guide_sha256": guide_sha, "device": device}
+                            "sampling": sampling, "eval": eval_spec, "guide_sha256": guide_sha, "device": device,
+                            **denoiser_spec()}
                     c = PlannedCell(cell_key(spec), spec, e.method, task.id, t, mkey,
                                     str(_repo_path(e.guide)) if e.guide else None, dict(e.eval_overrides))
                     plan.cells.append(c)

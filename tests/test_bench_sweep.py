@@ -112,6 +112,17 @@ def test_dry_run_status_names_what_each_model_still_needs(data_root, tmp_path):
     assert "broken checkpoint" in line and "step_00000020" in line
 
 
+def test_cell_keys_separate_denoiser_backends_that_change_results(data_root, monkeypatch):
+    from methods.backbone.fast_infer import ENV_VAR
+
+    keys = {}
+    for backend in ("jit", "eager", "gemm", "inductor"):
+        monkeypatch.setenv(ENV_VAR, backend)
+        keys[backend] = [c.key for c in plan_sweep([_table(methods=("diffuser",))], SMOKE, data_root=data_root).cells]
+    assert keys["jit"] == keys["eager"], "bitwise-equal backends share cells (and committed stores stay valid)"
+    assert not set(keys["gemm"]) & set(keys["jit"]) and not set(keys["inductor"]) & set(keys["gemm"])
+
+
 def test_ablation_variants_share_one_model(data_root):
     plan = plan_sweep([restrict(get_table("ablation"), tasks={"door_open30"})], SMOKE, data_root=data_root)
     by_method = {c.method: c.model_key for c in plan.cells}
