@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 BACKENDS = ("eager", "jit", "gemm", "inductor")
+BITWISE_BACKENDS = ("eager", "jit")  # the backends whose plans are bitwise the eager module's
 ENV_VAR = "DEXBENCH_DENOISER"  # overrides the default backend ("jit") for every planner built in this process
 
 
@@ -138,4 +139,4 @@ def make_backend(name: str, model: nn.Module):
     return torch.compile(model, dynamic=False, options={"freezing": True})
 
 
-__all__ = ["BACKENDS", "ENV_VAR", "TracedDenoiser", "default_backend", "make_backend"]
+__all__ = ["BACKENDS", "BITWISE_BACKENDS", "ENV_VAR", "TracedDenoiser", "default_backend", "make_backend"]

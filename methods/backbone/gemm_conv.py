@@ -79,13 +79,16 @@ class GemmConv1d(nn.Module):
     def uses_gemm(self, shape) -> bool:
         b, c_in, length = shape
         _, taps, l_out = self._taps(length)
+        return self._picks(b, c_in, taps, l_out)
+
+    def _picks(self, b: int, c_in: int, taps: int, l_out: int) -> bool:
         return _use_gemm(taps * c_in * self.c_out, b * l_out, taps < self.k, b)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, c_in, length = _static_shape(x)
-        if not self.uses_gemm((b, c_in, length)):
-            return self.conv(x)
         j0, taps, l_out = self._taps(length)
+        if not self._picks(b, c_in, taps, l_out):
+            return self.conv(x)
         w = self.weight_kc[j0:j0 + taps].reshape(taps * c_in, self.c_out)
         left = self.pad - j0
         right = (l_out - 1) * self.stride + taps - left - length
