@@ -64,12 +64,13 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "adam_foreach": {"adam_impl": "foreach"},
     "adam_fused": {"adam_impl": "fused"},
     "sync_every": {"sync_every": 100},
+    "time_major": {"unet_layout": "time_major"},
     "compile": {"compile": True},
     "compile_max_autotune": {"compile": True, "compile_mode": "max-autotune-no-cudagraphs"},
     "compile_cudagraphs": {"compile": True, "compile_mode": "reduce-overhead"},  # CUDA only
     "all": {"adam_impl": "fused", "sync_every": 100, "compile": True},
 }
-DEFAULT_VARIANTS = ("eager", "adam_foreach", "adam_fused", "sync_every", "compile")
+DEFAULT_VARIANTS = ("eager", "adam_foreach", "adam_fused", "sync_every", "time_major", "compile")
 LOSS_RTOL = 1e-3
 BEST_MIN_SPEEDUP = 1.02  # an option joins "best" only when its paired speedup beats this (timing noise margin)
 

@@ -16,6 +16,11 @@ is trained (beyond float round-off). Measured by ``python -m bench.train_speed``
   generation (seconds, bit-identical to eager on CPU: for tests and debugging).
 * ``compile_mode`` (default None): ``torch.compile``'s ``mode`` (``"reduce-overhead"`` = CUDA graphs,
   ``"max-autotune"``, ...); None: the default mode.
+* ``unet_layout`` (default ``"channels_first"``): ``"time_major"`` runs every ``TemporalUnet`` of the module
+  through ``methods.backbone.time_major`` while the loss is computed: the same parameters and function, with the
+  deep, short convolutions as matrix products and a one-exponential Mish. On a 2-core CPU at batch 256 it makes a
+  step 1.7-1.8x faster; losses equal eager's to float round-off (not bit for bit). Meant for CPUs (on CUDA it
+  launches many small kernels instead of one convolution).
 * ``sync_every`` (default 1): how often the loop reads a value back from the device. 1: every step, as always -- the
   loss is checked for NaN/inf *before* the optimiser step. N > 1: the check is accumulated on the device and read
   every N steps (and before every log row and checkpoint), and batch indices travel to a CUDA device through pinned
@@ -31,7 +36,8 @@ continuation agrees to float tolerance only.
 
 Not options, because measuring showed nothing to gain (``bench.train_speed --profile``): batch gathering (one
 index per step, ~1 ms of a ~1 s CPU step), the EMA (every 10 steps, <0.1%), logging (interval means accumulated on
-the device, read once per ``log_every``), contiguity/channels-last (1-D convolutions; no 4-D tensors).
+the device, read once per ``log_every``), channels-last 2-D convolutions alone (oneDNN is as slow on them as on
+the 1-D ones; ``unet_layout`` takes the layout and replaces the slow convolutions).
 """
 from __future__ import annotations
 
@@ -41,10 +47,13 @@ from typing import Any
 
 import torch
 
+from methods.backbone import time_major
+
 __all__ = [
     "ADAM_IMPLS",
     "COMPILE_MODES",
     "SPEED_OPTIONS",
+    "UNET_LAYOUTS",
     "check_speed_options",
     "loss_function",
     "make_optimizer",
@@ -54,9 +63,10 @@ __all__ = [
 ]
 
 # TrainConfig fields that only change speed (their defaults reproduce the plain eager loop)
-SPEED_OPTIONS = ("adam_impl", "compile", "compile_backend", "compile_mode", "sync_every")
+SPEED_OPTIONS = ("adam_impl", "compile", "compile_backend", "compile_mode", "sync_every", "unet_layout")
 ADAM_IMPLS = ("default", "foreach", "fused")
 COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+UNET_LAYOUTS = time_major.LAYOUTS
 
 
 def check_speed_options(config: Any) -> None:
@@ -71,6 +81,8 @@ def check_speed_options(config: Any) -> None:
         raise ValueError(f"compile_mode must be one of {valid}, got {config.compile_mode!r}")
     if not isinstance(config.compile_backend, str) or not config.compile_backend:
         raise ValueError(f"compile_backend must be a torch.compile backend name, got {config.compile_backend!r}")
+    if config.unet_layout not in UNET_LAYOUTS:
+        raise ValueError(f"unet_layout must be one of {', '.join(UNET_LAYOUTS)}, got {config.unet_layout!r}")
     if isinstance(config.sync_every, bool) or not isinstance(config.sync_every, int) or config.sync_every < 1:
         raise ValueError(f"sync_every must be an integer >= 1, got {config.sync_every!r}")
 
@@ -125,7 +137,19 @@ def set_adam_impl(optimizer: torch.optim.Optimizer, impl: str) -> None:
 
 
 def loss_function(module: torch.nn.Module, config: Any) -> Callable:
-    """``module.loss``, or its ``torch.compile``-d version when ``config.compile`` (see the module docstring)."""
+    """``module.loss``, ``torch.compile``-d when ``config.compile``, run with ``config.unet_layout`` (see the module
+    docstring)."""
+    loss = _compiled_loss(module, config)
+    if config.unet_layout == "channels_first":
+        return loss
+    def loss_with_layout(*args, **kwargs):
+        with time_major.enabled(module, config.unet_layout):
+            return loss(*args, **kwargs)
+
+    return loss_with_layout
+
+
+def _compiled_loss(module: torch.nn.Module, config: Any) -> Callable:
     if not config.compile:
         return module.loss
     _check_backend(config.compile_backend)

@@ -20,8 +20,8 @@
 * a NaN/inf loss raises ``NonFiniteLossError`` naming the step, *before* the optimiser step; nothing is saved after
   it, so the last checkpoint on disk is the last good one (named in the error). (With ``sync_every > 1`` the check
   is read every N steps instead: the error still names the first bad step and nothing is saved after it.)
-* speed options (``adam_impl``, ``compile``, ``compile_backend``, ``compile_mode``, ``sync_every``; see
-  ``methods.fast_train``): defaults reproduce the plain eager loop; they change speed, not the result (beyond float
+* speed options (``adam_impl``, ``compile``, ``compile_backend``, ``compile_mode``, ``sync_every``,
+  ``unet_layout``; see ``methods.fast_train``): defaults reproduce the plain eager loop; they change speed, not the result (beyond float
   round-off), so they are resumable changes and stay out of the checkpoint key.
 
 A fresh run seeds the global RNG (``torch.manual_seed(config.seed)``) before the first step; the module's own
@@ -94,6 +94,7 @@ class TrainConfig:
     compile_backend: str = "inductor"
     compile_mode: str | None = None
     sync_every: int = 1  # read the NaN check back from the device every N steps (1: before every update)
+    unet_layout: str = "channels_first"  # "time_major": the faster CPU path of methods.backbone.time_major
 
     def __post_init__(self):
         fast_train.check_speed_options(self)

@@ -116,6 +116,24 @@ def test_fast_path_matches_reference(toy_data, reference, tmp_path):
     assert float(lb) == pytest.approx(float(la), rel=5e-4)  # 1.0e-4 on an AVX2 EPYC
 
 
+def test_time_major_layout_matches_reference(toy_data, reference, tmp_path, monkeypatch):
+    """``unet_layout="time_major"`` (every convolution as per-position products, the one-exponential Mish): the
+    same training to float tolerance, and the checkpoint's U-Net is back in its channels-first layout."""
+    from methods.backbone import time_major
+
+    monkeypatch.setattr(time_major, "MAX_PRODUCT_LENGTH", 10**6)
+    monkeypatch.setattr(time_major, "MIN_PRODUCT_WEIGHT", 0)
+    calls = []
+    monkeypatch.setattr(time_major, "forward", lambda *a, _f=time_major.forward: calls.append(1) or _f(*a))
+    ref_losses, init, ref_model, _ = reference
+    losses, _, model, _ = _run(toy_data, tmp_path, unet_layout="time_major")
+    assert len(calls) == 20  # the time-major path ran, once a step
+    assert losses[0] == pytest.approx(ref_losses[0], rel=1e-5)
+    assert losses == pytest.approx(ref_losses, rel=5e-4)
+    assert _weight_rel_diff(model, ref_model, init) < 5e-3
+    assert all(m.layout == "channels_first" for m in model.modules() if hasattr(m, "layout"))
+
+
 def test_inductor_draws_the_same_noise(tmp_path):
     """With the inductor backend the loss's random ops are the eager kernels (fallback_random): same timesteps and
     noise from the same global RNG, so the compiled loss equals the eager one to float round-off."""

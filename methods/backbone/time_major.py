@@ -1,0 +1,247 @@
+"""A time-major forward of ``TemporalUnet`` for training on a CPU: the same parameters, the same function (to float
+round-off), with activations kept as ``(batch, horizon, channels)`` and the wide convolutions run as one matrix
+product per output position.
+
+Why: at the paper's batch of 256, most of a CPU training step is the convolutions of the deep levels (256 channels
+at length 4, 128 at length 8), and oneDNN runs them at a fraction of what the same core does on a plain matrix
+product. In time-major memory the input window of one output position is a contiguous run of ``taps * channels``
+numbers in each row, so ``out[:, m] = x[:, a:a+n].flatten(1) @ W[taps]`` is a strided matrix product with no copy
+(no im2col), and the taps that would only read zero padding are never multiplied. Backward is two more products per
+position (input and weight gradients), accumulated into slices. The narrow, long layers (32 and 64 channels) gain
+nothing from that and stay with the native convolution, on the channels-last view of the same memory, which is also
+what GroupNorm's channels-last kernel reads; so no layer copies the activations into another layout.
+
+Which layers take the product is a fixed rule on shapes (``uses_product``), set from
+``python -m bench.train_speed`` layer timings, so it is the same on every run. Enabled by the training speed option
+``unet_layout="time_major"`` (``methods.fast_train``): only while the loss runs, only on the training module;
+inference (``methods.backbone.fast_infer``) is untouched.
+"""
+from __future__ import annotations
+
+import contextlib
+import functools
+from collections.abc import Iterator
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .unet import ConvBlock, ResidualTemporalBlock, TemporalUnet
+
+__all__ = ["LAYOUTS", "forward", "enabled", "uses_product", "conv_plan", "conv_transpose_plan"]
+
+LAYOUTS = ("channels_first", "time_major")
+# a convolution runs as per-position products when its input is at most this long and its weight has at least this
+# many numbers (c_in * c_out * k); at the paper's batch of 256 the products win 1.2-3x there and lose or tie on the
+# 32-channel layers and at lengths 16-32 (layer timings in results/benchmarks/README.md)
+MAX_PRODUCT_LENGTH = 8
+MIN_PRODUCT_WEIGHT = 16384
+
+
+def uses_product(c_in: int, c_out: int, kernel: int, length: int) -> bool:
+    return length <= MAX_PRODUCT_LENGTH and c_in * c_out * kernel >= MIN_PRODUCT_WEIGHT
+
+
+@functools.lru_cache(maxsize=None)
+def conv_plan(length: int, kernel: int, stride: int, padding: int) -> tuple[tuple[int, int, int], ...]:
+    """Per output position of a ``Conv1d``: ``(first input position, taps, first tap)`` of the taps that read real
+    input (the others only read zero padding)."""
+    out_len = (length + 2 * padding - kernel) // stride + 1
+    plan = []
+    for m in range(out_len):
+        start = m * stride - padding
+        lo, hi = max(0, -start), min(kernel, length - start)
+        plan.append((start + lo, hi - lo, lo))
+    return tuple(plan)
+
+
+@functools.lru_cache(maxsize=None)
+def conv_transpose_plan(length: int, kernel: int, stride: int, padding: int) -> tuple[tuple[int, int, int], ...]:
+    """Per output position of a ``ConvTranspose1d``, in the row blocks of ``transpose_weight``'s stack: output ``m``
+    reads inputs ``l`` with tap ``m + padding - l * stride``; for consecutive ``l`` those taps step down by
+    ``stride``, so each phase ``(m + padding) % stride`` gets its own stack of taps, ordered by ``l``."""
+    out_len = (length - 1) * stride - 2 * padding + kernel
+    offsets, total = [], 0
+    for r in range(stride):
+        offsets.append(total)
+        total += len(range(r, kernel, stride))
+    plan = []
+    for m in range(out_len):
+        r, l_max = (m + padding) % stride, (m + padding) // stride
+        n_taps = len(range(r, kernel, stride))
+        l_lo, l_hi = max(0, l_max - n_taps + 1), min(length - 1, l_max)
+        # block q in phase r's stack holds tap r + (n_taps - 1 - q) * stride, i.e. input l = l_max - n_taps + 1 + q
+        plan.append((l_lo, l_hi - l_lo + 1, offsets[r] + l_lo - (l_max - n_taps + 1)))
+    return tuple(plan)
+
+
+def conv_weight(weight: torch.Tensor) -> torch.Tensor:
+    """``Conv1d`` weight ``(c_out, c_in, k)`` -> ``(k * c_in, c_out)``, row ``j * c_in + c``."""
+    c_out, c_in, k = weight.shape
+    return weight.permute(2, 1, 0).reshape(k * c_in, c_out)
+
+
+def transpose_weight(weight: torch.Tensor, stride: int) -> torch.Tensor:
+    """``ConvTranspose1d`` weight ``(c_in, c_out, k)`` -> the phase stacks of ``conv_transpose_plan``."""
+    k = weight.shape[2]
+    taps = [j for r in range(stride) for j in reversed(range(r, k, stride))]
+    return weight[:, :, taps].permute(2, 0, 1).reshape(len(taps) * weight.shape[0], weight.shape[1])
+
+
+class _BandedProduct(torch.autograd.Function):
+    """``out[:, m] = x[:, a:a+n].flatten(1) @ w[t*c_in:(t+n)*c_in] + bias`` for each ``(a, n, t)`` of the plan."""
+
+    @staticmethod
+    def forward(ctx, x, w, bias, plan):
+        b, length, c_in = x.shape
+        c_out = w.shape[1]
+        rows = x.reshape(b, length * c_in)
+        out = x.new_empty(b, len(plan) * c_out)
+        for m, (a, n, t) in enumerate(plan):
+            torch.addmm(bias, rows[:, a * c_in:(a + n) * c_in], w[t * c_in:(t + n) * c_in],
+                        out=out[:, m * c_out:(m + 1) * c_out])
+        ctx.save_for_backward(x, w)
+        ctx.plan = plan
+        return out.view(b, len(plan), c_out)
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, w = ctx.saved_tensors
+        b, length, c_in = x.shape
+        c_out = w.shape[1]
+        rows = x.reshape(b, length * c_in)
+        g = grad.reshape(b, -1)
+        need_x, need_w, need_b = ctx.needs_input_grad[:3]
+        gx = x.new_zeros(b, length * c_in) if need_x else None
+        gw = torch.zeros_like(w) if need_w else None
+        for m, (a, n, t) in enumerate(ctx.plan):
+            gm = g[:, m * c_out:(m + 1) * c_out]
+            if need_x:
+                gx[:, a * c_in:(a + n) * c_in].addmm_(gm, w[t * c_in:(t + n) * c_in].t())
+            if need_w:
+                gw[t * c_in:(t + n) * c_in].addmm_(rows[:, a * c_in:(a + n) * c_in].t(), gm)
+        gb = grad.sum((0, 1)) if need_b else None
+        return (gx.view_as(x) if need_x else None), gw, gb, None
+
+
+class _Mish(torch.autograd.Function):
+    """``x * tanh(softplus(x))`` from one exponential: with ``n = e^x (e^x + 2)``, ``tanh(softplus(x)) = n / (n +
+    2)``; the gradient is ``t + x (1 - t^2) sigmoid(x)``. The native kernel's tanh and log1p cost 5x an exp on a
+    CPU. ``x`` is clamped at 20 first: beyond it ``n / (n + 2)`` is 1 in float32 either way."""
+
+    @staticmethod
+    def forward(ctx, x):
+        ctx.save_for_backward(x)
+        e = x.clamp(max=20.0).exp_()
+        n = (e + 2).mul_(e)
+        return n.div_(n + 2).mul_(x)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (x,) = ctx.saved_tensors
+        e = x.clamp(max=20.0).exp_()
+        n = (e + 2).mul_(e)
+        t = n.div_(n + 2)
+        sigmoid = e.div_(e + 1)
+        return (1 - t * t).mul_(sigmoid).mul_(x).add_(t).mul_(grad)
+
+
+def mish(x: torch.Tensor) -> torch.Tensor:
+    return _Mish.apply(x)
+
+
+def _as_channels_last(h: torch.Tensor) -> torch.Tensor:
+    """``(b, L, c)`` time-major -> the ``(b, c, 1, L)`` channels-last view of the same memory."""
+    return h.transpose(1, 2).unsqueeze(2)
+
+
+def _from_channels_last(y: torch.Tensor) -> torch.Tensor:
+    return y.squeeze(2).transpose(1, 2)
+
+
+def conv(layer: nn.Module, h: torch.Tensor) -> torch.Tensor:
+    """A ``Conv1d``/``ConvTranspose1d`` (or ``Identity``) of ``TemporalUnet`` on time-major ``h``."""
+    if isinstance(layer, nn.Identity):
+        return h
+    transposed = isinstance(layer, nn.ConvTranspose1d)
+    weight = layer.weight
+    c_in, c_out, k = (weight.shape[0], weight.shape[1], weight.shape[2]) if transposed else \
+        (weight.shape[1], weight.shape[0], weight.shape[2])
+    if not isinstance(layer.padding, tuple) or layer.padding_mode != "zeros":
+        raise ValueError(f"the time-major path runs zero-padded convolutions with integer padding, got padding="
+                         f"{layer.padding!r}, padding_mode={layer.padding_mode!r}")
+    (stride,), (padding,) = layer.stride, layer.padding
+    plain = layer.dilation == (1,) and layer.groups == 1 and (not transposed or layer.output_padding == (0,))
+    bias = layer.bias if layer.bias is not None else weight.new_zeros(c_out)
+    if plain and k == 1 and stride == 1 and padding == 0 and not transposed:  # time-major, a 1x1 conv is a linear
+        return F.linear(h, weight[:, :, 0], layer.bias)
+    if plain and uses_product(c_in, c_out, k, h.shape[1]):
+        h = h.contiguous()
+        if transposed:
+            plan = conv_transpose_plan(h.shape[1], k, stride, padding)
+            return _BandedProduct.apply(h, transpose_weight(weight, stride), bias, plan)
+        return _BandedProduct.apply(h, conv_weight(weight), bias, conv_plan(h.shape[1], k, stride, padding))
+    x, w = _as_channels_last(h), weight.unsqueeze(2)
+    (dilation,), groups = layer.dilation, layer.groups
+    if transposed:
+        (out_pad,) = layer.output_padding
+        y = F.conv_transpose2d(x, w, layer.bias, (1, stride), (0, padding), (0, out_pad), groups, (1, dilation))
+    else:
+        y = F.conv2d(x, w, layer.bias, (1, stride), (0, padding), (1, dilation), groups)
+    return _from_channels_last(y)
+
+
+def _conv_block(block: ConvBlock, h: torch.Tensor) -> torch.Tensor:
+    y = conv(block.conv, h)
+    norm = block.norm
+    y = _from_channels_last(F.group_norm(_as_channels_last(y), norm.num_groups, norm.weight, norm.bias, norm.eps))
+    return mish(y)
+
+
+def _residual_block(block: ResidualTemporalBlock, h: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
+    y = _conv_block(block.block1, h)
+    e = block.embed(emb)[:, None, :]
+    if block.film:
+        scale, shift = e.chunk(2, dim=2)
+        y = y * (1 + scale) + shift
+    else:
+        y = y + e
+    y = _conv_block(block.block2, y)
+    return y + conv(block.residual, h)
+
+
+def forward(net: TemporalUnet, x: torch.Tensor, timesteps, cond=None, cond_mask=None) -> torch.Tensor:
+    """``net(x, timesteps, cond, cond_mask)`` computed time-major (see the module docstring)."""
+    if x.ndim != 3 or x.shape[-1] != net.transition_dim:
+        raise ValueError(f"expected x of shape (batch, horizon, {net.transition_dim}), got {tuple(x.shape)}")
+    b, horizon, _ = x.shape
+    net.check_horizon(horizon)
+    emb = net.embed(timesteps, b, x.device, cond, cond_mask)
+    h = x
+    skips = []
+    for res1, res2, down in net.downs:
+        h = _residual_block(res2, _residual_block(res1, h, emb), emb)
+        skips.append(h)
+        h = conv(down, h)
+    h = _residual_block(net.mid2, _residual_block(net.mid1, h, emb), emb)
+    for res1, res2, up in net.ups:
+        h = torch.cat([h, skips.pop()], dim=2)
+        h = conv(up, _residual_block(res2, _residual_block(res1, h, emb), emb))
+    head_block, head_conv = net.head
+    return conv(head_conv, _conv_block(head_block, h))
+
+
+@contextlib.contextmanager
+def enabled(module: nn.Module, layout: str = "time_major") -> Iterator[None]:
+    """Run every ``TemporalUnet`` inside ``module`` with ``layout`` for the duration of the block."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"unet layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
+    nets = [m for m in module.modules() if isinstance(m, TemporalUnet)]
+    before = [n.layout for n in nets]
+    for n in nets:
+        n.layout = layout
+    try:
+        yield
+    finally:
+        for n, old in zip(nets, before):
+            n.layout = old

@@ -1,0 +1,140 @@
+"""The time-major training path of TemporalUnet (methods.backbone.time_major): every layer kind against the native
+convolution (values and all gradients), the whole network against its channels-first forward, the one-exponential
+Mish, and training with ``unet_layout="time_major"`` against the plain loop. Speed is bench.train_speed's job."""
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from methods import fast_train
+from methods.backbone import time_major as tm
+from methods.backbone.unet import TemporalUnet
+
+
+@pytest.fixture
+def always_product(monkeypatch):
+    """Every convolution that can run as per-position products does (the rule would keep small ones native)."""
+    monkeypatch.setattr(tm, "MAX_PRODUCT_LENGTH", 10**6)
+    monkeypatch.setattr(tm, "MIN_PRODUCT_WEIGHT", 0)
+
+
+def _grads(layer: nn.Module, x: torch.Tensor, run) -> tuple[torch.Tensor, ...]:
+    x = x.clone().requires_grad_()
+    layer.zero_grad()
+    y = run(x)
+    y.backward(torch.linspace(-1, 1, y.numel(), dtype=y.dtype).reshape(y.shape))
+    return (y.detach(), x.grad, layer.weight.grad.clone(), layer.bias.grad.clone())
+
+
+@pytest.mark.parametrize("kernel,stride,padding", [(5, 1, 2), (3, 2, 1), (3, 1, 1), (1, 1, 0), (4, 1, 0), (3, 1, 2)])
+@pytest.mark.parametrize("length", [1, 2, 3, 4, 8, 13])
+def test_conv_matches_native(always_product, kernel, stride, padding, length):
+    if length + 2 * padding < kernel:
+        pytest.skip("no output position")
+    torch.manual_seed(length)
+    layer = nn.Conv1d(6, 5, kernel, stride=stride, padding=padding).double()
+    x = torch.randn(3, 6, length, dtype=torch.float64)
+    ref = _grads(layer, x, lambda v: layer(v))
+    got = _grads(layer, x, lambda v: tm.conv(layer, v.transpose(1, 2)).transpose(1, 2))
+    for r, g in zip(ref, got):
+        torch.testing.assert_close(g, r, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("kernel,stride,padding", [(4, 2, 1), (3, 2, 1), (2, 2, 0), (5, 3, 2), (3, 1, 1)])
+@pytest.mark.parametrize("length", [1, 2, 4, 7])
+def test_conv_transpose_matches_native(always_product, kernel, stride, padding, length):
+    torch.manual_seed(length)
+    layer = nn.ConvTranspose1d(4, 7, kernel, stride=stride, padding=padding).double()
+    x = torch.randn(2, 4, length, dtype=torch.float64)
+    if (length - 1) * stride - 2 * padding + kernel < 1:
+        pytest.skip("no output position")
+    ref = _grads(layer, x, lambda v: layer(v))
+    got = _grads(layer, x, lambda v: tm.conv(layer, v.transpose(1, 2)).transpose(1, 2))
+    for r, g in zip(ref, got):
+        torch.testing.assert_close(g, r, rtol=1e-10, atol=1e-10)
+
+
+def test_conv_plan_skips_padding_taps():
+    # length 4, kernel 5, padding 2: the edge positions read 3 real inputs, the inner ones 4 (14 of 20 taps)
+    assert tm.conv_plan(4, 5, 1, 2) == ((0, 3, 2), (0, 4, 1), (0, 4, 0), (1, 3, 0))
+    assert sum(n for _, n, _ in tm.conv_plan(4, 5, 1, 2)) == 14
+    assert tm.conv_plan(8, 3, 2, 1)[0] == (0, 2, 1)  # stride 2: the first window starts in the padding
+
+
+def test_product_rule_is_fixed_on_shapes():
+    assert tm.uses_product(256, 256, 5, 4) and tm.uses_product(128, 128, 5, 8)
+    assert not tm.uses_product(256, 256, 5, 16)  # long inputs stay native
+    assert not tm.uses_product(32, 32, 5, 8)  # so do narrow layers
+
+
+def test_unsupported_padding_is_refused():
+    layer = nn.Conv1d(3, 3, 3, padding=1, padding_mode="circular")
+    with pytest.raises(ValueError, match="zero-padded"):
+        tm.conv(layer, torch.randn(1, 4, 3))
+
+
+def test_mish_matches_native_values_and_gradient():
+    x = torch.cat([torch.linspace(-30, 30, 2001), torch.tensor([-1e4, -100.0, -20.0, 0.0, 19.99, 20.0, 20.01, 1e4])])
+    a = x.clone().requires_grad_()
+    b = x.clone().requires_grad_()
+    ya, yb = tm.mish(a), F.mish(b)
+    torch.testing.assert_close(ya, yb, rtol=1e-6, atol=1e-6)
+    ya.sum().backward()
+    yb.sum().backward()
+    torch.testing.assert_close(a.grad, b.grad, rtol=1e-5, atol=1e-6)
+    assert torch.isfinite(ya).all() and torch.isfinite(a.grad).all()
+    xd = torch.randn(40, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(tm.mish, (xd,))
+
+
+@pytest.mark.parametrize("cond_dim", [None, 5])
+@pytest.mark.parametrize("product", [False, True], ids=["rule", "all_products"])
+def test_network_matches_channels_first(monkeypatch, cond_dim, product):
+    """Same outputs and gradients (input and every parameter) as the channels-first forward, float32."""
+    if product:
+        monkeypatch.setattr(tm, "MAX_PRODUCT_LENGTH", 10**6)
+        monkeypatch.setattr(tm, "MIN_PRODUCT_WEIGHT", 0)
+    torch.manual_seed(0)
+    net = TemporalUnet(11, dim=16, dim_mults=(1, 2, 4), cond_dim=cond_dim)
+    for horizon in (4, 16):
+        x = torch.randn(3, horizon, 11)
+        t = torch.tensor([0, 7, 19])
+        cond = torch.randn(3, cond_dim) if cond_dim else None
+        mask = torch.tensor([1, 0, 1]) if cond_dim else None
+        results = []
+        for layout in tm.LAYOUTS:
+            net.zero_grad()
+            xi = x.clone().requires_grad_()
+            with tm.enabled(net, layout):
+                y = net(xi, t, cond, mask)
+            y.backward(torch.cos(torch.arange(y.numel(), dtype=y.dtype)).reshape(y.shape))
+            grads = [p.grad.clone() if p.grad is not None else torch.zeros_like(p) for p in net.parameters()]
+            results.append((y.detach(), xi.grad, grads))
+        (y0, gx0, g0), (y1, gx1, g1) = results
+        assert net.layout == "channels_first"
+        torch.testing.assert_close(y1, y0, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(gx1, gx0, rtol=1e-4, atol=1e-5)
+        for a, b in zip(g1, g0):
+            assert float((a - b).norm()) <= 1e-4 * float(b.norm()) + 1e-6
+
+
+def test_enabled_restores_the_layout_and_names_valid_ones():
+    outer = nn.Sequential(TemporalUnet(5, dim=8, dim_mults=(1, 2)))
+    with pytest.raises(RuntimeError, match="boom"):
+        with tm.enabled(outer):
+            assert outer[0].layout == "time_major"
+            raise RuntimeError("boom")
+    assert outer[0].layout == "channels_first"
+    with pytest.raises(ValueError, match="channels_first, time_major"):
+        with tm.enabled(outer, "nhwc"):
+            pass
+
+
+def test_speed_option_is_validated_and_resumable():
+    from methods.training import RESUMABLE_CHANGES, TrainConfig
+
+    assert "unet_layout" in fast_train.SPEED_OPTIONS and "unet_layout" in RESUMABLE_CHANGES
+    with pytest.raises(ValueError, match="unet_layout must be one of channels_first, time_major"):
+        TrainConfig(unet_layout="nhwc")
