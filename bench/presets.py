@@ -61,6 +61,12 @@ class Preset:
         """The same preset (hence the same model key) trained to `steps`: a budget study continues its model."""
         return dataclasses.replace(self, train=dataclasses.replace(self.train, steps=int(steps)))
 
+    def with_speed_options(self, **options) -> "Preset":
+        """The same preset (same model key) trained with other speed options (``methods.fast_train``)."""
+        from methods.fast_train import with_speed_options
+
+        return dataclasses.replace(self, train=with_speed_options(self.train, **options))
+
     def with_protocol(self, **changes) -> "Preset":
         changes = {k: v for k, v in changes.items() if v is not None}
         return dataclasses.replace(self, protocol=dataclasses.replace(self.protocol, **changes))

@@ -75,6 +75,10 @@ def _parser() -> argparse.ArgumentParser:
                         "(results/benchmarks/README.md); inductor: torch.compile, float-tolerance "
                         "equal, compiles per shape)")
     p.add_argument("--compile", action="store_true", help="same as --denoiser inductor")
+    p.add_argument("--unet-layout", default=None, choices=["channels_first", "time_major"],
+                   help="how training runs the U-Net (a speed option: same model key). Default "
+                        "$DEXBENCH_UNET_LAYOUT or channels_first; time_major: the deep convolutions as matrix "
+                        "products, 1.5-1.9x the training steps/s on a 2-core CPU, losses equal to float round-off")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="a sampling-time planner setting, e.g. guidance_scale=2000 (JSON values; repeatable). Only "
                         "fields that leave the trained model unchanged are allowed, so the checkpoint is reused")
@@ -264,6 +268,9 @@ def run(a) -> dict:
         from bench.presets import get_preset
 
         preset_arg = a.preset if a.train_steps is None else get_preset(a.preset).with_train_steps(a.train_steps)
+        if a.unet_layout is not None:
+            preset_arg = get_preset(preset_arg) if isinstance(preset_arg, str) else preset_arg
+            preset_arg = preset_arg.with_speed_options(unet_layout=a.unet_layout)
         prep = prepare(a.method, a.task, preset_arg, data_source=a.data_source, data_root=a.data_root,
                        max_episodes=a.max_episodes, ckpt_dir=a.ckpt_dir, device=a.device,
                        max_episode_steps=a.max_episode_steps, train=False, log=_log,

@@ -20,7 +20,8 @@ is trained (beyond float round-off). Measured by ``python -m bench.train_speed``
   through ``methods.backbone.time_major`` while the loss is computed: the same parameters and function, with the
   deep, short convolutions as matrix products and a one-exponential Mish. On a 2-core CPU at batch 256 it makes a
   step 1.7-1.8x faster; losses equal eager's to float round-off (not bit for bit). Meant for CPUs (on CUDA it
-  launches many small kernels instead of one convolution).
+  launches many small kernels instead of one convolution). ``$DEXBENCH_UNET_LAYOUT`` sets the default for every
+  ``TrainConfig`` made in the process (sweep workers inherit it); ``bench.run --unet-layout`` sets it per run.
 * ``sync_every`` (default 1): how often the loop reads a value back from the device. 1: every step, as always -- the
   loss is checked for NaN/inf *before* the optimiser step. N > 1: the check is accumulated on the device and read
   every N steps (and before every log row and checkpoint), and batch indices travel to a CUDA device through pinned
@@ -42,6 +43,7 @@ the 1-D ones; ``unet_layout`` takes the layout and replaces the slow convolution
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -55,6 +57,7 @@ __all__ = [
     "SPEED_OPTIONS",
     "UNET_LAYOUTS",
     "check_speed_options",
+    "default_unet_layout",
     "loss_function",
     "make_optimizer",
     "set_adam_impl",
@@ -67,6 +70,16 @@ SPEED_OPTIONS = ("adam_impl", "compile", "compile_backend", "compile_mode", "syn
 ADAM_IMPLS = ("default", "foreach", "fused")
 COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 UNET_LAYOUTS = time_major.LAYOUTS
+UNET_LAYOUT_ENV = "DEXBENCH_UNET_LAYOUT"  # the default of TrainConfig.unet_layout in this process (and its workers)
+
+
+def default_unet_layout() -> str:
+    """``$DEXBENCH_UNET_LAYOUT`` or ``"channels_first"``; an unknown value raises ``ValueError`` naming the valid
+    ones."""
+    name = os.environ.get(UNET_LAYOUT_ENV, "").strip() or "channels_first"
+    if name not in UNET_LAYOUTS:
+        raise ValueError(f"{UNET_LAYOUT_ENV}={name!r} is not a U-Net layout; valid: {', '.join(UNET_LAYOUTS)}")
+    return name
 
 
 def check_speed_options(config: Any) -> None:

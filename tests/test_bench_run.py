@@ -145,3 +145,19 @@ def test_set_overrides_a_sampling_field_and_reuses_the_checkpoint(data_root, tmp
     assert a["checkpoint"]["key"] == b["checkpoint"]["key"] and b["checkpoint"]["trained"] is False
     assert b["planner_overrides"] == {"guidance_scale": 5, "term_weights": [["align", 2.0]]}
     assert b["planner_config"]["guidance_scale"] == 5 and a["planner_config"]["guidance_scale"] is None
+
+
+def test_unet_layout_is_a_speed_option_of_the_same_model(data_root, tmp_path):
+    """--unet-layout time_major trains through the time-major U-Net path; the model key is the default's, so a
+    later run without the flag reuses that model."""
+    common = ["--method", "diffuser", "--task", "door_open30", "--preset", "smoke", "--data-root", str(data_root),
+              "--ckpt-dir", str(tmp_path / "ckpt"), "--out", str(tmp_path / "out"), "--json", "--threads", "1"]
+    fast = _run(common + ["--unet-layout", "time_major"], tmp_path / "home")
+    assert fast.returncode == 0, fast.stderr
+    a = json.loads(fast.stdout)
+    assert a["checkpoint"]["trained"] is True and a["preset"]["train"]["unet_layout"] == "time_major"
+    plain = _run(common, tmp_path / "home")
+    assert plain.returncode == 0, plain.stderr
+    b = json.loads(plain.stdout)
+    assert b["checkpoint"]["key"] == a["checkpoint"]["key"] and b["checkpoint"]["trained"] is False
+    assert b["preset"]["train"]["unet_layout"] == "channels_first"

@@ -278,7 +278,8 @@ def test_benchmark_measure_smoke():
     with pytest.raises(ValueError, match="unknown variant.*fast; valid: eager"):
         check_variants(["eager", "fast"])
     assert check_variants(["adam_fused"]) == ["eager", "adam_fused"]
-    recs = measure(["diffuser"], steps=2, threads=1, device="cpu", variants=["adam_foreach", "sync_every"],
+    recs = measure(["diffuser"], steps=2, threads=1, device="cpu",
+                   variants=["adam_foreach", "sync_every", "time_major"],
                    warmup=1, chunk=1, data="synthetic", batch_size=8,
                    planner_overrides=dict(dim=8, dim_mults=(1, 2), horizon=8, inv_dyn_hidden=32))
     by = {(r["variant"], r["phase"]): r for r in recs}
@@ -290,3 +291,5 @@ def test_benchmark_measure_smoke():
         assert {"method", "variant", "steps_per_s", "speedup_vs_eager", "loss_max_abs_diff", "threads", "device",
                 "torch_version", "compile_s"} <= set(r)
     assert by[("sync_every", 1)]["options"] == {"sync_every": 100}
+    tm = by[("time_major", 1)]
+    assert tm["options"] == {"unet_layout": "time_major"} and tm["loss_equal"] and tm["loss_max_rel_diff"] < 1e-5
