@@ -18,8 +18,9 @@ is trained (beyond float round-off). Measured by ``python -m bench.train_speed``
   ``"max-autotune"``, ...); None: the default mode.
 * ``unet_layout`` (default ``"channels_first"``): ``"time_major"`` runs every ``TemporalUnet`` of the module
   through ``methods.backbone.time_major`` while the loss is computed: the same parameters and function, with the
-  deep, short convolutions as matrix products and a one-exponential Mish. On a 2-core CPU at batch 256 it makes a
-  step 1.7-1.8x faster; losses equal eager's to float round-off (not bit for bit). Meant for CPUs (on CUDA it
+  deep, short convolutions as matrix products and a one-exponential Mish. On a 2-core AMD EPYC at batch 256 a
+  paper-size step runs 1.45-1.9x faster (DexHandDiff least: its dynamics MLP is unchanged); losses equal eager's to
+  float round-off (not bit for bit). Meant for CPUs (on CUDA it
   launches many small kernels instead of one convolution). ``$DEXBENCH_UNET_LAYOUT`` sets the default for every
   ``TrainConfig`` made in the process (sweep workers inherit it); ``bench.run --unet-layout`` sets it per run.
 * ``sync_every`` (default 1): how often the loop reads a value back from the device. 1: every step, as always -- the

@@ -138,3 +138,21 @@ def test_speed_option_is_validated_and_resumable():
     assert "unet_layout" in fast_train.SPEED_OPTIONS and "unet_layout" in RESUMABLE_CHANGES
     with pytest.raises(ValueError, match="unet_layout must be one of channels_first, time_major"):
         TrainConfig(unet_layout="nhwc")
+
+
+def test_layer_benchmark_writes_every_layer(tmp_path):
+    """bench.time_major_layers on a small batch: one row per distinct convolution, with the path the rule takes."""
+    import json
+
+    from bench import time_major_layers
+
+    out = tmp_path / "layers.json"
+    assert time_major_layers.main(["--json", str(out), "--batch", "2", "--rounds", "1"]) == 0
+    rec = json.loads(out.read_text())
+    layers = rec["layers"]
+    from bench.conv_gemm import conv_calls, paper_unet
+
+    assert sum(r["calls"] for r in layers) == len(conv_calls(paper_unet(), 32, 1)) == 47  # every conv call
+    assert {r["path"] for r in layers} == {"linear", "native", "product"}
+    assert all(r["native_ms"] > 0 and r["product_ms"] > 0 for r in layers)
+    assert rec["mish"]["elements"] == 2 * 4 * 256 and rec["rule"]["max_product_length"] == tm.MAX_PRODUCT_LENGTH

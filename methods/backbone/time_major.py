@@ -28,7 +28,8 @@ from torch import nn
 
 from .unet import ConvBlock, ResidualTemporalBlock, TemporalUnet
 
-__all__ = ["LAYOUTS", "forward", "enabled", "uses_product", "conv_plan", "conv_transpose_plan"]
+__all__ = ["LAYOUTS", "conv", "conv_plan", "conv_transpose_plan", "enabled", "forward", "mish", "native_conv",
+           "uses_product"]
 
 LAYOUTS = ("channels_first", "time_major")
 # a convolution runs as per-position products when its input is at most this long and its weight has at least this
@@ -181,9 +182,15 @@ def conv(layer: nn.Module, h: torch.Tensor) -> torch.Tensor:
             plan = conv_transpose_plan(h.shape[1], k, stride, padding)
             return _BandedProduct.apply(h, transpose_weight(weight, stride), bias, plan)
         return _BandedProduct.apply(h, conv_weight(weight), bias, conv_plan(h.shape[1], k, stride, padding))
-    x, w = _as_channels_last(h), weight.unsqueeze(2)
+    return native_conv(layer, h)
+
+
+def native_conv(layer: nn.Module, h: torch.Tensor) -> torch.Tensor:
+    """The layer's own convolution (oneDNN) on the channels-last view of time-major ``h``."""
+    x, w = _as_channels_last(h), layer.weight.unsqueeze(2)
+    (stride,), (padding,) = layer.stride, layer.padding
     (dilation,), groups = layer.dilation, layer.groups
-    if transposed:
+    if isinstance(layer, nn.ConvTranspose1d):
         (out_pad,) = layer.output_padding
         y = F.conv_transpose2d(x, w, layer.bias, (1, stride), (0, padding), (0, out_pad), groups, (1, dilation))
     else:
