@@ -48,6 +48,25 @@ def _alternate(fns: dict, rounds: int, warmup: int = 5) -> dict[str, list[float]
     return times
 
 
+def write_record(path, name: str, argv_list: list[str], threads: int, t0: float, blas=None, **fields) -> None:
+    """The JSON of benchmark ``bench.<name>``: kind, time, command line, commit, machine, wall time, ``fields``."""
+    import torch
+
+    from bench.profile_methods import git_info
+
+    machine = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+               "nproc": os.cpu_count(), "threads": threads, "torch": torch.__version__}
+    if blas is not None:
+        machine["blas"] = blas
+    record = {"kind": f"dexbench.{name}", "format_version": 1,
+              "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+              "command_line": " ".join(["python", "-m", f"bench.{name}", *argv_list]), "git": git_info(),
+              "machine": machine, **{k: v for k, v in fields.items() if k not in ("layers", "network")},
+              "wall_s": time.perf_counter() - t0, **{k: v for k, v in fields.items() if k in ("layers", "network")}}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(record, indent=1))
+
+
 def paper_unet(transition_dim: int = 67):
     import torch
 
@@ -148,7 +167,6 @@ def main(argv: list[str] | None = None) -> int:
     a = _parser().parse_args(argv_list)
     import torch
 
-    from bench.profile_methods import git_info
     from methods.backbone import gemm_conv as gc
 
     torch.set_num_threads(a.threads)
@@ -168,20 +186,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"H={r['horizon']} {r['module']:<18} {r['kind']:<15} {r['c_in']:>3}->{r['c_out']:<3} k{r['kernel']} "
               f"s{r['stride']} rows {r['rows']:>3}: native {r['native_us']:7.1f} us, gemm {r['gemm_us']:7.1f} "
               f"(x{r['gemm_over_native']:.2f}){'  <- rule' if r['rule_picks_gemm'] else ''}")
-    record = {
-        "kind": "dexbench.conv_gemm", "format_version": 1,
-        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "command_line": " ".join(["python", "-m", "bench.conv_gemm", *argv_list]), "git": git_info(),
-        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-                    "nproc": os.cpu_count(), "threads": a.threads, "torch": torch.__version__,
-                    "blas": torch.__config__.show().split("\n")[3].strip() if torch.__config__.show() else None},
-        "rule": {"min_weight": gc.MIN_WEIGHT, "min_weight_one_row": gc.MIN_WEIGHT_ONE_ROW, "max_rows": gc.MAX_ROWS,
-                 "max_rows_batched": gc.MAX_ROWS_BATCHED},
-        "load": {"loadavg_1min_before": load_before, "loadavg_1min_after": load1()},
-        "wall_s": time.perf_counter() - t0, "network": nets, "layers": layers,
-    }
-    Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.json).write_text(json.dumps(record, indent=1))
+    write_record(a.json, "conv_gemm", argv_list, a.threads, t0,
+                 blas=torch.__config__.show().split("\n")[3].strip() if torch.__config__.show() else None,
+                 rule={"min_weight": gc.MIN_WEIGHT, "min_weight_one_row": gc.MIN_WEIGHT_ONE_ROW,
+                       "max_rows": gc.MAX_ROWS, "max_rows_batched": gc.MAX_ROWS_BATCHED},
+                 load={"loadavg_1min_before": load_before, "loadavg_1min_after": load1()},
+                 network=nets, layers=layers)
     print(f"wrote {a.json}")
     return 0
 

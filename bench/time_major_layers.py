@@ -11,16 +11,11 @@ Whole training steps (with the optimiser, per planner, losses compared) are ``be
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
-import json
-import os
-import platform
 import statistics
 import sys
 import time
-from pathlib import Path
 
-from bench.conv_gemm import _alternate, conv_calls, paper_unet
+from bench.conv_gemm import _alternate, conv_calls, paper_unet, write_record
 from methods.provenance import load1
 
 
@@ -106,7 +101,6 @@ def main(argv: list[str] | None = None) -> int:
     a = _parser().parse_args(argv_list)
     import torch
 
-    from bench.profile_methods import git_info
     from methods.backbone import time_major as tm
 
     torch.set_num_threads(a.threads)
@@ -119,19 +113,10 @@ def main(argv: list[str] | None = None) -> int:
               f"(x{r['product_over_native']:.2f}) -> {r['path']}")
     print(f"mish fwd+bwd on {mish['elements']} numbers: native {mish['native_ms']:.2f} ms, one-exp "
           f"{mish['one_exp_ms']:.2f} (x{mish['speedup']:.2f})")
-    record = {
-        "kind": "dexbench.time_major_layers", "format_version": 1,
-        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "command_line": " ".join(["python", "-m", "bench.time_major_layers", *argv_list]), "git": git_info(),
-        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-                    "nproc": os.cpu_count(), "threads": a.threads, "torch": torch.__version__},
-        "settings": {"batch": a.batch, "horizon": a.horizon, "rounds": a.rounds},
-        "rule": {"max_product_length": tm.MAX_PRODUCT_LENGTH, "min_product_weight": tm.MIN_PRODUCT_WEIGHT},
-        "load": {"loadavg_1min_before": load_before, "loadavg_1min_after": load1()},
-        "wall_s": time.perf_counter() - t0, "layers": layers, "mish": mish,
-    }
-    Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.json).write_text(json.dumps(record, indent=1))
+    write_record(a.json, "time_major_layers", argv_list, a.threads, t0,
+                 settings={"batch": a.batch, "horizon": a.horizon, "rounds": a.rounds},
+                 rule={"max_product_length": tm.MAX_PRODUCT_LENGTH, "min_product_weight": tm.MIN_PRODUCT_WEIGHT},
+                 load={"loadavg_1min_before": load_before, "loadavg_1min_after": load1()}, mish=mish, layers=layers)
     print(f"wrote {a.json}")
     return 0
 

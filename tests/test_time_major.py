@@ -28,11 +28,12 @@ def _grads(layer: nn.Module, x: torch.Tensor, run) -> tuple[torch.Tensor, ...]:
     return (y.detach(), x.grad, layer.weight.grad.clone(), layer.bias.grad.clone())
 
 
-@pytest.mark.parametrize("kernel,stride,padding", [(5, 1, 2), (3, 2, 1), (3, 1, 1), (1, 1, 0), (4, 1, 0), (3, 1, 2)])
-@pytest.mark.parametrize("length", [1, 2, 3, 4, 8, 13])
+CONV_CASES = [(k, s, p, n) for k, s, p in [(5, 1, 2), (3, 2, 1), (3, 1, 1), (1, 1, 0), (4, 1, 0), (3, 1, 2)]
+              for n in (1, 2, 3, 4, 8, 13) if n + 2 * p >= k]  # (lengths with at least one output position)
+
+
+@pytest.mark.parametrize("kernel,stride,padding,length", CONV_CASES)
 def test_conv_matches_native(always_product, kernel, stride, padding, length):
-    if length + 2 * padding < kernel:
-        pytest.skip("no output position")
     torch.manual_seed(length)
     layer = nn.Conv1d(6, 5, kernel, stride=stride, padding=padding).double()
     x = torch.randn(3, 6, length, dtype=torch.float64)
@@ -48,8 +49,6 @@ def test_conv_transpose_matches_native(always_product, kernel, stride, padding, 
     torch.manual_seed(length)
     layer = nn.ConvTranspose1d(4, 7, kernel, stride=stride, padding=padding).double()
     x = torch.randn(2, 4, length, dtype=torch.float64)
-    if (length - 1) * stride - 2 * padding + kernel < 1:
-        pytest.skip("no output position")
     ref = _grads(layer, x, lambda v: layer(v))
     got = _grads(layer, x, lambda v: tm.conv(layer, v.transpose(1, 2)).transpose(1, 2))
     for r, g in zip(ref, got):
