@@ -355,6 +355,14 @@ def main(argv=None) -> int:
     record["load1_after"], record["wall_s"] = load1(), time.perf_counter() - t0
     if record["control"]:
         print(format_table(record["control"]))
+    if record.get("peers"):
+        from bench.peers import format_table as peers_table
+
+        print(peers_table(record["peers"]))
+    if record.get("training"):
+        from bench.train_speed import format_table as training_table
+
+        print(training_table(record["training"]))
     if "data" in record:
         d, ph = record["data"], record["data"]["physics"]
         print(f"door expert data: {d['episodes']} episodes in {d['wall_s']:.1f} s on {d['workers']} workers, "

@@ -120,3 +120,22 @@ def test_sweep_scaling_on_trained_models_never_trains_and_names_missing_ones(tmp
     rec = measure_sweep_scaling(root, 2, ckpt_dir=tmp_path / "ck", **kw)
     assert rec["cells"] == 2 and rec["tasks"] == ["door_open30", "door_open90"] and rec["preset"] == "smoke"
     assert rec["wall_s_1_worker"] > 0 and rec["wall_s_2_workers"] > 0 and rec["speedup"] > 0
+
+
+def test_training_comparison_is_printed_and_written(tmp_path, monkeypatch, capsys):
+    """--train: the training records land in the JSON and their table (eager vs each option) is printed."""
+    import json
+
+    import bench.train_speed as ts
+    from bench import efficiency
+
+    real = ts.measure
+    tiny = dict(methods=["diffuser"], steps=1, warmup=1, chunk=1, variants=["time_major"], data="synthetic",
+                batch_size=8, planner_overrides=dict(dim=8, dim_mults=(1, 2), horizon=8, inv_dyn_hidden=32))
+    monkeypatch.setattr(ts, "measure", lambda threads, device: real(threads=threads, device=device, **tiny))
+    out = tmp_path / "eff.json"
+    assert efficiency.main(["--skip-control", "--train", "--threads", "1", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "time_major" in printed and "steps/s" in printed
+    records = json.loads(out.read_text())["training"]
+    assert {r["variant"] for r in records} >= {"eager", "time_major"}
