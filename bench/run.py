@@ -78,7 +78,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--unet-layout", default=None, choices=["channels_first", "time_major"],
                    help="how training runs the U-Net (a speed option: same model key). Default "
                         "$DEXBENCH_UNET_LAYOUT or channels_first; time_major: the deep convolutions as matrix "
-                        "products, 1.5-1.9x the training steps/s on a 2-core CPU, losses equal to float round-off")
+                        "products, 1.45-1.9x the training steps/s on a 2-core CPU, losses equal to float round-off")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="a sampling-time planner setting, e.g. guidance_scale=2000 (JSON values; repeatable). Only "
                         "fields that leave the trained model unchanged are allowed, so the checkpoint is reused")

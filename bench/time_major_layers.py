@@ -1,7 +1,8 @@
 """The training speed option ``unet_layout="time_major"``, layer by layer: every convolution of the paper-size
 U-Net at the training batch, forward + backward, natively (on the channels-last view of time-major memory) and as
-``methods.backbone.time_major``'s per-position products (a 1x1 convolution: one linear layer), alternating; and Mish, native against the one-exponential
-version. ``uses_product`` (``MAX_PRODUCT_LENGTH``, ``MIN_PRODUCT_WEIGHT``) was set from these numbers.
+``methods.backbone.time_major``'s per-position products (a 1x1 convolution: one linear layer), alternating; and
+Mish, native against the one-exponential version. ``uses_product`` (``MAX_PRODUCT_LENGTH``,
+``MIN_PRODUCT_WEIGHT``) was set from these numbers.
 
     python -m bench.time_major_layers --json results/benchmarks/time_major_layers_cpu.json [--batch 256]
         [--horizon 32] [--rounds 10] [--threads 1]

@@ -21,8 +21,8 @@
   it, so the last checkpoint on disk is the last good one (named in the error). (With ``sync_every > 1`` the check
   is read every N steps instead: the error still names the first bad step and nothing is saved after it.)
 * speed options (``adam_impl``, ``compile``, ``compile_backend``, ``compile_mode``, ``sync_every``,
-  ``unet_layout``; see ``methods.fast_train``): defaults reproduce the plain eager loop; they change speed, not the result (beyond float
-  round-off), so they are resumable changes and stay out of the checkpoint key.
+  ``unet_layout``; see ``methods.fast_train``): defaults reproduce the plain eager loop; they change speed, not the
+  result (beyond float round-off), so they are resumable changes and stay out of the checkpoint key.
 
 A fresh run seeds the global RNG (``torch.manual_seed(config.seed)``) before the first step; the module's own
 initialisation is the caller's business (seed before building it).

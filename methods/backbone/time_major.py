@@ -11,8 +11,8 @@ position (input and weight gradients), accumulated into slices. The narrow, long
 nothing from that and stay with the native convolution, on the channels-last view of the same memory, which is also
 what GroupNorm's channels-last kernel reads; so no layer copies the activations into another layout.
 
-Which layers take the product is a fixed rule on shapes (``uses_product``), set from
-``python -m bench.train_speed`` layer timings, so it is the same on every run. Enabled by the training speed option
+Which layers take the product is a fixed rule on shapes (``uses_product``), set from the layer timings of
+``python -m bench.time_major_layers``, so it is the same on every run. Enabled by the training speed option
 ``unet_layout="time_major"`` (``methods.fast_train``): only while the loss runs, only on the training module;
 inference (``methods.backbone.fast_infer``) is untouched.
 """
@@ -33,8 +33,8 @@ __all__ = ["LAYOUTS", "conv", "conv_plan", "conv_transpose_plan", "enabled", "fo
 
 LAYOUTS = ("channels_first", "time_major")
 # a convolution runs as per-position products when its input is at most this long and its weight has at least this
-# many numbers (c_in * c_out * k); at the paper's batch of 256 the products win 1.2-3x there and lose or tie on the
-# 32-channel layers and at lengths 16-32 (layer timings in results/benchmarks/README.md)
+# many numbers (c_in * c_out * k); at the paper's batch of 256 the products win 1.3-2.3x there and lose or tie on
+# the 32-channel layers and at lengths 16-32 (results/benchmarks/time_major_layers_cpu.json)
 MAX_PRODUCT_LENGTH = 8
 MIN_PRODUCT_WEIGHT = 16384
 
@@ -127,8 +127,9 @@ class _BandedProduct(torch.autograd.Function):
 
 class _Mish(torch.autograd.Function):
     """``x * tanh(softplus(x))`` from one exponential: with ``n = e^x (e^x + 2)``, ``tanh(softplus(x)) = n / (n +
-    2)``; the gradient is ``t + x (1 - t^2) sigmoid(x)``. The native kernel's tanh and log1p cost 5x an exp on a
-    CPU. ``x`` is clamped at 20 first: beyond it ``n / (n + 2)`` is 1 in float32 either way."""
+    2)``; the gradient is ``t + x (1 - t^2) sigmoid(x)``. The native kernel (tanh and log1p, each dearer than an
+    exp) is 1.9-2.1x slower forward + backward on a 2-core AMD EPYC. ``x`` is clamped at 20 first: beyond it
+    ``n / (n + 2)`` is 1 in float32 either way."""
 
     @staticmethod
     def forward(ctx, x):
