@@ -426,3 +426,20 @@ def test_several_workers_get_one_job_a_cell_timing_tries_first(data_root, tmp_pa
     assert all(len(job["cells"]) == 1 for _, job in two) and len(two) == 9
     assert [job["cells"][0]["try"] for _, job in two] == [0, 0, 0, 1, 1, 1, 2, 2, 2]
     assert sorted(c["key"] for _, j in two for c in j["cells"]) == sorted(c["key"] for _, j in one for c in j["cells"])
+
+
+def test_unet_layout_from_the_environment_reaches_sweep_workers(data_root, tmp_path):
+    """DEXBENCH_UNET_LAYOUT=time_major: spawned workers train with it (their checkpoints say so), and the cells and
+    models keep the keys of a default run (a speed option)."""
+    cmd = [sys.executable, "-m", "bench.sweep", "table1", "--preset", "smoke", "--methods", "diffuser", "--tasks",
+           "door_open30,door_open90", "--workers", "2", "--store", str(tmp_path / "store"), "--ckpt-dir",
+           str(tmp_path / "ckpt"), "--data-root", str(data_root), "--out", str(tmp_path / "out"), "--quiet",
+           "--no-render"]
+    env = {**os.environ, "DEXBENCH_UNET_LAYOUT": "time_major", "OMP_NUM_THREADS": "1"}
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=REPO, env=env)
+    assert p.returncode == 0, p.stderr
+    saved = [f.read_text() for f in (tmp_path / "ckpt").rglob("*.json")]
+    assert any('"unet_layout": "time_major"' in text for text in saved)
+    plan = plan_sweep([_table(("diffuser",), ("door_open30", "door_open90"))], SMOKE, data_root=data_root)
+    assert SMOKE.train.unet_layout == "channels_first"  # this process has no DEXBENCH_UNET_LAYOUT
+    assert {c.key for c in plan.cells} <= set(Store(tmp_path / "store").keys())
