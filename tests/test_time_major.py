@@ -28,27 +28,19 @@ def _grads(layer: nn.Module, x: torch.Tensor, run) -> tuple[torch.Tensor, ...]:
     return (y.detach(), x.grad, layer.weight.grad.clone(), layer.bias.grad.clone())
 
 
-CONV_CASES = [(k, s, p, n) for k, s, p in [(5, 1, 2), (3, 2, 1), (3, 1, 1), (1, 1, 0), (4, 1, 0), (3, 1, 2)]
+CONV_CASES = [(nn.Conv1d, k, s, p, n)
+              for k, s, p in [(5, 1, 2), (3, 2, 1), (3, 1, 1), (1, 1, 0), (4, 1, 0), (3, 1, 2)]
               for n in (1, 2, 3, 4, 8, 13) if n + 2 * p >= k]  # (lengths with at least one output position)
+TRANSPOSE_CASES = [(nn.ConvTranspose1d, k, s, p, n) for k, s, p in [(4, 2, 1), (3, 2, 1), (2, 2, 0), (5, 3, 2),
+                                                                    (3, 1, 1)] for n in (1, 2, 4, 7)]
 
 
-@pytest.mark.parametrize("kernel,stride,padding,length", CONV_CASES)
-def test_conv_matches_native(always_product, kernel, stride, padding, length):
+@pytest.mark.parametrize("kind,kernel,stride,padding,length", CONV_CASES + TRANSPOSE_CASES)
+def test_layer_matches_native(always_product, kind, kernel, stride, padding, length):
+    """Values and input, weight and bias gradients, in float64."""
     torch.manual_seed(length)
-    layer = nn.Conv1d(6, 5, kernel, stride=stride, padding=padding).double()
+    layer = kind(6, 5, kernel, stride=stride, padding=padding).double()
     x = torch.randn(3, 6, length, dtype=torch.float64)
-    ref = _grads(layer, x, lambda v: layer(v))
-    got = _grads(layer, x, lambda v: tm.conv(layer, v.transpose(1, 2)).transpose(1, 2))
-    for r, g in zip(ref, got):
-        torch.testing.assert_close(g, r, rtol=1e-10, atol=1e-10)
-
-
-@pytest.mark.parametrize("kernel,stride,padding", [(4, 2, 1), (3, 2, 1), (2, 2, 0), (5, 3, 2), (3, 1, 1)])
-@pytest.mark.parametrize("length", [1, 2, 4, 7])
-def test_conv_transpose_matches_native(always_product, kernel, stride, padding, length):
-    torch.manual_seed(length)
-    layer = nn.ConvTranspose1d(4, 7, kernel, stride=stride, padding=padding).double()
-    x = torch.randn(2, 4, length, dtype=torch.float64)
     ref = _grads(layer, x, lambda v: layer(v))
     got = _grads(layer, x, lambda v: tm.conv(layer, v.transpose(1, 2)).transpose(1, 2))
     for r, g in zip(ref, got):

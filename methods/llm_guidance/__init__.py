@@ -8,10 +8,10 @@ Stage 1 (``prompt``): the task prompt, from ``methods/guidance/prompt_template.m
 two-phase guidance structure, environment description, function prototype, task instruction, few-shot hints);
 the environment description is generated from the task's named state layout and planning problem.
 Stage 2 (``loop``): ask the model (``client``: any OpenAI-compatible chat endpoint, or recorded replies), extract
-the code, validate it (``validate``: the allow-list of ``methods.guidance.user`` with the no-in-place rules, then
-a sandboxed dummy-batch run under a time limit), feed every failure back, log every round. The validated file
-(default ``results/llm_guides/<task>.py``, what table 4's LLM column runs) records its prompt, model, rounds and
-validation report. See docs/llm_guidance.md.
+the code, validate it (``validate``: the allow-list of ``methods.guidance.static_check`` with the no-in-place
+rules, then a sandboxed dummy-batch run under a time limit), feed every failure back, log every round. The
+validated file (default ``results/llm_guides/<task>.py``, what table 4's LLM column runs) records its prompt,
+model, rounds and validation report. See docs/llm_guidance.md.
 """
 from methods.llm_guidance.client import BackendError, ChatReply, OpenAIChat, ReplayBackend, extract_code
 from methods.llm_guidance.loop import GenerationResult, feedback_message, generate, side_paths

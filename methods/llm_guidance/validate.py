@@ -1,6 +1,6 @@
 """Validation of candidate guidance code: the static allow-list here, the dummy-batch run in a sandbox process.
 
-1. ``check_guidance_source(code, pure=True)`` (``methods.guidance.user``; the allow-list with the no-in-place
+1. ``check_guidance_source(code, pure=True)`` (``methods.guidance.static_check``; the allow-list with the no-in-place
    rules): a file with any problem is refused and *never executed*.
 2. Only then the code goes to a separate worker process (``_worker.py``) that loads it in the restricted namespace
    and runs ``UserGuide.validate`` on dummy batches of two shapes (3 plans x 8 steps, 2 x 5), twice each (the
