@@ -25,8 +25,8 @@ with `scale = bench.data.state_scale(data)`, the quantity `bench.evaluate` avera
 k >= 1, then over the episode's plans).
 
 Outputs in `--out` (default `$DEXBENCH_HOME/renders`): `<stem>.gif|.mp4`, `<stem>_strip.png` (a filmstrip: real
-row over ghost row, step and ghost L2 per frame) and `<stem>.json` (method, task, seed, steps, per-frame ghost L2,
-checkpoint key, command line), written by `bench.film`. MP4 needs an ffmpeg executable (on PATH or from
+row over ghost row, step and ghost L2 per frame; these two written by `bench.film`) and `<stem>.json` (method, task,
+seed, steps, per-frame ghost L2, checkpoint key, command line). MP4 needs an ffmpeg executable (on PATH or from
 imageio-ffmpeg).
 Rendering is offscreen (`mujoco.Renderer`): $MUJOCO_GL if set, else egl, else osmesa, each checked in a child
 process first (`import bench` has already imported mujoco with its default GL, so the chosen backend's context
