@@ -65,6 +65,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "adam_fused": {"adam_impl": "fused"},
     "sync_every": {"sync_every": 100},
     "time_major": {"unet_layout": "time_major"},
+    "time_major_compile": {"unet_layout": "time_major", "compile": True},
     "compile": {"compile": True},
     "compile_max_autotune": {"compile": True, "compile_mode": "max-autotune-no-cudagraphs"},
     "compile_cudagraphs": {"compile": True, "compile_mode": "reduce-overhead"},  # CUDA only

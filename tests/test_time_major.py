@@ -147,3 +147,22 @@ def test_layer_benchmark_writes_every_layer(tmp_path):
     assert {r["path"] for r in layers} == {"linear", "native", "product"}
     assert all(r["native_ms"] > 0 and r["product_ms"] > 0 for r in layers)
     assert rec["mish"]["elements"] == 2 * 4 * 256 and rec["rule"]["max_product_length"] == tm.MAX_PRODUCT_LENGTH
+
+
+def test_compiles_as_one_graph(always_product):
+    """torch.compile sees the time-major forward whole (no graph break: the products avoid a strided out= there),
+    and the compiled loss and gradients equal the eager time-major ones."""
+    import torch._dynamo
+
+    torch.manual_seed(0)
+    net = TemporalUnet(7, dim=8, dim_mults=(1, 2))
+    x, t = torch.randn(2, 8, 7), torch.tensor([3, 9])
+    explained = torch._dynamo.explain(lambda a, b: tm.forward(net, a, b))(x, t)
+    assert explained.graph_break_count == 0 and explained.graph_count == 1
+    compiled = torch.compile(lambda a, b: tm.forward(net, a, b), backend="aot_eager")
+    y_eager, y_comp = tm.forward(net, x, t), compiled(x, t)
+    torch.testing.assert_close(y_comp, y_eager)
+    g_eager = torch.autograd.grad(y_eager.square().sum(), list(net.parameters()))
+    g_comp = torch.autograd.grad(y_comp.square().sum(), list(net.parameters()))
+    for a, b in zip(g_comp, g_eager):
+        torch.testing.assert_close(a, b)

@@ -97,10 +97,14 @@ class _BandedProduct(torch.autograd.Function):
         b, length, c_in = x.shape
         c_out = w.shape[1]
         rows = x.reshape(b, length * c_in)
-        out = x.new_empty(b, len(plan) * c_out)
-        for m, (a, n, t) in enumerate(plan):
-            torch.addmm(bias, rows[:, a * c_in:(a + n) * c_in], w[t * c_in:(t + n) * c_in],
-                        out=out[:, m * c_out:(m + 1) * c_out])
+        if torch.compiler.is_compiling():  # dynamo cannot trace a strided out=; one small copy instead
+            out = torch.cat([torch.addmm(bias, rows[:, a * c_in:(a + n) * c_in], w[t * c_in:(t + n) * c_in])
+                             for a, n, t in plan], dim=1)
+        else:
+            out = x.new_empty(b, len(plan) * c_out)
+            for m, (a, n, t) in enumerate(plan):
+                torch.addmm(bias, rows[:, a * c_in:(a + n) * c_in], w[t * c_in:(t + n) * c_in],
+                            out=out[:, m * c_out:(m + 1) * c_out])
         ctx.save_for_backward(x, w)
         ctx.plan = plan
         return out.view(b, len(plan), c_out)
