@@ -183,10 +183,12 @@ def conv(layer: nn.Module, h: torch.Tensor) -> torch.Tensor:
         return F.linear(h, weight[:, :, 0], layer.bias)
     if plain and uses_product(c_in, c_out, k, h.shape[1]):
         h = h.contiguous()
-        if transposed:
-            plan = conv_transpose_plan(h.shape[1], k, stride, padding)
-            return _BandedProduct.apply(h, transpose_weight(weight, stride), bias, plan)
-        return _BandedProduct.apply(h, conv_weight(weight), bias, conv_plan(h.shape[1], k, stride, padding))
+        planner = conv_transpose_plan if transposed else conv_plan
+        if torch.compiler.is_compiling():  # dynamo traces the pure function itself (and warns about the cache)
+            planner = planner.__wrapped__
+        plan = planner(h.shape[1], k, stride, padding)
+        w = transpose_weight(weight, stride) if transposed else conv_weight(weight)
+        return _BandedProduct.apply(h, w, bias, plan)
     return native_conv(layer, h)
 
 
