@@ -21,8 +21,10 @@ is trained (beyond float round-off). Measured by ``python -m bench.train_speed``
   deep, short convolutions as matrix products and a one-exponential Mish. On a 2-core AMD EPYC at batch 256 a
   paper-size step runs 1.45-1.9x faster (DexHandDiff least: its dynamics MLP is unchanged); losses equal eager's to
   float round-off (not bit for bit). Meant for CPUs (on CUDA it launches many small kernels instead of one
-  convolution). ``$DEXBENCH_UNET_LAYOUT`` sets the default for every ``TrainConfig`` made in the process (sweep
-  workers inherit it); ``bench.run --unet-layout`` sets it per run.
+  convolution). It compiles as one graph, and with ``compile`` on top the three baselines ran 1.70-2.06x eager
+  (inductor fuses GroupNorm, FiLM and Mish along the contiguous channels); DexHandDiff gained nothing more.
+  ``$DEXBENCH_UNET_LAYOUT`` sets the default for every ``TrainConfig`` made in the process (sweep workers inherit
+  it); ``bench.run --unet-layout`` sets it per run.
 * ``sync_every`` (default 1): how often the loop reads a value back from the device. 1: every step, as always -- the
   loss is checked for NaN/inf *before* the optimiser step. N > 1: the check is accumulated on the device and read
   every N steps (and before every log row and checkpoint), and batch indices travel to a CUDA device through pinned
