@@ -71,7 +71,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "compile_cudagraphs": {"compile": True, "compile_mode": "reduce-overhead"},  # CUDA only
     "all": {"adam_impl": "fused", "sync_every": 100, "compile": True},
 }
-DEFAULT_VARIANTS = ("eager", "adam_foreach", "adam_fused", "sync_every", "time_major", "compile")
+DEFAULT_VARIANTS = ("eager", "adam_foreach", "adam_fused", "sync_every", "time_major", "compile", "time_major_compile")
 LOSS_RTOL = 1e-3
 BEST_MIN_SPEEDUP = 1.02  # an option joins "best" only when its paired speedup beats this (timing noise margin)
 
