@@ -361,3 +361,25 @@ def test_inverse_dynamics_learns():
     losses = _fit(model, data)
     assert np.mean(losses[-10:]) < 0.3 * np.mean(losses[:10]), (losses[0], losses[-1])
     assert model(torch.randn(7, 5), torch.randn(7, 5)).shape == (7, 3)
+
+
+@pytest.mark.parametrize("cls,in_dims", [(DynamicsModel, (5, 3)), (InverseDynamics, (5, 5))])
+@pytest.mark.parametrize("training", [True, False])
+def test_in_place_relus_change_no_number(cls, in_dims, training):
+    """The MLPs' ReLUs work in place (a speed choice): outputs and every gradient are bitwise those of the same
+    network with out-of-place ReLUs, in training mode (BatchNorm batch statistics) and in eval mode (guidance)."""
+    torch.manual_seed(0)
+    model = cls(5, 3, hidden_dim=32).train(training)
+    relus = [m for m in model.modules() if isinstance(m, nn.ReLU)]
+    assert relus and all(r.inplace for r in relus)
+    a, b = torch.randn(4, 6, in_dims[0]), torch.randn(4, 6, in_dims[1])
+    results = []
+    for inplace in (True, False):
+        for r in relus:
+            r.inplace = inplace
+        model.zero_grad()
+        xa, xb = a.clone().requires_grad_(), b.clone().requires_grad_()
+        y = model(xa, xb)
+        y.pow(2).sum().backward()
+        results.append([y.detach(), xa.grad, xb.grad] + [p.grad.clone() for p in model.parameters()])
+    assert all(torch.equal(u, v) for u, v in zip(*results))
