@@ -2,6 +2,7 @@
 
     python -m bench.efficiency --json FILE [--methods dexhanddiff ...] [--tasks door_open90 ...]
         [--variants ddpm:20 dpmsolver++:10 ...] [--backends eager jit gemm] [--compile] [--episode-steps 64]
+        [--repeats N]
         [--threads N] [--device cpu|cuda]
         [--peers] [--train] [--guide-cost] [--data-episodes N] [--skip-control]
         [--sweep-scaling DATA_ROOT [--sweep-preset P --sweep-methods M.. --sweep-tasks T.. --sweep-ckpt-dir D]]
@@ -13,7 +14,9 @@ the env's reset state, as `bench.profile_methods` does), one environment (batch 
 gives the paper's efficiency setting for the door), full guidance (DexHandDiff: composed guide with the dynamics model). One untimed
 warm-up plan, then an episode of `--episode-steps` env steps through `bench.evaluate.run_batch`:
 `control_hz` = executed actions / wall seconds (planning and env stepping included), `plan_ms` = median plan call.
-Each variant runs once per denoiser backend (`--backends`, `methods.backbone.fast_infer`): `eager` is the plain
+Each variant runs once per denoiser backend (`--backends`, `methods.backbone.fast_infer`; `--repeats N`: N episodes
+each, in rounds that visit every backend and variant once, the record giving the median and every episode, since
+a shared machine's speed drifts from minute to minute): `eager` is the plain
 module (the reference), `jit` the default traced graph (bitwise the same plans), `gemm` the named option with wide
 convolutions as time-major matrix products (plans equal to float rounding; `bench.conv_gemm`); `--compile` adds `inductor`
 (torch.compile; compile time reported separately as `warmup_s`).
@@ -109,33 +112,68 @@ def control_frequency(planner, task, *, sampler: str, steps: int, episode_steps:
             "ratio_vs_paper": (res.env_steps / res.wall_s) / PAPER_HZ[fam] if fam in PAPER_HZ else None}
 
 
+def _merge_repeats(runs: list[dict]) -> dict:
+    """One record from the episodes of one cell: medians, with every episode's value kept (``*_all``)."""
+    rec = dict(runs[0])
+    hz = [r["control_hz"] for r in runs]
+    rec.update(control_hz=statistics.median(hz), control_hz_all=hz, control_hz_min=min(hz), control_hz_max=max(hz),
+               plan_ms=statistics.median(r["plan_ms"] for r in runs), plan_ms_all=[r["plan_ms"] for r in runs],
+               wall_s=sum(r["wall_s"] for r in runs), warmup_s=runs[0]["warmup_s"], repeats=len(runs))
+    if rec.get("paper_hz"):
+        rec["ratio_vs_paper"] = rec["control_hz"] / rec["paper_hz"]
+    return rec
+
+
 def measure_control(methods, tasks, variants, *, episode_steps: int, device: str, backends=("eager", "jit", "gemm"),
-                    door_horizon: int | None, log=print) -> list[dict]:
+                    door_horizon: int | None, repeats: int = 1, log=print) -> list[dict]:
+    """One record per (task, method, backend, variant). With ``repeats`` > 1 each cell times that many episodes,
+    in rounds that visit every backend and variant once, so a slow minute of a shared machine hits all of them
+    alike; the record gives the medians and every episode's value."""
     from bench.presets import get_preset
     from bench.tasks import get_task
 
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
     preset = get_preset("paper")
     out = []
     for task_id in tasks:
         task = get_task(task_id)
         for method in methods:
+            planners = {}
             for backend in backends:
-                planner = build_timing_planner(method, task, preset, device)
-                planner.diffusion.set_inference_backend(backend)
+                planners[backend] = build_timing_planner(method, task, preset, device)
+                planners[backend].diffusion.set_inference_backend(backend)
+            runs: dict[tuple, list[dict]] = {}
+            errors: dict[tuple, str] = {}
+            for _ in range(repeats):
+                for backend, planner in planners.items():
+                    for sampler, steps in variants:
+                        key = (backend, sampler, steps)
+                        if key in errors:
+                            continue
+                        try:
+                            rec = control_frequency(planner, task, sampler=sampler, steps=steps,
+                                                    episode_steps=episode_steps, device=device,
+                                                    door_horizon=door_horizon)
+                        except Exception as e:  # noqa: BLE001  (one failing cell is recorded, the others go on)
+                            errors[key] = f"{type(e).__name__}: {e}"
+                            continue
+                        runs.setdefault(key, []).append(rec)
+            for backend in backends:
                 for sampler, steps in variants:
-                    try:
-                        rec = control_frequency(planner, task, sampler=sampler, steps=steps,
-                                                episode_steps=episode_steps, device=device, door_horizon=door_horizon)
-                    except Exception as e:  # noqa: BLE001  (one failing cell is recorded, the others go on)
-                        rec = {"task": task_id, "sampler": sampler, "steps": steps, "error": f"{type(e).__name__}: {e}"}
-                    rec.update(method=method, backend=backend, compiled=backend == "inductor")
-                    out.append(rec)
-                    if "error" in rec:
+                    key = (backend, sampler, steps)
+                    if key in errors:
+                        rec = {"task": task_id, "sampler": sampler, "steps": steps, "error": errors[key]}
                         log(f"{task_id} {method} {sampler}:{steps} {backend}: {rec['error']}")
                     else:
+                        rec = _merge_repeats(runs[key])
+                        spread = (f" (episodes {rec['control_hz_min']:.1f}-{rec['control_hz_max']:.1f})"
+                                  if repeats > 1 else "")
                         log(f"{task_id} {method} {sampler}:{steps} {backend}: "
-                            f"{rec['control_hz']:.1f} Hz (x{rec['ratio_vs_paper'] or 0:.1f} paper), plan "
+                            f"{rec['control_hz']:.1f} Hz{spread} (x{rec['ratio_vs_paper'] or 0:.1f} paper), plan "
                             f"{rec['plan_ms']:.1f} ms")
+                    rec.update(method=method, backend=backend, compiled=backend == "inductor")
+                    out.append(rec)
     return out
 
 
@@ -252,7 +290,8 @@ def measure_sweep_scaling(data_root, workers: int, *, tries: int = 3, seeds: int
 
 
 def format_table(control: list[dict]) -> str:
-    lines = ["task            method          sampler:K      backend   plan ms  control Hz  paper Hz  x paper"]
+    lines = ["task            method          sampler:K      backend   plan ms  control Hz  paper Hz  x paper  "
+             "episodes (Hz)"]
     for r in control:
         if "error" in r:
             lines.append(f"{r['task']:<15} {r['method']:<15} {r['sampler']}:{r['steps']:<8} error: {r['error']}")
@@ -260,7 +299,9 @@ def format_table(control: list[dict]) -> str:
         lines.append(f"{r['task']:<15} {r['method']:<15} {r['sampler'] + ':' + str(r['steps']):<14} "
                      f"{r.get('backend', 'inductor' if r.get('compiled') else 'eager'):<9} {r['plan_ms']:7.1f}  "
                      f"{r['control_hz']:10.1f}  "
-                     f"{r['paper_hz'] or float('nan'):8.2f}  {r['ratio_vs_paper'] or float('nan'):7.1f}")
+                     f"{r['paper_hz'] or float('nan'):8.2f}  {r['ratio_vs_paper'] or float('nan'):7.1f}"
+                     + (f"  {r['repeats']}: {r['control_hz_min']:.1f}-{r['control_hz_max']:.1f}"
+                        if r.get("repeats", 1) > 1 else ""))
     return "\n".join(lines)
 
 
@@ -276,6 +317,9 @@ def main(argv=None) -> int:
                    help="denoiser inference backends to time (methods.backbone.fast_infer)")
     p.add_argument("--compile", action="store_true", help="also time the torch.compile'd denoiser (= backend inductor)")
     p.add_argument("--episode-steps", type=int, default=64)
+    p.add_argument("--repeats", type=int, default=1,
+                   help="timed episodes per control cell, in interleaved rounds over backends and variants "
+                        "(the record keeps the median and every episode)")
     p.add_argument("--door-horizon", type=int, default=None, help="door plan = replan horizon (paper table: 32)")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--device", default="cpu")
@@ -302,6 +346,8 @@ def main(argv=None) -> int:
     from bench.tasks import UnknownTaskError, get_task
 
     try:
+        if a.repeats < 1:
+            raise ValueError(f"--repeats must be >= 1, got {a.repeats}")
         variants = _variants(a.variants)
         for t in a.tasks:
             get_task(t)
@@ -322,7 +368,7 @@ def main(argv=None) -> int:
     backends = list(dict.fromkeys(a.backends + (["inductor"] if a.compile else [])))
     record["control"] = [] if a.skip_control else measure_control(
         a.methods, a.tasks, variants, episode_steps=a.episode_steps, device=a.device, backends=backends,
-        door_horizon=a.door_horizon, log=log)
+        door_horizon=a.door_horizon, repeats=a.repeats, log=log)
     if a.peers:
         from bench.peers import measure_peers
 

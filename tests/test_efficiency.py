@@ -54,8 +54,27 @@ def test_control_frequency_record():
     assert rec["paper_hz"] == 5.04 and rec["ratio_vs_paper"] == pytest.approx(rec["control_hz"] / 5.04)
 
 
+def test_control_repeats_interleave_and_keep_every_episode():
+    from bench.efficiency import format_table, measure_control
+
+    seen = []
+    recs = measure_control(["dexhanddiff"], ["door_open90"], [("dpmsolver++", 2), ("ddpm", 2)], episode_steps=8,
+                           device="cpu", backends=("eager", "jit"), door_horizon=None, repeats=3, log=seen.append)
+    assert [(r["backend"], r["sampler"]) for r in recs] == [
+        ("eager", "dpmsolver++"), ("eager", "ddpm"), ("jit", "dpmsolver++"), ("jit", "ddpm")]
+    for r in recs:
+        assert r["repeats"] == 3 and len(r["control_hz_all"]) == 3 and len(r["plan_ms_all"]) == 3
+        assert r["control_hz"] == sorted(r["control_hz_all"])[1]
+        assert r["control_hz_min"] <= r["control_hz"] <= r["control_hz_max"]
+        assert r["ratio_vs_paper"] == pytest.approx(r["control_hz"] / 5.04)
+        assert r["env_steps"] == 8 and r["plans"] == 1
+    assert len(seen) == 4 and "episodes" in seen[0]
+    assert "3: " in format_table(recs)
+
+
 @pytest.mark.parametrize("args,expect", [(["--variants", "magic:3"], "bad variant"),
-                                         (["--tasks", "door_nope"], "unknown task")])
+                                         (["--tasks", "door_nope"], "unknown task"),
+                                         (["--repeats", "0"], "--repeats must be >= 1")])
 def test_efficiency_user_errors(args, expect):
     p = subprocess.run([sys.executable, "-m", "bench.efficiency", *args], capture_output=True, text=True,
                        timeout=120, cwd=REPO)
