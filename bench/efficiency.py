@@ -2,33 +2,36 @@
 
     python -m bench.efficiency --json FILE [--methods dexhanddiff ...] [--tasks door_open90 ...]
         [--variants ddpm:20 dpmsolver++:10 ...] [--backends eager jit gemm] [--compile] [--episode-steps 64]
-        [--repeats N]
+        [--repeats N] [--horizons protocol|paper|both]
         [--threads N] [--device cpu|cuda]
         [--peers] [--train] [--guide-cost] [--data-episodes N] [--skip-control]
         [--sweep-scaling DATA_ROOT [--sweep-preset P --sweep-methods M.. --sweep-tasks T.. --sweep-ckpt-dir D]]
 
 Control frequency (the paper's efficiency table): the paper-size model (`paper` preset architecture, K = 20) with
 UNTRAINED weights (timing does not depend on training; normalisers are fitted on short synthetic episodes around
-the env's reset state, as `bench.profile_methods` does), one environment (batch 1), the task's own horizons
-(`bench.evaluate.TASK_HORIZONS`: every task plans 32 and executes 8, as in the result tables; `--door-horizon 32`
-gives the paper's efficiency setting for the door), full guidance (DexHandDiff: composed guide with the dynamics model). One untimed
-warm-up plan, then an episode of `--episode-steps` env steps through `bench.evaluate.run_batch`:
+the env's reset state, as `bench.profile_methods` does), one environment (batch 1), full guidance (DexHandDiff:
+composed guide with the dynamics model). Horizons (`--horizons`): `protocol` plans 32 and executes 8 on every task,
+as the result tables do (`bench.evaluate.TASK_HORIZONS`; `--door-horizon N` sets the door's plan = execute
+horizon); `paper` uses the paper's efficiency-section setting (`PAPER_EFFICIENCY_HORIZONS`: the door executes 32
+per plan, the block plans 8), the one its Hz figures were measured at; `both` adds those rows where they differ.
+One untimed warm-up plan, then an episode of `--episode-steps` env steps through `bench.evaluate.run_batch`:
 `control_hz` = executed actions / wall seconds (planning and env stepping included), `plan_ms` = median plan call.
-Each variant runs once per denoiser backend (`--backends`, `methods.backbone.fast_infer`; `--repeats N`: N episodes
-each, in rounds that visit every backend and variant once, the record giving the median and every episode, since
-a shared machine's speed drifts from minute to minute): `eager` is the plain
-module (the reference), `jit` the default traced graph (bitwise the same plans), `gemm` the named option with wide
-convolutions as time-major matrix products (plans equal to float rounding; `bench.conv_gemm`); `--compile` adds `inductor`
-(torch.compile; compile time reported separately as `warmup_s`).
+Each variant runs once per denoiser backend (`--backends`, `methods.backbone.fast_infer`; `--repeats N`: N
+episodes each, in rounds that visit every backend and variant once, the record giving the median and every
+episode, since a shared machine's speed drifts from minute to minute): `eager` is the plain module (the
+reference), `jit` the default traced graph (bitwise the same plans), `gemm` the named option with wide
+convolutions as time-major matrix products (plans equal to float rounding; `bench.conv_gemm`); `--compile` adds
+`inductor` (torch.compile; compile time reported separately as `warmup_s`).
 
 Peers (`--peers`, `bench.peers`), training throughput (`--train`, `bench.train_speed`), the guidance's share of a
 plan and each term's cost (`--guide-cost`, `bench.guide_cost`), expert-data generation
 (`--data-episodes N`: N door episodes from the DAPG policy on all cores, and the share of a step spent in MuJoCo
 itself: the floor no change outside the simulator can beat) and sweep scaling (`--sweep-scaling`: an
 evaluation-only sweep with 1 worker vs all cores, of smoke models trained first, or with `--sweep-preset cpu` of
-real cells whose models are already trained) are optional sections. The JSON has one record per (task, method, sampler,
-steps, backend) with `control_hz` and `plan_ms`, the sections' records, the paper's numbers and ratios, the machine
-and the versions. Numbers depend on load: the 1-minute load average is recorded before and after.
+real cells whose models are already trained) are optional sections. The JSON has one record per (task, method,
+horizon setting, sampler, steps, denoiser backend, guide backend: `--guide-backends graph eager`) with `control_hz`
+and `plan_ms`, the sections' records, the paper's numbers and ratios, the machine and the versions. Numbers depend
+on load: the 1-minute load average is recorded before and after.
 """
 from __future__ import annotations
 
@@ -47,6 +50,11 @@ from methods.provenance import load1
 PAPER_HZ = {"door": 5.04, "pen": 5.88, "hammer": 5.86, "relocate": 5.78, "block": 6.92}  # RTX 3090
 DEFAULT_TASKS = ("door_open90", "pen_full", "hammer_full", "relocate_full", "block_full")
 DEFAULT_VARIANTS = ("ddpm:20", "dpmsolver++:10", "dpmsolver++:6")
+# The paper's efficiency section times "receding horizon 8 for all tasks except Door (32 instead)" with the
+# inference horizons of its implementation details (door and block plan 8, the others 32). Our result tables plan
+# 32 and execute 8 everywhere (docs/protocol.md section 4), so only the door and the block differ: (plan, execute).
+PAPER_EFFICIENCY_HORIZONS = {"door": (32, 32), "block": (8, 8)}
+HORIZON_SETTINGS = ("protocol", "paper", "both")
 
 
 
@@ -81,7 +89,10 @@ def build_timing_planner(method: str, task, preset, device: str, **overrides):
 
 
 def control_frequency(planner, task, *, sampler: str, steps: int, episode_steps: int, device: str,
-                      door_horizon: int | None = None, seed: int = 0) -> dict:
+                      door_horizon: int | None = None, seed: int = 0, setting: str = "protocol") -> dict:
+    """One timed batch-1 episode. ``setting``: ``"protocol"`` plans and executes as the result tables do (the
+    door's ``door_horizon``, if given, as both); ``"paper"`` as the paper's efficiency section
+    (``PAPER_EFFICIENCY_HORIZONS``)."""
     import numpy as np
     import torch
 
@@ -89,9 +100,13 @@ def control_frequency(planner, task, *, sampler: str, steps: int, episode_steps:
     from bench.problem import env_family
 
     fam = env_family(task)
-    ph = door_horizon if (fam == "door" and door_horizon) else None
+    if setting not in ("protocol", "paper"):
+        raise ValueError(f"horizon setting must be protocol or paper, got {setting!r}")
+    ph = re = door_horizon if (fam == "door" and door_horizon) else None
+    if setting == "paper" and fam in PAPER_EFFICIENCY_HORIZONS:
+        ph, re = PAPER_EFFICIENCY_HORIZONS[fam]
     hz = horizons_for(task, train_horizon=getattr(planner.config, "horizon", None), plan_horizon=ph,
-                      replan_every=ph)
+                      replan_every=re)
     cfg = EvalConfig(tries=1, seeds=1, sampler=sampler, steps=steps, plan_horizon=hz.plan_horizon,
                      replan_every=hz.replan_every, max_episode_steps=episode_steps, device=device, progress=False,
                      timing_episodes=0)
@@ -105,7 +120,8 @@ def control_frequency(planner, task, *, sampler: str, steps: int, episode_steps:
     _call_plan(planner, obs_t, goal_t, obs_t[:, None], cfg, gen)  # warm-up (and compilation), untimed
     warmup_s = time.perf_counter() - t0
     res = run_batch(planner, task, [seed], cfg, generator=gen)
-    return {"task": task.id, "family": fam, "sampler": sampler, "steps": steps, "plan_horizon": hz.plan_horizon,
+    return {"task": task.id, "family": fam, "sampler": sampler, "steps": steps, "horizon_setting": setting,
+            "plan_horizon": hz.plan_horizon,
             "replan_every": hz.replan_every, "env_steps": res.env_steps, "plans": res.plan_calls,
             "wall_s": res.wall_s, "control_hz": res.env_steps / res.wall_s, "plan_ms": statistics.median(res.plan_ms),
             "warmup_s": warmup_s, "paper_hz": PAPER_HZ.get(fam),
@@ -125,54 +141,74 @@ def _merge_repeats(runs: list[dict]) -> dict:
 
 
 def measure_control(methods, tasks, variants, *, episode_steps: int, device: str, backends=("eager", "jit", "gemm"),
-                    door_horizon: int | None, repeats: int = 1, log=print) -> list[dict]:
-    """One record per (task, method, backend, variant). With ``repeats`` > 1 each cell times that many episodes,
-    in rounds that visit every backend and variant once, so a slow minute of a shared machine hits all of them
-    alike; the record gives the medians and every episode's value."""
+                    door_horizon: int | None, repeats: int = 1, horizons: str = "protocol",
+                    guide_backends=(None,), log=print) -> list[dict]:
+    """One record per (task, method, horizon setting, backend, variant). With ``repeats`` > 1 each cell times that
+    many episodes, in rounds that visit every backend and variant once, so a slow minute of a shared machine hits
+    all of them alike; the record gives the medians and every episode's value. ``horizons``: ``"protocol"``,
+    ``"paper"`` (the paper's efficiency-section horizons) or ``"both"`` (the paper's only where they differ).
+    ``guide_backends``: how DexHandDiff evaluates its guide (``methods.guidance.graph``; None: the default), each
+    timed like a denoiser backend."""
     from bench.presets import get_preset
+    from bench.problem import env_family
     from bench.tasks import get_task
 
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
+    if horizons not in HORIZON_SETTINGS:
+        raise ValueError(f"horizons must be one of {', '.join(HORIZON_SETTINGS)}, got {horizons!r}")
     preset = get_preset("paper")
     out = []
     for task_id in tasks:
         task = get_task(task_id)
+        differs = env_family(task) in PAPER_EFFICIENCY_HORIZONS
+        settings = {"protocol": ["protocol"], "paper": ["paper"],
+                    "both": ["protocol", "paper"] if differs else ["protocol"]}[horizons]
+        cells = [(setting, sampler, steps) for setting in settings for sampler, steps in variants]
         for method in methods:
             planners = {}
             for backend in backends:
-                planners[backend] = build_timing_planner(method, task, preset, device)
-                planners[backend].diffusion.set_inference_backend(backend)
+                for guide in guide_backends:
+                    planner = build_timing_planner(method, task, preset, device)
+                    planner.diffusion.set_inference_backend(backend)
+                    if hasattr(planner, "set_guide_backend"):
+                        planner.set_guide_backend(guide)
+                    planners[backend, guide] = planner
             runs: dict[tuple, list[dict]] = {}
             errors: dict[tuple, str] = {}
             for _ in range(repeats):
-                for backend, planner in planners.items():
-                    for sampler, steps in variants:
-                        key = (backend, sampler, steps)
+                for (backend, guide), planner in planners.items():
+                    for setting, sampler, steps in cells:
+                        key = (backend, guide, setting, sampler, steps)
                         if key in errors:
                             continue
                         try:
                             rec = control_frequency(planner, task, sampler=sampler, steps=steps,
                                                     episode_steps=episode_steps, device=device,
-                                                    door_horizon=door_horizon)
+                                                    door_horizon=door_horizon, setting=setting)
                         except Exception as e:  # noqa: BLE001  (one failing cell is recorded, the others go on)
                             errors[key] = f"{type(e).__name__}: {e}"
                             continue
                         runs.setdefault(key, []).append(rec)
-            for backend in backends:
-                for sampler, steps in variants:
-                    key = (backend, sampler, steps)
+            for setting, sampler, steps in cells:
+                for (backend, guide), planner in planners.items():
+                    key = (backend, guide, setting, sampler, steps)
+                    guide_name = getattr(planner, "guide_backend", None)
+                    tag = (f"{task_id} {method} {sampler}:{steps} {backend}"
+                           + (f" guide {guide_name}" if len(guide_backends) > 1 else "")
+                           + (" (paper horizons)" if setting == "paper" else ""))
                     if key in errors:
-                        rec = {"task": task_id, "sampler": sampler, "steps": steps, "error": errors[key]}
-                        log(f"{task_id} {method} {sampler}:{steps} {backend}: {rec['error']}")
+                        rec = {"task": task_id, "sampler": sampler, "steps": steps, "horizon_setting": setting,
+                               "error": errors[key]}
+                        log(f"{tag}: {rec['error']}")
                     else:
                         rec = _merge_repeats(runs[key])
                         spread = (f" (episodes {rec['control_hz_min']:.1f}-{rec['control_hz_max']:.1f})"
                                   if repeats > 1 else "")
-                        log(f"{task_id} {method} {sampler}:{steps} {backend}: "
-                            f"{rec['control_hz']:.1f} Hz{spread} (x{rec['ratio_vs_paper'] or 0:.1f} paper), plan "
-                            f"{rec['plan_ms']:.1f} ms")
-                    rec.update(method=method, backend=backend, compiled=backend == "inductor")
+                        log(f"{tag}: {rec['control_hz']:.1f} Hz{spread} (x{rec['ratio_vs_paper'] or 0:.1f} paper), "
+                            f"plan {rec['plan_ms']:.1f} ms")
+                    rec.update(method=method, backend=backend, guide_backend=guide_name,
+                               compiled=backend == "inductor")
                     out.append(rec)
     return out
 
@@ -290,23 +326,29 @@ def measure_sweep_scaling(data_root, workers: int, *, tries: int = 3, seeds: int
 
 
 def format_table(control: list[dict]) -> str:
-    lines = ["task            method          sampler:K      backend   plan ms  control Hz  paper Hz  x paper  "
-             "episodes (Hz)"]
+    lines = ["task            method          plan/exec  sampler:K      denoiser/guide  plan ms  control Hz  paper Hz  "
+             "x paper  episodes (Hz)"]
     for r in control:
         if "error" in r:
             lines.append(f"{r['task']:<15} {r['method']:<15} {r['sampler']}:{r['steps']:<8} error: {r['error']}")
             continue
-        lines.append(f"{r['task']:<15} {r['method']:<15} {r['sampler'] + ':' + str(r['steps']):<14} "
-                     f"{r.get('backend', 'inductor' if r.get('compiled') else 'eager'):<9} {r['plan_ms']:7.1f}  "
+        horizons = f"{r['plan_horizon']}/{r['replan_every']}" + ("*" if r.get("horizon_setting") == "paper" else "")
+        backends = r.get("backend", "inductor" if r.get("compiled") else "eager") + (
+            f"/{r['guide_backend']}" if r.get("guide_backend") else "")
+        lines.append(f"{r['task']:<15} {r['method']:<15} {horizons:<10} {r['sampler'] + ':' + str(r['steps']):<14} "
+                     f"{backends:<15} {r['plan_ms']:7.1f}  "
                      f"{r['control_hz']:10.1f}  "
                      f"{r['paper_hz'] or float('nan'):8.2f}  {r['ratio_vs_paper'] or float('nan'):7.1f}"
                      + (f"  {r['repeats']}: {r['control_hz_min']:.1f}-{r['control_hz_max']:.1f}"
                         if r.get("repeats", 1) > 1 else ""))
+    if any(r.get("horizon_setting") == "paper" for r in control):
+        lines.append("* the paper's efficiency-section horizons (door executes 32 per plan, block plans 8)")
     return "\n".join(lines)
 
 
 def main(argv=None) -> int:
     from methods.backbone.fast_infer import BACKENDS
+    from methods.guidance.graph import BACKENDS as GUIDE_BACKENDS
 
     p = argparse.ArgumentParser(prog="python -m bench.efficiency", description=__doc__.split("\n\n")[0])
     p.add_argument("--json", default=None, help="write the records here")
@@ -316,11 +358,19 @@ def main(argv=None) -> int:
     p.add_argument("--backends", nargs="+", default=["eager", "jit", "gemm"], choices=list(BACKENDS),
                    help="denoiser inference backends to time (methods.backbone.fast_infer)")
     p.add_argument("--compile", action="store_true", help="also time the torch.compile'd denoiser (= backend inductor)")
+    p.add_argument("--guide-backends", nargs="+", default=[None], choices=list(GUIDE_BACKENDS),
+                   help="how DexHandDiff evaluates its guide (methods.guidance.graph; default: $DEXBENCH_GUIDE or "
+                        "graph)")
     p.add_argument("--episode-steps", type=int, default=64)
     p.add_argument("--repeats", type=int, default=1,
                    help="timed episodes per control cell, in interleaved rounds over backends and variants "
                         "(the record keeps the median and every episode)")
-    p.add_argument("--door-horizon", type=int, default=None, help="door plan = replan horizon (paper table: 32)")
+    p.add_argument("--door-horizon", type=int, default=None,
+                   help="the door's plan = replan horizon in the protocol rows (default: the result tables' 32/8)")
+    p.add_argument("--horizons", default="protocol", choices=HORIZON_SETTINGS,
+                   help="protocol: plan/execute as the result tables (32/8); paper: as the paper's efficiency "
+                        "section (door 32/32, block 8/8, the others 32/8); both: add the paper's rows where they "
+                        "differ")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--device", default="cpu")
     p.add_argument("--peers", action="store_true", help="diffusers ValueGuidedRLPipeline (and lerobot) latency")
@@ -368,7 +418,8 @@ def main(argv=None) -> int:
     backends = list(dict.fromkeys(a.backends + (["inductor"] if a.compile else [])))
     record["control"] = [] if a.skip_control else measure_control(
         a.methods, a.tasks, variants, episode_steps=a.episode_steps, device=a.device, backends=backends,
-        door_horizon=a.door_horizon, repeats=a.repeats, log=log)
+        door_horizon=a.door_horizon, repeats=a.repeats, horizons=a.horizons,
+        guide_backends=list(dict.fromkeys(a.guide_backends)), log=log)
     if a.peers:
         from bench.peers import measure_peers
 

@@ -75,6 +75,10 @@ def _parser() -> argparse.ArgumentParser:
                         "(results/benchmarks/README.md); inductor: torch.compile, float-tolerance "
                         "equal, compiles per shape)")
     p.add_argument("--compile", action="store_true", help="same as --denoiser inductor")
+    p.add_argument("--guide-backend", default=None, choices=["graph", "eager"],
+                   help="how DexHandDiff plans evaluate its composed guide (default $DEXBENCH_GUIDE or graph: its "
+                        "reward and gradient as one captured graph, bitwise the same plans as eager autograd on the "
+                        "CPU and 2-3x faster per guide step; methods/guidance/graph.py)")
     p.add_argument("--unet-layout", default=None, choices=["channels_first", "time_major"],
                    help="how training runs the U-Net (a speed option: same model key). Default "
                         "$DEXBENCH_UNET_LAYOUT or channels_first; time_major: the deep convolutions as matrix "
@@ -294,6 +298,8 @@ def run(a) -> dict:
         guide_info = {"file": str(guide_path), "sha256": hashlib.sha256(guide_path.read_bytes()).hexdigest()}
 
     planner.diffusion.set_inference_backend("inductor" if a.compile else a.denoiser)
+    if hasattr(planner, "set_guide_backend"):
+        planner.set_guide_backend(a.guide_backend)
     cfg = prep.eval_config(tries=a.tries, seeds=a.seeds, sampler=a.sampler, steps=a.steps,
                            plan_horizon=a.plan_horizon, replan_every=a.replan_every,
                            max_episode_steps=a.max_episode_steps, split=a.split, device=a.device)
@@ -324,6 +330,7 @@ def run(a) -> dict:
         "per_try": res.per_try,
         "timing": res.timing,
         "denoiser_backend": planner.diffusion.inference_backend,
+        "guide_backend": getattr(planner, "guide_backend", None),
         "episodes": res.records,
         "git": git_commit(),
         "machine": machine(a.device),

@@ -78,6 +78,8 @@ from methods.common import (
 )
 from methods.dynamics import DynamicsModel, InverseDynamics
 from methods.guidance import ComposedGuide, TrajectoryView, UserGuide, goal_spec, interaction_spec, load_guide_file
+from methods.guidance import graph as guide_graph
+from methods.guidance.graph import GuideGraphs
 from methods.planner import Planner, PlannerConfig
 
 __all__ = ["DexHandDiff", "DexHandDiffConfig", "GUIDES", "VARIANTS"]
@@ -197,6 +199,7 @@ class DexHandDiff(Planner):
         if config.guide_file:
             self.set_guide(config.guide_file)
         self._guide_batch: int | None = None
+        self._guide_graphs = GuideGraphs(name=self.method_id)
 
     # ---- guides -----------------------------------------------------------------------------------------------
     def _build_composed(self) -> ComposedGuide | None:
@@ -334,14 +337,52 @@ class DexHandDiff(Planner):
 
         return fn
 
+    @property
+    def guide_backend(self) -> str:
+        """How plans evaluate the composed guide: ``"graph"`` (default: its reward and gradient as one captured
+        graph, bitwise the same as autograd on the CPU; ``methods.guidance.graph``) or ``"eager"`` (autograd, the
+        reference). ``$DEXBENCH_GUIDE`` sets the default. User guidance files always run eagerly."""
+        return self.__dict__.get("_guide_backend_name") or guide_graph.default_backend()
+
+    def set_guide_backend(self, name: str | None) -> None:
+        self.__dict__["_guide_backend_name"] = guide_graph.check_backend(name)
+
+    def _captured_guide(self, goal: torch.Tensor) -> Callable:
+        """``Guidance.value_and_grad`` of the composed guide: the captured graph once this episode's scaling factors
+        are all measured (until then, and where capture fails, None: the sampler runs it eagerly)."""
+        composed = self.composed
+        modules = (self.dynamics, self.inv_dyn, self.state_normalizer, self.action_normalizer)
+
+        def value_and_grad(x: torch.Tensor, ctx: GuideContext):
+            fixed = composed.fixed_factors(x.shape[0])
+            if fixed is None:
+                return None
+            names = tuple(fixed)
+
+            def evaluate(x, goal, *factors):
+                total, terms, m = composed.evaluate(self._view(x, goal), dict(zip(names, factors)))
+                return (total, *terms.values(), m)
+
+            key = (id(composed), repr(composed.spec), names, guide_graph.tensors_key(modules))
+            out = self._guide_graphs(evaluate, x, (goal, *fixed.values()), key)
+            if out is None:
+                return None
+            composed.last_terms = dict(zip((t.name for t in composed.spec.terms), out[1:-2]))
+            composed.last_mask = out[-2]
+            return out[0], out[-1]
+
+        return value_and_grad
+
     def make_guidance(self, goal: torch.Tensor, user: UserGuide | None = None) -> Guidance | None:
         """The backbone ``Guidance`` for a batch of goals (None when this configuration does not guide)."""
         if user is None and self.composed is None:
             return None
         c = self.config
         alpha = float(self.problem.guidance_scale if c.guidance_scale is None else c.guidance_scale)
+        fast = self._captured_guide(goal) if user is None and self.guide_backend == "graph" else None
         return Guidance(
-            fn=self._guide_fn(goal, user), scale=alpha, target=c.guide_target, n_steps=c.n_guide_steps,
+            fn=self._guide_fn(goal, user), value_and_grad=fast, scale=alpha, target=c.guide_target,
+            n_steps=c.n_guide_steps,
             scale_by_variance=c.scale_by_variance,
             clip_grad_value=None if c.guide_max_step is None else c.guide_max_step / alpha,
             clip_grad_norm=c.guide_clip_grad_norm, stop_grad_timestep=c.stop_grad_timestep,

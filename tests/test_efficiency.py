@@ -60,21 +60,38 @@ def test_control_repeats_interleave_and_keep_every_episode():
     seen = []
     recs = measure_control(["dexhanddiff"], ["door_open90"], [("dpmsolver++", 2), ("ddpm", 2)], episode_steps=8,
                            device="cpu", backends=("eager", "jit"), door_horizon=None, repeats=3, log=seen.append)
-    assert [(r["backend"], r["sampler"]) for r in recs] == [
-        ("eager", "dpmsolver++"), ("eager", "ddpm"), ("jit", "dpmsolver++"), ("jit", "ddpm")]
+    assert [(r["sampler"], r["backend"]) for r in recs] == [
+        ("dpmsolver++", "eager"), ("dpmsolver++", "jit"), ("ddpm", "eager"), ("ddpm", "jit")]
     for r in recs:
         assert r["repeats"] == 3 and len(r["control_hz_all"]) == 3 and len(r["plan_ms_all"]) == 3
         assert r["control_hz"] == sorted(r["control_hz_all"])[1]
         assert r["control_hz_min"] <= r["control_hz"] <= r["control_hz_max"]
         assert r["ratio_vs_paper"] == pytest.approx(r["control_hz"] / 5.04)
-        assert r["env_steps"] == 8 and r["plans"] == 1
+        assert r["env_steps"] == 8 and r["plans"] == 1 and r["horizon_setting"] == "protocol"
+        assert (r["plan_horizon"], r["replan_every"]) == (32, 8)
     assert len(seen) == 4 and "episodes" in seen[0]
     assert "3: " in format_table(recs)
 
 
+def test_paper_horizon_rows_only_where_the_paper_differs():
+    """--horizons both: the door and the block also run at the paper's efficiency-section horizons (door executes
+    32 per plan, block plans 8); the pen plans 32 / executes 8 in both, so it gets one row."""
+    from bench.efficiency import format_table, measure_control
+
+    recs = measure_control(["dexhanddiff"], ["door_open90", "block_full", "pen_full"], [("dpmsolver++", 2)],
+                           episode_steps=32, device="cpu", backends=("jit",), door_horizon=None, horizons="both",
+                           log=lambda m: None)
+    got = {(r["task"], r["horizon_setting"]): (r["plan_horizon"], r["replan_every"], r["plans"]) for r in recs}
+    assert got == {("door_open90", "protocol"): (32, 8, 4), ("door_open90", "paper"): (32, 32, 1),
+                   ("block_full", "protocol"): (32, 8, 4), ("block_full", "paper"): (8, 8, 4),
+                   ("pen_full", "protocol"): (32, 8, 4)}
+    assert "32/32*" in format_table(recs) and "paper's efficiency-section horizons" in format_table(recs)
+
+
 @pytest.mark.parametrize("args,expect", [(["--variants", "magic:3"], "bad variant"),
                                          (["--tasks", "door_nope"], "unknown task"),
-                                         (["--repeats", "0"], "--repeats must be >= 1")])
+                                         (["--repeats", "0"], "--repeats must be >= 1"),
+                                         (["--horizons", "mine"], "invalid choice")])
 def test_efficiency_user_errors(args, expect):
     p = subprocess.run([sys.executable, "-m", "bench.efficiency", *args], capture_output=True, text=True,
                        timeout=120, cwd=REPO)

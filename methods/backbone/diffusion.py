@@ -369,18 +369,22 @@ class GaussianDiffusion(nn.Module):
         b = x.shape[0]
         reward = None
         for _ in range(g.n_steps):
-            with torch.enable_grad():
-                xg = x.detach().requires_grad_(True)
-                if ctx.target == "x_t":
-                    ctx.x_t = xg.detach()
-                elif ctx.target == "x0":
-                    ctx.x0 = xg.detach()
-                reward = g.fn(xg, ctx)
-                if reward.ndim == 0:
-                    reward = reward.expand(b)
-                if reward.shape != (b,):
-                    raise ValueError(f"guide must return a reward of shape ({b},), got {tuple(reward.shape)}")
-                (grad,) = torch.autograd.grad(reward.sum(), xg, allow_unused=True)
+            if ctx.target == "x_t":
+                ctx.x_t = x.detach()
+            elif ctx.target == "x0":
+                ctx.x0 = x.detach()
+            fast = g.value_and_grad(x, ctx) if g.value_and_grad is not None else None
+            if fast is not None:
+                reward, grad = fast
+            else:
+                with torch.enable_grad():
+                    xg = x.detach().requires_grad_(True)
+                    reward = g.fn(xg, ctx)
+                    if reward.ndim == 0:
+                        reward = reward.expand(b)
+                    if reward.shape != (b,):
+                        raise ValueError(f"guide must return a reward of shape ({b},), got {tuple(reward.shape)}")
+                    (grad,) = torch.autograd.grad(reward.sum(), xg, allow_unused=True)
             if grad is None:
                 grad = torch.zeros_like(x)
             if g.grad_mask is not None:

@@ -112,6 +112,9 @@ class Guidance:
     grad_mask: torch.Tensor | None = None  # bool/0-1, broadcastable to (B, H, D): entries the guide may move
     # per batch item, L2 over the trajectory, of the whole step (after scale and variance): the direction is kept
     max_step_norm: float | None = None
+    # a faster route to ``(reward, d reward.sum() / dx)`` of the same ``fn`` (e.g. a captured graph,
+    # methods.guidance.graph); it returns None where ``fn`` and autograd should be used instead
+    value_and_grad: Callable[[torch.Tensor, GuideContext], tuple[torch.Tensor, torch.Tensor] | None] | None = None
 
     def __post_init__(self):
         if self.target not in GUIDE_TARGETS:

@@ -156,16 +156,35 @@ class ComposedGuide:
             return have
         return torch.where(unset, torch.ones_like(have), have)
 
-    def __call__(self, view: TrajectoryView) -> torch.Tensor:
+    def fixed_factors(self, batch: int) -> dict[str, torch.Tensor] | None:
+        """This episode's scaling factors once every term's is set for a batch of ``batch`` items (``{}`` without
+        adaptive scaling): with them ``evaluate`` is a pure function of the view. None while some are unmeasured."""
+        if not self.spec.adaptive:
+            return {}
+        out = {}
+        for term in self.spec.terms:
+            f = self.scaling_factors.get(term.name)
+            if f is None or term.name not in self._fixed or tuple(f.shape) != (batch,):
+                return None
+            out[term.name] = f
+        return out
+
+    def evaluate(self, view: TrajectoryView, factors: dict[str, torch.Tensor] | None = None):
+        """``(reward (B,), {term: reward}, phase mask)``. ``factors``: the scaling factors to use; None measures
+        this episode's on first use (``_factor``), which updates the guide's state."""
         m = self.mask(view)
         total = view.zeros()
         terms = {}
         for term in self.spec.terms:
             r = term.reward(view)
-            c = self._factor(term.name, r)
+            c = self._factor(term.name, r) if factors is None else factors.get(term.name, 1.0)
             gate = 1.0 if not self.spec.phased or term.phase == "always" else (m if term.phase == "contact" else 1 - m)
             total = total + gate * term.weight * c * r
-            terms[term.name] = r.detach()
-        self.last_terms = terms
+            terms[term.name] = r
+        return total, terms, m
+
+    def __call__(self, view: TrajectoryView) -> torch.Tensor:
+        total, terms, m = self.evaluate(view)
+        self.last_terms = {k: v.detach() for k, v in terms.items()}
         self.last_mask = m.detach()
         return total
