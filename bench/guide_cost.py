@@ -6,6 +6,8 @@ weights, batch 1, K steps, the task's plan horizon) with the full composed guide
 takes; then one guide evaluation as the sampler does it (the composed reward and its autograd gradient w.r.t. the
 plan, on a random normalised plan) and each term alone (its reward and gradient, through the same unnormalising
 view). Per-step figures times K give the guidance's share of a plan without the sampler's clipping and bookkeeping.
+The composed guide's step is also timed as the captured graph plans use by default (`guide_step_ms_graph`,
+`methods.guidance.graph`); the plan timings use the planner's default guide backend (`guide_backend`).
 """
 from __future__ import annotations
 
@@ -70,12 +72,18 @@ def measure_guide_cost(task_ids, *, steps: int = 20, plan_reps: int = 10, guide_
         per_step = _median_ms(_reward_and_grad(composed, x, goal_t, planner), guide_reps, dev)
         terms = {t.name: _median_ms(_reward_and_grad(t.reward, x, goal_t, planner), guide_reps, dev)
                  for t in composed.spec.terms}
+        captured = planner._captured_guide(goal_t)  # the scaling factors are measured by now: the graph runs
+        graph_step = (_median_ms(lambda: captured(x, None), guide_reps, dev)
+                      if captured(x, None) is not None else None)
         rec = {"task": task_id, "plan_horizon": h, "steps": steps, "backend": planner.diffusion.inference_backend,
                "threads": torch.get_num_threads(), "guided_plan_ms": guided,
                "unguided_plan_ms": unguided, "guide_share": 1.0 - unguided / guided,
-               "guide_step_ms": per_step, "guide_steps_ms": per_step * steps, "term_step_ms": terms}
+               "guide_step_ms": per_step, "guide_steps_ms": per_step * steps, "term_step_ms": terms,
+               "guide_backend": planner.guide_backend, "guide_step_ms_graph": graph_step}
         share = 100 * rec["guide_share"]
         log(f"{task_id}: guided plan {guided:.1f} ms, unguided {unguided:.1f} ms (guidance {share:.0f} %); "
-            f"one guide step {per_step:.2f} ms: " + ", ".join(f"{k} {v:.2f}" for k, v in terms.items()))
+            f"one guide step {per_step:.2f} ms eager ("
+            + ", ".join(f"{k} {v:.2f}" for k, v in terms.items())
+            + (f"), {graph_step:.2f} ms as a captured graph" if graph_step is not None else "), not captured"))
         out.append(rec)
     return out

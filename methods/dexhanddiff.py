@@ -79,7 +79,6 @@ from methods.common import (
 from methods.dynamics import DynamicsModel, InverseDynamics
 from methods.guidance import ComposedGuide, TrajectoryView, UserGuide, goal_spec, interaction_spec, load_guide_file
 from methods.guidance import graph as guide_graph
-from methods.guidance.graph import GuideGraphs
 from methods.planner import Planner, PlannerConfig
 
 __all__ = ["DexHandDiff", "DexHandDiffConfig", "GUIDES", "VARIANTS"]
@@ -199,7 +198,6 @@ class DexHandDiff(Planner):
         if config.guide_file:
             self.set_guide(config.guide_file)
         self._guide_batch: int | None = None
-        self._guide_graphs = GuideGraphs(name=self.method_id)
 
     # ---- guides -----------------------------------------------------------------------------------------------
     def _build_composed(self) -> ComposedGuide | None:
@@ -337,16 +335,6 @@ class DexHandDiff(Planner):
 
         return fn
 
-    @property
-    def guide_backend(self) -> str:
-        """How plans evaluate the composed guide: ``"graph"`` (default: its reward and gradient as one captured
-        graph, bitwise the same as autograd on the CPU; ``methods.guidance.graph``) or ``"eager"`` (autograd, the
-        reference). ``$DEXBENCH_GUIDE`` sets the default. User guidance files always run eagerly."""
-        return self.__dict__.get("_guide_backend_name") or guide_graph.default_backend()
-
-    def set_guide_backend(self, name: str | None) -> None:
-        self.__dict__["_guide_backend_name"] = guide_graph.check_backend(name)
-
     def _captured_guide(self, goal: torch.Tensor) -> Callable:
         """``Guidance.value_and_grad`` of the composed guide: the captured graph once this episode's scaling factors
         are all measured (until then, and where capture fails, None: the sampler runs it eagerly)."""
@@ -364,7 +352,7 @@ class DexHandDiff(Planner):
                 return (total, *terms.values(), m)
 
             key = (id(composed), repr(composed.spec), names, guide_graph.tensors_key(modules))
-            out = self._guide_graphs(evaluate, x, (goal, *fixed.values()), key)
+            out = self.guide_graphs(evaluate, x, (goal, *fixed.values()), key)
             if out is None:
                 return None
             composed.last_terms = dict(zip((t.name for t in composed.spec.terms), out[1:-2]))

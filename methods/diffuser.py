@@ -29,6 +29,7 @@ import torch
 from methods.backbone import Guidance, GuideContext
 from methods.backbone.hooks import GUIDE_TARGETS
 from methods.base import Plan, PlanningProblem
+from methods.guidance import graph as guide_graph
 from methods.common import (
     StateDiffusionConfig,
     StateDiffusionPlanner,
@@ -94,9 +95,15 @@ class Diffuser(StateDiffusionPlanner):
         def reward(x: torch.Tensor, ctx: GuideContext) -> torch.Tensor:
             return problem.goal_energy(norm.unnormalize(x), goal)
 
+        def value_and_grad(x: torch.Tensor, ctx: GuideContext):  # the same reward as a captured graph
+            out = self.guide_graphs(lambda x, goal: (problem.goal_energy(norm.unnormalize(x), goal),), x, (goal,),
+                                    ("goal_energy", guide_graph.tensors_key((norm,))))
+            return None if out is None else (out[0], out[-1])
+
         c = self.config
         return Guidance(
-            fn=reward, scale=self.alpha if scale is None else float(scale), target=c.guide_target,
+            fn=reward, value_and_grad=value_and_grad if self.guide_backend == "graph" else None,
+            scale=self.alpha if scale is None else float(scale), target=c.guide_target,
             n_steps=c.n_guide_steps, scale_by_variance=c.scale_by_variance, clip_grad_norm=c.guide_clip_grad_norm,
             stop_grad_timestep=c.stop_grad_timestep,
         )

@@ -100,6 +100,31 @@ class Planner(nn.Module):
         return result
 
     # ---- inference ------------------------------------------------------------------------------------------
+    @property
+    def guide_backend(self) -> str:
+        """How plans evaluate the planner's own reward guidance: ``"graph"`` (default: reward and gradient as one
+        captured graph, bitwise the same as autograd on the CPU; ``methods.guidance.graph``) or ``"eager"``
+        (autograd, the reference). ``$DEXBENCH_GUIDE`` sets the default. User guidance files always run eagerly;
+        planners without reward guidance ignore it."""
+        from methods.guidance import graph as guide_graph
+
+        return self.__dict__.get("_guide_backend_name") or guide_graph.default_backend()
+
+    def set_guide_backend(self, name: str | None) -> None:
+        from methods.guidance import graph as guide_graph
+
+        self.__dict__["_guide_backend_name"] = guide_graph.check_backend(name)
+
+    @property
+    def guide_graphs(self):
+        """This planner's captured guide graphs (a plain attribute: not in the state dict, not copied)."""
+        graphs = self.__dict__.get("_guide_graphs")
+        if graphs is None:
+            from methods.guidance.graph import GuideGraphs
+
+            graphs = self.__dict__["_guide_graphs"] = GuideGraphs(name=self.method_id)
+        return graphs
+
     def plan(
         self,
         obs: torch.Tensor,

@@ -123,6 +123,7 @@ def test_guide_cost_times_the_guided_and_unguided_plan_and_every_term():
     assert all(v > 0 for v in rec["term_step_ms"].values())
     assert rec["guided_plan_ms"] > 0 and rec["unguided_plan_ms"] > 0 and rec["guide_share"] < 1
     assert rec["guide_steps_ms"] == pytest.approx(2 * rec["guide_step_ms"])
+    assert rec["guide_backend"] == "graph" and rec["guide_step_ms_graph"] > 0
 
 
 def test_timing_planner_takes_config_overrides():
