@@ -41,6 +41,26 @@ def default_backend() -> str:
     return name
 
 
+class GraphCache(dict):
+    """Compiled graphs by input signature: at most ``max_graphs`` (the oldest is dropped first), plus the
+    signatures that could not be compiled (they run eagerly; the warning is given once)."""
+
+    def __init__(self, max_graphs: int = 16):
+        super().__init__()
+        self.max_graphs = int(max_graphs)
+        self.failed: set = set()
+
+    def add(self, key, graph):
+        if len(self) >= self.max_graphs:
+            self.pop(next(iter(self)))
+        self[key] = graph
+        return graph
+
+    def refuse(self, key, message: str, stacklevel: int = 2) -> None:
+        warnings.warn(message, RuntimeWarning, stacklevel=stacklevel + 1)
+        self.failed.add(key)
+
+
 class _Signature(nn.Module):
     """Fixes which optional inputs are passed, so one trace has a fixed positional signature."""
 
@@ -67,14 +87,13 @@ class TracedDenoiser:
         self.model = model
         self.rewrite = rewrite  # module -> module applied to the traced copy (None: trace the module itself)
         self.name = name
-        self.max_graphs = int(max_graphs)
-        self._graphs: dict = {}
-        self._failed: set = set()
+        self._graphs = GraphCache(max_graphs)
         self._weights_key = None
         self._tensors: list[torch.Tensor] | None = None  # the module's parameters and buffers, listed once
 
     def __getstate__(self):  # copies and pickles carry the module, not its compiled graphs
-        return {**self.__dict__, "_graphs": {}, "_failed": set(), "_weights_key": None, "_tensors": None}
+        return {**self.__dict__, "_graphs": GraphCache(self._graphs.max_graphs), "_weights_key": None,
+                "_tensors": None}
 
     def _weights(self) -> tuple:
         if self._tensors is None:
@@ -96,7 +115,7 @@ class TracedDenoiser:
             self._weights_key = weights
         key = (_meta(x), _meta(t), _meta(cond), _meta(cond_mask))
         args = (x, t) + tuple(v for v in (cond, cond_mask) if v is not None)
-        if key in self._failed:
+        if key in self._graphs.failed:
             return self.model(x, t, cond=cond, cond_mask=cond_mask) if cond is not None else self.model(x, t)
         graph = self._graphs.get(key)
         if graph is None:
@@ -114,14 +133,10 @@ class TracedDenoiser:
                                          check_trace=False)
                 graph = torch.jit.freeze(traced)
         except Exception as e:  # noqa: BLE001 - any module the tracer cannot handle runs eagerly
-            warnings.warn(f"denoiser backend {self.name!r}: tracing {type(self.model).__name__} failed ({e}); "
-                          "running it eagerly", RuntimeWarning, stacklevel=3)
-            self._failed.add(key)
+            self._graphs.refuse(key, f"denoiser backend {self.name!r}: tracing {type(self.model).__name__} failed "
+                                     f"({e}); running it eagerly", stacklevel=3)
             return None
-        if len(self._graphs) >= self.max_graphs:
-            self._graphs.pop(next(iter(self._graphs)))
-        self._graphs[key] = graph
-        return graph
+        return self._graphs.add(key, graph)
 
 
 def make_backend(name: str, model: nn.Module):
@@ -139,4 +154,5 @@ def make_backend(name: str, model: nn.Module):
     return torch.compile(model, dynamic=False, options={"freezing": True})
 
 
-__all__ = ["BACKENDS", "BITWISE_BACKENDS", "ENV_VAR", "TracedDenoiser", "default_backend", "make_backend"]
+__all__ = ["BACKENDS", "BITWISE_BACKENDS", "ENV_VAR", "GraphCache", "TracedDenoiser", "default_backend",
+           "make_backend"]

@@ -34,6 +34,8 @@ from collections.abc import Callable, Iterable
 
 import torch
 
+from methods.backbone.fast_infer import GraphCache
+
 BACKENDS = ("graph", "eager")
 ENV_VAR = "DEXBENCH_GUIDE"  # overrides the default guide backend ("graph") for every planner built in this process
 
@@ -108,12 +110,10 @@ class GuideGraphs:
 
     def __init__(self, name: str = "guide", max_graphs: int = 16):
         self.name = name
-        self.max_graphs = int(max_graphs)
-        self._graphs: dict = {}
-        self._failed: set = set()
+        self._graphs = GraphCache(max_graphs)
 
     def __getstate__(self):  # copies and pickles carry no graphs
-        return {**self.__dict__, "_graphs": {}, "_failed": set()}
+        return {**self.__dict__, "_graphs": GraphCache(self._graphs.max_graphs)}
 
     def __len__(self) -> int:
         return len(self._graphs)
@@ -124,7 +124,7 @@ class GuideGraphs:
         if x.device.type != "cpu":
             return None
         key = (_meta(x), tuple(_meta(a) for a in args), state_key)
-        if key in self._failed:
+        if key in self._graphs.failed:
             return None
         graph = self._graphs.get(key)
         if graph is None:
@@ -143,15 +143,11 @@ class GuideGraphs:
             if len(got) != len(want) or not all(torch.equal(a, b) for a, b in zip(got, want)):
                 raise RuntimeError("the captured graph does not reproduce the eager reward and gradient bit for bit")
         except Exception as e:  # noqa: BLE001 - any guide the capture cannot handle runs eagerly
-            warnings.warn(f"guide backend 'graph' ({self.name}): capturing the guide failed "
-                          f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); running it eagerly",
-                          RuntimeWarning, stacklevel=4)
-            self._failed.add(key)
+            first_line = str(e).splitlines()[0] if str(e) else ""
+            self._graphs.refuse(key, f"guide backend 'graph' ({self.name}): capturing the guide failed "
+                                     f"({type(e).__name__}: {first_line}); running it eagerly", stacklevel=4)
             return None
-        if len(self._graphs) >= self.max_graphs:
-            self._graphs.pop(next(iter(self._graphs)))
-        self._graphs[key] = graph
-        return graph
+        return self._graphs.add(key, graph)
 
 
 __all__ = ["BACKENDS", "ENV_VAR", "GuideGraphs", "capture", "check_backend", "default_backend",
