@@ -339,7 +339,10 @@ class DexHandDiff(Planner):
         """``Guidance.value_and_grad`` of the composed guide: the captured graph once this episode's scaling factors
         are all measured (until then, and where capture fails, None: the sampler runs it eagerly)."""
         composed = self.composed
-        modules = (self.dynamics, self.inv_dyn, self.state_normalizer, self.action_normalizer)
+        # the tensors the graph holds as constants, listed once per plan (a parameter replaced by a new tensor object
+        # mid-plan would not be seen; load_state_dict and optimiser steps update in place and are)
+        tensors = guide_graph.module_tensors((self.dynamics, self.inv_dyn, self.state_normalizer,
+                                              self.action_normalizer))
 
         def value_and_grad(x: torch.Tensor, ctx: GuideContext):
             fixed = composed.fixed_factors(x.shape[0])
@@ -351,7 +354,7 @@ class DexHandDiff(Planner):
                 total, terms, m = composed.evaluate(self._view(x, goal), dict(zip(names, factors)))
                 return (total, *terms.values(), m)
 
-            key = (id(composed), repr(composed.spec), names, guide_graph.tensors_key(modules))
+            key = (id(composed), repr(composed.spec), names, guide_graph.tensors_key(tensors))
             out = self.guide_graphs(evaluate, x, (goal, *fixed.values()), key)
             if out is None:
                 return None

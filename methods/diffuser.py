@@ -95,9 +95,11 @@ class Diffuser(StateDiffusionPlanner):
         def reward(x: torch.Tensor, ctx: GuideContext) -> torch.Tensor:
             return problem.goal_energy(norm.unnormalize(x), goal)
 
+        tensors = guide_graph.module_tensors((norm,))
+
         def value_and_grad(x: torch.Tensor, ctx: GuideContext):  # the same reward as a captured graph
             out = self.guide_graphs(lambda x, goal: (problem.goal_energy(norm.unnormalize(x), goal),), x, (goal,),
-                                    ("goal_energy", guide_graph.tensors_key((norm,))))
+                                    ("goal_energy", guide_graph.tensors_key(tensors)))
             return None if out is None else (out[0], out[-1])
 
         c = self.config

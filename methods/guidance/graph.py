@@ -54,10 +54,14 @@ def check_backend(name: str | None) -> str:
     return name
 
 
-def tensors_key(modules: Iterable[torch.nn.Module | None]) -> tuple:
-    """Changes whenever a parameter or buffer of ``modules`` is updated in place, replaced or moved."""
-    ts = [t for m in modules if m is not None for t in (*m.parameters(), *m.buffers())]
-    return len(ts), sum(t._version for t in ts), tuple(t.data_ptr() for t in ts)
+def module_tensors(modules: Iterable[torch.nn.Module | None]) -> list[torch.Tensor]:
+    """The parameters and buffers of ``modules`` (None entries skipped), for ``tensors_key``."""
+    return [t for m in modules if m is not None for t in (*m.parameters(), *m.buffers())]
+
+
+def tensors_key(tensors: list[torch.Tensor]) -> tuple:
+    """Changes whenever one of ``tensors`` is updated in place, or replaced or moved (new storage)."""
+    return len(tensors), sum(t._version for t in tensors), tuple(t.data_ptr() for t in tensors)
 
 
 def _eval_batch_norm_backward(grad_out, inp, weight, running_mean, running_var, save_mean, save_invstd, train, eps,
@@ -151,4 +155,4 @@ class GuideGraphs:
 
 
 __all__ = ["BACKENDS", "ENV_VAR", "GuideGraphs", "capture", "check_backend", "default_backend",
-           "eager_value_and_grad", "tensors_key"]
+           "eager_value_and_grad", "module_tensors", "tensors_key"]
