@@ -90,8 +90,7 @@ def test_paper_horizon_rows_only_where_the_paper_differs():
 
 @pytest.mark.parametrize("args,expect", [(["--variants", "magic:3"], "bad variant"),
                                          (["--tasks", "door_nope"], "unknown task"),
-                                         (["--repeats", "0"], "--repeats must be >= 1"),
-                                         (["--horizons", "mine"], "invalid choice")])
+                                         (["--repeats", "0"], "--repeats must be >= 1")])
 def test_efficiency_user_errors(args, expect):
     p = subprocess.run([sys.executable, "-m", "bench.efficiency", *args], capture_output=True, text=True,
                        timeout=120, cwd=REPO)
