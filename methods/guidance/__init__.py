@@ -1,6 +1,7 @@
 """DexHandDiff's guidance: energy terms on the planned trajectory, their dual-phase composition, and checked
-user / LLM guidance files. See ``terms`` (the energies), ``compose`` (sum of experts, phase mask, adaptive scales)
-and ``user`` (the guidance-file checker and loader)."""
+user / LLM guidance files. See ``terms`` (the energies), ``compose`` (sum of experts, phase mask, adaptive scales),
+``user`` (the guidance-file checker and loader) and ``graph`` (a guide's reward and gradient as one captured graph,
+how plans evaluate the built-in guides by default)."""
 from methods.guidance.compose import ComposedGuide, GuideSpec, goal_spec, interaction_spec, phase_mask
 from methods.guidance.terms import (
     AlignTerm,
