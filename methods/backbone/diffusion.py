@@ -34,9 +34,8 @@ and inpainting is applied once to the initial noise, so inpainted entries hold e
 Classifier guidance (``Guidance``): ``fn(x, ctx) -> reward`` of shape ``(batch,)`` (to be *maximised*; an energy is a
 negative reward). Its gradient w.r.t. the trajectory it is given (x0 by default) is taken with autograd (or comes,
 with the reward, from the guide's ``value_and_grad`` where it offers one: a captured graph of the same function,
-``methods.guidance.graph``), entries that
-are inpainted or outside ``grad_mask`` are zeroed, the gradient is optionally clipped (element-wise by value, then per
-batch item by L2 norm), optionally multiplied by the step's posterior variance (``scale_by_variance``, the ``Sigma`` in
+``methods.guidance.graph``). Entries that are inpainted or outside ``grad_mask`` are zeroed, the gradient is
+optionally clipped (element-wise by value, then per batch item by L2 norm), optionally multiplied by the step's posterior variance (``scale_by_variance``, the ``Sigma`` in
 ``mu + alpha * Sigma * g`` of the paper's Eq. 5; at the last step, where it is zero, the variance of training step
 1 is used, like Diffuser's clipped log variance), and added ``scale`` times, ``n_steps`` times per diffusion step. The
 guide sees the x0 prediction in *normalised* space: a planner whose energies live in physical units wraps it with
