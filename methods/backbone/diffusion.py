@@ -35,9 +35,10 @@ Classifier guidance (``Guidance``): ``fn(x, ctx) -> reward`` of shape ``(batch,)
 negative reward). Its gradient w.r.t. the trajectory it is given (x0 by default) is taken with autograd (or comes,
 with the reward, from the guide's ``value_and_grad`` where it offers one: a captured graph of the same function,
 ``methods.guidance.graph``). Entries that are inpainted or outside ``grad_mask`` are zeroed, the gradient is
-optionally clipped (element-wise by value, then per batch item by L2 norm), optionally multiplied by the step's posterior variance (``scale_by_variance``, the ``Sigma`` in
-``mu + alpha * Sigma * g`` of the paper's Eq. 5; at the last step, where it is zero, the variance of training step
-1 is used, like Diffuser's clipped log variance), and added ``scale`` times, ``n_steps`` times per diffusion step. The
+optionally clipped (element-wise by value, then per batch item by L2 norm), optionally multiplied by the step's
+posterior variance (``scale_by_variance``, the ``Sigma`` in ``mu + alpha * Sigma * g`` of the paper's Eq. 5; at the
+last step, where it is zero, the variance of training step 1 is used, like Diffuser's clipped log variance), and
+added ``scale`` times, ``n_steps`` times per diffusion step. The
 guide sees the x0 prediction in *normalised* space: a planner whose energies live in physical units wraps it with
 ``normalizer.unnormalize`` (differentiable). ``ctx`` is a ``GuideContext`` (step index, number of steps, timestep,
 x_t, predicted x0) so a guide can switch phases (DexHandDiff's pre/post-contact energies). No gradient flows through
