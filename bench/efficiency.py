@@ -2,7 +2,7 @@
 
     python -m bench.efficiency --json FILE [--methods dexhanddiff ...] [--tasks door_open90 ...]
         [--variants ddpm:20 dpmsolver++:10 ...] [--backends eager jit gemm] [--compile] [--episode-steps 64]
-        [--repeats N] [--horizons protocol|paper|both]
+        [--repeats N] [--horizons protocol|paper|both] [--guide-backends graph eager]
         [--threads N] [--device cpu|cuda]
         [--peers] [--train] [--guide-cost] [--data-episodes N] [--skip-control]
         [--sweep-scaling DATA_ROOT [--sweep-preset P --sweep-methods M.. --sweep-tasks T.. --sweep-ckpt-dir D]]
