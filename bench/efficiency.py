@@ -172,8 +172,7 @@ def measure_control(methods, tasks, variants, *, episode_steps: int, device: str
                 for guide in guide_backends:
                     planner = build_timing_planner(method, task, preset, device)
                     planner.diffusion.set_inference_backend(backend)
-                    if hasattr(planner, "set_guide_backend"):
-                        planner.set_guide_backend(guide)
+                    planner.set_guide_backend(guide)
                     planners[backend, guide] = planner
             runs: dict[tuple, list[dict]] = {}
             errors: dict[tuple, str] = {}
@@ -194,7 +193,7 @@ def measure_control(methods, tasks, variants, *, episode_steps: int, device: str
             for setting, sampler, steps in cells:
                 for (backend, guide), planner in planners.items():
                     key = (backend, guide, setting, sampler, steps)
-                    guide_name = getattr(planner, "guide_backend", None)
+                    guide_name = planner.guide_backend
                     tag = (f"{task_id} {method} {sampler}:{steps} {backend}"
                            + (f" guide {guide_name}" if len(guide_backends) > 1 else "")
                            + (" (paper horizons)" if setting == "paper" else ""))

@@ -298,8 +298,7 @@ def run(a) -> dict:
         guide_info = {"file": str(guide_path), "sha256": hashlib.sha256(guide_path.read_bytes()).hexdigest()}
 
     planner.diffusion.set_inference_backend("inductor" if a.compile else a.denoiser)
-    if hasattr(planner, "set_guide_backend"):
-        planner.set_guide_backend(a.guide_backend)
+    planner.set_guide_backend(a.guide_backend)
     cfg = prep.eval_config(tries=a.tries, seeds=a.seeds, sampler=a.sampler, steps=a.steps,
                            plan_horizon=a.plan_horizon, replan_every=a.replan_every,
                            max_episode_steps=a.max_episode_steps, split=a.split, device=a.device)
@@ -330,7 +329,7 @@ def run(a) -> dict:
         "per_try": res.per_try,
         "timing": res.timing,
         "denoiser_backend": planner.diffusion.inference_backend,
-        "guide_backend": getattr(planner, "guide_backend", None),
+        "guide_backend": planner.guide_backend,
         "episodes": res.records,
         "git": git_commit(),
         "machine": machine(a.device),

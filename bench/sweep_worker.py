@@ -129,7 +129,7 @@ def eval_job(job: dict) -> list[str]:
             "wall_s": {"setup": setup_s, "cell": time.perf_counter() - t1},
             "concurrent_workers": job.get("workers", 1),
             "denoiser_backend": prep.planner.diffusion.inference_backend,
-            "guide_backend": getattr(prep.planner, "guide_backend", None),
+            "guide_backend": prep.planner.guide_backend,
             "git": git_commit(), "machine": machine(job.get("device", "cpu")), "versions": versions(),
         }
         store.put(cell["key"], to_jsonable(record))

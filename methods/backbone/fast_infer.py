@@ -76,8 +76,15 @@ class _Signature(nn.Module):
         return self.model(x, t)
 
 
-def _meta(v: torch.Tensor | None):
+def tensor_meta(v: torch.Tensor | None):
+    """What a traced graph is specialised on: shape, dtype and device (None stays None)."""
     return None if v is None else (tuple(v.shape), v.dtype, v.device.type, v.device.index)
+
+
+def tensors_key(tensors: list[torch.Tensor]) -> tuple:
+    """Changes whenever one of ``tensors`` is updated in place, or replaced or moved (new storage): a frozen graph
+    holding their values is then stale."""
+    return len(tensors), sum(t._version for t in tensors), tuple(t.data_ptr() for t in tensors)
 
 
 class TracedDenoiser:
@@ -98,8 +105,7 @@ class TracedDenoiser:
     def _weights(self) -> tuple:
         if self._tensors is None:
             self._tensors = list(self.model.parameters()) + list(self.model.buffers())
-        ts = self._tensors
-        return (len(ts), sum(t._version for t in ts), tuple(t.data_ptr() for t in ts))
+        return tensors_key(self._tensors)
 
     def __call__(self, x: torch.Tensor, t, cond: torch.Tensor | None = None,
                  cond_mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -113,7 +119,7 @@ class TracedDenoiser:
         if weights != self._weights_key:  # new weights: every frozen graph is stale
             self._graphs.clear()
             self._weights_key = weights
-        key = (_meta(x), _meta(t), _meta(cond), _meta(cond_mask))
+        key = (tensor_meta(x), tensor_meta(t), tensor_meta(cond), tensor_meta(cond_mask))
         args = (x, t) + tuple(v for v in (cond, cond_mask) if v is not None)
         if key in self._graphs.failed:
             return self.model(x, t, cond=cond, cond_mask=cond_mask) if cond is not None else self.model(x, t)
@@ -155,4 +161,4 @@ def make_backend(name: str, model: nn.Module):
 
 
 __all__ = ["BACKENDS", "BITWISE_BACKENDS", "ENV_VAR", "GraphCache", "TracedDenoiser", "default_backend",
-           "make_backend"]
+           "make_backend", "tensor_meta", "tensors_key"]

@@ -34,7 +34,7 @@ from collections.abc import Callable, Iterable
 
 import torch
 
-from methods.backbone.fast_infer import GraphCache
+from methods.backbone.fast_infer import GraphCache, tensor_meta, tensors_key
 
 BACKENDS = ("graph", "eager")
 ENV_VAR = "DEXBENCH_GUIDE"  # overrides the default guide backend ("graph") for every planner built in this process
@@ -58,10 +58,6 @@ def module_tensors(modules: Iterable[torch.nn.Module | None]) -> list[torch.Tens
     """The parameters and buffers of ``modules`` (None entries skipped), for ``tensors_key``."""
     return [t for m in modules if m is not None for t in (*m.parameters(), *m.buffers())]
 
-
-def tensors_key(tensors: list[torch.Tensor]) -> tuple:
-    """Changes whenever one of ``tensors`` is updated in place, or replaced or moved (new storage)."""
-    return len(tensors), sum(t._version for t in tensors), tuple(t.data_ptr() for t in tensors)
 
 
 def _eval_batch_norm_backward(grad_out, inp, weight, running_mean, running_var, save_mean, save_invstd, train, eps,
@@ -105,10 +101,6 @@ def capture(fn: Callable, x: torch.Tensor, args: tuple):
             return torch.jit.freeze(torch.jit.trace(gm, (x, *args), check_trace=False).eval())
 
 
-def _meta(t: torch.Tensor) -> tuple:
-    return tuple(t.shape), t.dtype, t.device.type, t.device.index
-
-
 class GuideGraphs:
     """Captured graphs of guide functions, one per (input signature, caller's state key)."""
 
@@ -127,7 +119,7 @@ class GuideGraphs:
         caller should run eagerly (a CUDA input, or a function that cannot be captured bit for bit)."""
         if x.device.type != "cpu":
             return None
-        key = (_meta(x), tuple(_meta(a) for a in args), state_key)
+        key = (tensor_meta(x), tuple(tensor_meta(a) for a in args), state_key)
         if key in self._graphs.failed:
             return None
         graph = self._graphs.get(key)
