@@ -1,7 +1,7 @@
 """The denoiser's inference backends: the default traced graph gives the eager module's outputs bit for bit, follows
 weight changes, stays out of checkpoints and copies, and bad backend names are refused; the named "gemm" backend
-(convolutions as time-major matrix products) gives them to float rounding, and its size rule picks the wide, short
-layers."""
+(the U-Net run time-major, convolutions as matrix products) gives them to float rounding, and its size rule for
+other denoisers picks the wide, short layers; a sampling loop checks the weights once."""
 from __future__ import annotations
 
 import copy
@@ -186,6 +186,80 @@ def test_gemm_backend_matches_eager_and_follows_weights(gemm_everywhere):
         "the products' shapes are constants of the per-shape trace, not recorded shape arithmetic"
     net.load_state_dict(_unet(cond_dim=5, seed=1).state_dict())
     torch.testing.assert_close(fast(x, t), net(x, t), rtol=1e-5, atol=1e-5)
+
+
+@torch.no_grad()
+def test_time_major_convs_equal_the_convolutions_in_float64():
+    torch.manual_seed(0)
+    layers = [torch.nn.Conv1d(5, 7, 5, padding=2), torch.nn.Conv1d(6, 4, 3, stride=2, padding=1),
+              torch.nn.Conv1d(8, 3, 1), torch.nn.Conv1d(3, 5, 5, stride=2, padding=2), torch.nn.Conv1d(4, 4, 4),
+              torch.nn.Conv1d(4, 2, 3, bias=False), torch.nn.ConvTranspose1d(4, 5, 4, stride=2, padding=1),
+              torch.nn.ConvTranspose1d(3, 3, 3, stride=1, padding=1, bias=False)]
+    checked = 0
+    for layer in layers:
+        layer = layer.double()
+        fast = gemm_conv.TimeMajorConv(layer)
+        for b in (1, 3):
+            for length in (1, 2, 3, 4, 7, 8, 16):
+                x = torch.randn(b, layer.in_channels, length, dtype=torch.float64)
+                try:
+                    ref = layer(x)
+                except RuntimeError:  # too short for this kernel: nothing to compare
+                    continue
+                out = fast(x.transpose(1, 2).contiguous())  # time-major in, time-major out
+                torch.testing.assert_close(out.transpose(1, 2), ref, rtol=1e-10, atol=1e-12)
+                checked += 1
+    assert checked > 90
+    for bad in (torch.nn.Conv1d(4, 4, 3, groups=2), torch.nn.Conv1d(4, 4, 3, dilation=2),
+                torch.nn.Conv1d(4, 4, 3, padding="same"), torch.nn.Conv1d(4, 4, 3, padding_mode="circular", padding=1)):
+        with pytest.raises(ValueError, match="groups=1"):
+            gemm_conv.TimeMajorConv(bad)
+
+
+@torch.no_grad()
+def test_gemm_unet_is_the_network_with_conditioning():
+    net = _unet(cond_dim=5)  # (float32 only: the time embedding is computed in float32)
+    fast = gemm_conv.GemmUnet(net)
+    for b, h in [(1, 4), (1, 8), (3, 16)]:
+        x, t = torch.randn(b, h, 12), torch.arange(b) * 97
+        cond = torch.randn(b, 5)
+        mask = torch.tensor([i % 2 == 0 for i in range(b)])
+        for kwargs in ({}, {"cond": cond}, {"cond": cond, "cond_mask": mask}):
+            torch.testing.assert_close(fast(x, t, **kwargs), net(x, t, **kwargs), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="horizon 6"):
+        fast(torch.randn(1, 6, 12), torch.zeros(1, dtype=torch.long))
+
+
+def test_gemm_backend_runs_the_unet_time_major_and_other_denoisers_layer_by_layer():
+    class OwnUnet(TemporalUnet):  # a user's subclass may change the forward: only its layers are rewritten
+        pass
+
+    assert type(gemm_conv.gemm_rewrite(_unet())) is gemm_conv.GemmUnet
+    own = gemm_conv.gemm_rewrite(OwnUnet(12, dim=16, dim_mults=(1, 2, 4)))
+    assert type(own) is OwnUnet and any(type(m) is gemm_conv.GemmConv1d for m in own.modules())
+
+
+@torch.no_grad()
+def test_a_sampling_loop_checks_the_weights_once(monkeypatch):
+    from methods.backbone.diffusion import DiffusionConfig, GaussianDiffusion
+
+    net = _unet()
+    diffusion = GaussianDiffusion(net, DiffusionConfig(num_train_timesteps=20)).eval()
+    diffusion.set_inference_backend("jit")
+    fast = diffusion._fast_model
+    calls = []
+    weights = TracedDenoiser._weights
+    monkeypatch.setattr(TracedDenoiser, "_weights", lambda self: calls.append(1) or weights(self))
+    first = diffusion.sample(2, 8, num_inference_steps=5, generator=torch.Generator().manual_seed(0)).trajectory
+    assert len(calls) == 1, "one check on entering the loop, none per step"
+    net.load_state_dict(_unet(seed=1).state_dict())  # between loops: the next loop sees the new weights
+    second = diffusion.sample(2, 8, num_inference_steps=5, generator=torch.Generator().manual_seed(0)).trajectory
+    diffusion.set_inference_backend("eager")
+    eager = diffusion.sample(2, 8, num_inference_steps=5, generator=torch.Generator().manual_seed(0)).trajectory
+    assert torch.equal(second, eager) and not torch.equal(first, second)
+    assert fast._fixed == 0
+    fast(torch.randn(1, 8, 12), 3)
+    assert len(calls) == 3, "outside a loop every call checks"
 
 
 @pytest.mark.parametrize("method,task_id", [("dexhanddiff", "door_open30"), ("diffusion_policy", "pen_full")])

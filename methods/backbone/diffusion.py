@@ -56,6 +56,7 @@ works for a CUDA model: noise is drawn on the CPU and moved, so plans match acro
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -65,7 +66,7 @@ from diffusers import DDIMScheduler, DDPMScheduler, DPMSolverMultistepScheduler
 from diffusers.utils.torch_utils import randn_tensor
 from torch import nn
 
-from methods.backbone.fast_infer import default_backend, make_backend
+from methods.backbone.fast_infer import TracedDenoiser, default_backend, make_backend
 from methods.backbone.hooks import Guidance, GuideContext, Inpaint, InpaintSpec, make_inpaint
 
 __all__ = [
@@ -460,42 +461,44 @@ class GaussianDiffusion(nn.Module):
         if sampler == "ddim":
             step_kwargs["eta"] = eta
 
-        for i, t in enumerate(timesteps):
-            t_int = int(t)
-            t_batch = torch.full((batch_size,), t_int, device=device, dtype=torch.long)
-            guided = guide is not None and t_int >= guide.stop_grad_timestep
-            var = self._posterior_variance(timesteps, i, dtype) if guided and guide.scale_by_variance else 1.0
-            if guided and guide.target == "x_t":
-                ctx = GuideContext(i, n, t_int, x.detach(), None, "x_t")
-                x, r = self._guide(guide, x, ctx, inp, var)
-                guide_values.append(r)
-            out = self.network(x, t_batch, cond, cond_mask, cfg_weight)
-            x0 = self.to_x0(out, x, t_batch)
-            if clip:
-                x0 = x0.clamp(-lim, lim)
-            if inp is not None:
-                x0 = inp.apply(x0)
-            if guided and guide.target == "x0":
-                ctx = GuideContext(i, n, t_int, x.detach(), x0.detach(), "x0")
-                x0, r = self._guide(guide, x0, ctx, inp, var)
-                guide_values.append(r)
+        denoiser = self._denoiser()  # a traced backend checks its weights once for the loop, not every step
+        with denoiser.fixed_weights() if isinstance(denoiser, TracedDenoiser) else contextlib.nullcontext():
+            for i, t in enumerate(timesteps):
+                t_int = int(t)
+                t_batch = torch.full((batch_size,), t_int, device=device, dtype=torch.long)
+                guided = guide is not None and t_int >= guide.stop_grad_timestep
+                var = self._posterior_variance(timesteps, i, dtype) if guided and guide.scale_by_variance else 1.0
+                if guided and guide.target == "x_t":
+                    ctx = GuideContext(i, n, t_int, x.detach(), None, "x_t")
+                    x, r = self._guide(guide, x, ctx, inp, var)
+                    guide_values.append(r)
+                out = self.network(x, t_batch, cond, cond_mask, cfg_weight)
+                x0 = self.to_x0(out, x, t_batch)
                 if clip:
                     x0 = x0.clamp(-lim, lim)
                 if inp is not None:
                     x0 = inp.apply(x0)
-            prev = sched.step(x0, t_int, x, **step_kwargs).prev_sample
-            if guided and guide.target == "mean":  # Eq. 5: x_{t-1} = mu + step(mu) + sigma z = prev + step(mu)
-                mu = self._posterior_mean(sched, sampler, x0, x, t_int, prev, eta)
-                ctx = GuideContext(i, n, t_int, x.detach(), x0.detach(), "mean")
-                mu_guided, r = self._guide(guide, mu, ctx, inp, var)
-                prev = prev + (mu_guided - mu)
-                guide_values.append(r)
-            x = prev
-            if inp is not None:
-                x = inp.apply(x)
-            if return_trace:
-                trace.append(x)
-                x0_trace.append(x0)
+                if guided and guide.target == "x0":
+                    ctx = GuideContext(i, n, t_int, x.detach(), x0.detach(), "x0")
+                    x0, r = self._guide(guide, x0, ctx, inp, var)
+                    guide_values.append(r)
+                    if clip:
+                        x0 = x0.clamp(-lim, lim)
+                    if inp is not None:
+                        x0 = inp.apply(x0)
+                prev = sched.step(x0, t_int, x, **step_kwargs).prev_sample
+                if guided and guide.target == "mean":  # Eq. 5: x_{t-1} = mu + step(mu) + sigma z = prev + step(mu)
+                    mu = self._posterior_mean(sched, sampler, x0, x, t_int, prev, eta)
+                    ctx = GuideContext(i, n, t_int, x.detach(), x0.detach(), "mean")
+                    mu_guided, r = self._guide(guide, mu, ctx, inp, var)
+                    prev = prev + (mu_guided - mu)
+                    guide_values.append(r)
+                x = prev
+                if inp is not None:
+                    x = inp.apply(x)
+                if return_trace:
+                    trace.append(x)
+                    x0_trace.append(x0)
 
         return SampleOutput(
             trajectory=x,

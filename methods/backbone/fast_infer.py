@@ -9,12 +9,14 @@ through ~100 Python module calls, and at horizon 8 the Python side costs about a
   without the Python dispatch, so its outputs equal eager's bit for bit on the CPU (tests/test_fast_infer.py checks
   this for every sampler); it is 1.5-1.8x faster per forward on this CPU. Frozen graphs hold copies of the weights,
   so the cache is keyed by every parameter's storage and version counter: an optimiser step, `load_state_dict`,
-  an EMA swap or `.to()` retraces instead of running stale weights. A module that cannot be traced falls back to
-  eager with one warning.
-* ``"gemm"``     -- the ``"jit"`` graph of a copy whose wide, short convolutions run as one time-major matrix product
-  each (`methods.backbone.gemm_conv`: the product MKL does fast on these CPUs, taps that only read zero padding
-  left out). A different summation order, so plans match eager to float rounding (~1e-6), not bit for bit: a named
-  option, not the default.
+  an EMA swap or `.to()` retraces instead of running stale weights (checked once per sampling loop, inside
+  `TracedDenoiser.fixed_weights`, else on every call). A module that cannot be traced falls back to eager with one
+  warning.
+* ``"gemm"``     -- the ``"jit"`` graph of the U-Net run time-major, every convolution one matrix product of its
+  input windows and its pre-transposed weight (`methods.backbone.gemm_conv.GemmUnet`: the product MKL does fast on
+  these CPUs, taps that only read zero padding left out, no activation transposed); other denoisers get their
+  wide, short convolutions rewritten alone. A different summation order, so plans match eager to float rounding
+  (~1e-6), not bit for bit: a named option, not the default.
 * ``"inductor"`` -- `torch.compile` with weight freezing (fused C++ kernels; minutes of compilation per shape,
   float-tolerance equal, not bitwise).
 
@@ -23,8 +25,10 @@ graph); nothing here enters the state dict.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import warnings
+from collections.abc import Iterator
 
 import torch
 from torch import nn
@@ -97,15 +101,34 @@ class TracedDenoiser:
         self._graphs = GraphCache(max_graphs)
         self._weights_key = None
         self._tensors: list[torch.Tensor] | None = None  # the module's parameters and buffers, listed once
+        self._fixed = 0  # depth of `fixed_weights` blocks
 
     def __getstate__(self):  # copies and pickles carry the module, not its compiled graphs
         return {**self.__dict__, "_graphs": GraphCache(self._graphs.max_graphs), "_weights_key": None,
-                "_tensors": None}
+                "_tensors": None, "_fixed": 0}
 
     def _weights(self) -> tuple:
         if self._tensors is None:
             self._tensors = list(self.model.parameters()) + list(self.model.buffers())
         return tensors_key(self._tensors)
+
+    def _check_weights(self) -> None:
+        weights = self._weights()
+        if weights != self._weights_key:  # new weights: every frozen graph is stale
+            self._graphs.clear()
+            self._weights_key = weights
+
+    @contextlib.contextmanager
+    def fixed_weights(self) -> Iterator[None]:
+        """Inside the block the weights are checked once, on entry, instead of on every call: the check reads every
+        parameter's version and storage, about 0.15-0.2 ms a call for the paper's U-Net once a forward has pushed
+        them out of the cache. For a sampling loop, which does not change the weights."""
+        self._check_weights()
+        self._fixed += 1
+        try:
+            yield
+        finally:
+            self._fixed -= 1
 
     def __call__(self, x: torch.Tensor, t, cond: torch.Tensor | None = None,
                  cond_mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -115,10 +138,8 @@ class TracedDenoiser:
             t = t.expand(x.shape[0])
         if cond_mask is not None and not isinstance(cond_mask, torch.Tensor):
             cond_mask = torch.as_tensor(cond_mask, device=x.device)
-        weights = self._weights()
-        if weights != self._weights_key:  # new weights: every frozen graph is stale
-            self._graphs.clear()
-            self._weights_key = weights
+        if not self._fixed:
+            self._check_weights()
         key = (tensor_meta(x), tensor_meta(t), tensor_meta(cond), tensor_meta(cond_mask))
         args = (x, t) + tuple(v for v in (cond, cond_mask) if v is not None)
         if key in self._graphs.failed:
@@ -154,9 +175,9 @@ def make_backend(name: str, model: nn.Module):
     if name == "jit":
         return TracedDenoiser(model)
     if name == "gemm":
-        from methods.backbone.gemm_conv import gemm_copy
+        from methods.backbone.gemm_conv import gemm_rewrite
 
-        return TracedDenoiser(model, rewrite=gemm_copy, name="gemm")
+        return TracedDenoiser(model, rewrite=gemm_rewrite, name="gemm")
     return torch.compile(model, dynamic=False, options={"freezing": True})
 
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import torch
 import torch.nn.functional as F
@@ -205,44 +205,56 @@ def native_conv(layer: nn.Module, h: torch.Tensor) -> torch.Tensor:
     return _from_channels_last(y)
 
 
-def _conv_block(block: ConvBlock, h: torch.Tensor) -> torch.Tensor:
+Conv = Callable[[nn.Module, torch.Tensor], torch.Tensor]
+Act = Callable[[torch.Tensor], torch.Tensor]
+
+
+def _conv_block(block: ConvBlock, h: torch.Tensor, conv: Conv, act: Act) -> torch.Tensor:
     y = conv(block.conv, h)
     norm = block.norm
     y = _from_channels_last(F.group_norm(_as_channels_last(y), norm.num_groups, norm.weight, norm.bias, norm.eps))
-    return mish(y)
+    return act(y)
 
 
-def _residual_block(block: ResidualTemporalBlock, h: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
-    y = _conv_block(block.block1, h)
+def _residual_block(block: ResidualTemporalBlock, h: torch.Tensor, emb: torch.Tensor, conv: Conv,
+                    act: Act) -> torch.Tensor:
+    y = _conv_block(block.block1, h, conv, act)
     e = block.embed(emb)[:, None, :]
     if block.film:
         scale, shift = e.chunk(2, dim=2)
         y = y * (1 + scale) + shift
     else:
         y = y + e
-    y = _conv_block(block.block2, y)
+    y = _conv_block(block.block2, y, conv, act)
     return y + conv(block.residual, h)
 
 
-def forward(net: TemporalUnet, x: torch.Tensor, timesteps, cond=None, cond_mask=None) -> torch.Tensor:
-    """``net(x, timesteps, cond, cond_mask)`` computed time-major (see the module docstring)."""
+def forward(net: TemporalUnet, x: torch.Tensor, timesteps, cond=None, cond_mask=None, *, conv: Conv = conv,
+            act: Act = mish) -> torch.Tensor:
+    """``net(x, timesteps, cond, cond_mask)`` computed time-major (see the module docstring). ``conv(layer, h)``
+    and ``act`` may be replaced: the ``gemm`` inference backend (``methods.backbone.gemm_conv.GemmUnet``) walks
+    the same network with its own convolutions and the native Mish."""
     if x.ndim != 3 or x.shape[-1] != net.transition_dim:
         raise ValueError(f"expected x of shape (batch, horizon, {net.transition_dim}), got {tuple(x.shape)}")
     b, horizon, _ = x.shape
     net.check_horizon(horizon)
     emb = net.embed(timesteps, b, x.device, cond, cond_mask)
+
+    def block(res, h):
+        return _residual_block(res, h, emb, conv, act)
+
     h = x
     skips = []
     for res1, res2, down in net.downs:
-        h = _residual_block(res2, _residual_block(res1, h, emb), emb)
+        h = block(res2, block(res1, h))
         skips.append(h)
         h = conv(down, h)
-    h = _residual_block(net.mid2, _residual_block(net.mid1, h, emb), emb)
+    h = block(net.mid2, block(net.mid1, h))
     for res1, res2, up in net.ups:
         h = torch.cat([h, skips.pop()], dim=2)
-        h = conv(up, _residual_block(res2, _residual_block(res1, h, emb), emb))
+        h = conv(up, block(res2, block(res1, h)))
     head_block, head_conv = net.head
-    return conv(head_conv, _conv_block(head_block, h))
+    return conv(head_conv, _conv_block(head_block, h, conv, act))
 
 
 @contextlib.contextmanager
