@@ -12,6 +12,8 @@ what the rule (``MIN_WEIGHT``, ``MIN_WEIGHT_ONE_ROW``, ``MAX_ROWS``, ``MAX_ROWS_
 
 Network: one denoiser forward at batch ``--batch`` under each backend, the backends in alternation round by
 round (``--net-rounds``; median and quartiles, milliseconds), with the largest absolute difference from eager.
+``gemm`` runs the U-Net time-major (``GemmUnet``); ``gemm_layers`` is the channels-first rewrite of single layers
+under the size rule (``gemm_copy``), which the backend uses for any other denoiser.
 This machine's speed drifts by up to 2x over minutes, so only figures from one run compare.
 """
 from __future__ import annotations
@@ -130,15 +132,17 @@ def measure_layers(net, horizon: int, batch: int, rounds: int) -> list[dict]:
 def measure_network(net, horizon: int, batch: int, rounds: int) -> dict:
     import torch
 
-    from methods.backbone.fast_infer import make_backend
+    from methods.backbone.fast_infer import TracedDenoiser, make_backend
+    from methods.backbone.gemm_conv import gemm_copy
 
     x = torch.randn(batch, horizon, net.transition_dim)
     t = torch.full((batch,), 10, dtype=torch.long)
     fns, outs = {}, {}
+    models = {name: make_backend(name, net) or net for name in ("eager", "jit", "gemm")}
+    models["gemm_layers"] = TracedDenoiser(net, rewrite=gemm_copy, name="gemm_layers")  # any other denoiser's path
     with torch.no_grad():
         ref = net(x, t)
-        for name in ("eager", "jit", "gemm"):
-            model = make_backend(name, net) or net
+        for name, model in models.items():
             outs[name] = model(x, t)
             fns[name] = lambda model=model: model(x, t)
         times = _alternate(fns, rounds)
@@ -147,6 +151,7 @@ def measure_network(net, horizon: int, batch: int, rounds: int) -> dict:
         rec[name] = {**_quartiles(times[name], 1e3), "max_abs_diff_vs_eager": float((outs[name] - ref).abs().max())}
     rec["gemm_speedup_vs_jit"] = rec["jit"]["median"] / rec["gemm"]["median"]
     rec["gemm_speedup_vs_eager"] = rec["eager"]["median"] / rec["gemm"]["median"]
+    rec["gemm_speedup_vs_gemm_layers"] = rec["gemm_layers"]["median"] / rec["gemm"]["median"]
     return rec
 
 
@@ -181,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
         n = nets[-1]
         print(f"H={h} batch {a.batch}: eager {n['eager']['median']:.2f} ms, jit {n['jit']['median']:.2f}, "
               f"gemm {n['gemm']['median']:.2f} (x{n['gemm_speedup_vs_jit']:.2f} vs jit; max |diff| vs eager "
-              f"{n['gemm']['max_abs_diff_vs_eager']:.1e})")
+              f"{n['gemm']['max_abs_diff_vs_eager']:.1e}), gemm_layers {n['gemm_layers']['median']:.2f}")
     for r in layers:
         print(f"H={r['horizon']} {r['module']:<18} {r['kind']:<15} {r['c_in']:>3}->{r['c_out']:<3} k{r['kernel']} "
               f"s{r['stride']} rows {r['rows']:>3}: native {r['native_us']:7.1f} us, gemm {r['gemm_us']:7.1f} "

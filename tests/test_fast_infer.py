@@ -280,3 +280,16 @@ def test_gemm_plans_match_eager_to_float_rounding(method, task_id, gemm_everywhe
         if ref.states is not None:
             torch.testing.assert_close(fast.states, ref.states, rtol=1e-3, atol=1e-3)
     assert planner.diffusion.inference_backend == "gemm"
+
+
+def test_conv_gemm_benchmark_writes_the_network_record(tmp_path):
+    from bench import conv_gemm
+
+    out = tmp_path / "conv_gemm.json"
+    assert conv_gemm.main(["--json", str(out), "--horizons", "8", "--net-rounds", "1", "--skip-layers"]) == 0
+    import json
+
+    (net,) = json.loads(out.read_text())["network"]
+    assert {"eager", "jit", "gemm", "gemm_layers"} <= set(net) and net["horizon"] == 8
+    assert net["jit"]["max_abs_diff_vs_eager"] == 0.0, "jit is bitwise"
+    assert 0 < net["gemm"]["max_abs_diff_vs_eager"] < 1e-4 and net["gemm_layers"]["max_abs_diff_vs_eager"] < 1e-4

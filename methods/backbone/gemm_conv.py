@@ -8,15 +8,22 @@ convolution here unfolds its input time-major, ``(batch * L_out, C_in * k)``, an
 once, pre-transposed, as ``(C_in * k, C_out)``. A transposed convolution is the adjoint: one product to
 ``(batch * L_in, C_out * k)``, then ``fold`` adds the overlapping taps (col2im).
 
-The rewrite costs a few extra small ops (pad, unfold, copy, transpose). At batch 1 it only pays for wide layers
+For the harness's own ``TemporalUnet`` the backend goes further (``GemmUnet``): the whole network runs time-major,
+``(batch, L, C)``, the layout its input and output already have, so every convolution is one product whose result
+is already the next layer's input (``TimeMajorConv``), GroupNorm reads the same memory as a channels-last view, and no
+activation is transposed. Then every layer gains, the narrow ones too, and no size rule is needed. Any other
+denoiser gets the channels-first rewrite below (``gemm_copy``), layer by layer.
+
+That rewrite costs a few extra small ops (pad, unfold, copy, transpose). At batch 1 it only pays for wide layers
 with few rows (``batch * L_out``; ``batch * L_in`` for a transposed conv): a call uses it when the product reads
 at least ``MIN_WEIGHT`` weight entries and has 2 to ``MAX_ROWS`` rows, or has one row and skips padding-only taps
 of at least ``MIN_WEIGHT_ONE_ROW`` entries. At batch > 1 PyTorch runs the convolution through oneDNN instead,
 whose fixed cost is higher, and the product pays for every layer up to ``MAX_ROWS_BATCHED`` rows. These are the
-cases where the layer-by-layer measurements favour it; every other call runs the layer's own convolution. The choice depends only on shapes, so
-it is the same on every run. The arithmetic is the same convolution summed in another order: outputs match
-``nn.Conv1d`` to float rounding (about 1e-6 relative), not bit for bit (tests/test_fast_infer.py checks layers,
-networks and plans).
+cases where the layer-by-layer measurements favour it; every other call runs the layer's own convolution. The
+choice depends only on shapes, so it is the same on every run.
+
+Either way the arithmetic is the same convolution summed in another order: outputs match ``nn.Conv1d`` to float
+rounding (about 1e-6 relative), not bit for bit (tests/test_fast_infer.py checks layers, networks and plans).
 """
 from __future__ import annotations
 

@@ -1,0 +1,65 @@
+"""In-process A/B of the gemm backend's two U-Net paths on whole guided plans: the time-major GemmUnet (``gemm``,
+now the backend for TemporalUnet) against the channels-first layer rewrite it replaced (``gemm_layers``,
+``gemm_copy``), with ``jit`` as the reference, episodes alternating round by round in one process (this VM's speed
+drifts too much between processes to compare runs).
+
+    python results/benchmarks/gemm_unet_ab/ab.py [--rounds 5] [--json results/benchmarks/gemm_unet_ab/ab.json]
+"""
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
+
+import torch  # noqa: E402
+
+from bench.efficiency import build_timing_planner, control_frequency  # noqa: E402
+from bench.presets import get_preset  # noqa: E402
+from bench.profile_methods import git_info  # noqa: E402
+from bench.tasks import get_task  # noqa: E402
+from methods.backbone.fast_infer import TracedDenoiser  # noqa: E402
+from methods.backbone.gemm_conv import gemm_copy  # noqa: E402
+
+p = argparse.ArgumentParser()
+p.add_argument("--rounds", type=int, default=5)
+p.add_argument("--json", default="results/benchmarks/gemm_unet_ab/ab.json")
+a = p.parse_args()
+torch.set_num_threads(1)
+cells = [(t, "protocol") for t in ("door_open90", "pen_full", "hammer_full", "relocate_full", "block_full")]
+cells.append(("block_full", "paper"))
+t0 = time.perf_counter()
+out = []
+for task_id, setting in cells:
+    task = get_task(task_id)
+    planners = {}
+    for name in ("jit", "gemm", "gemm_layers"):
+        planner = build_timing_planner("dexhanddiff", task, get_preset("paper"), "cpu")
+        planner.diffusion.set_inference_backend("gemm" if name == "gemm_layers" else name)
+        if name == "gemm_layers":
+            planner.diffusion.__dict__["_fast_model"] = TracedDenoiser(planner.diffusion.model, rewrite=gemm_copy,
+                                                                       name="gemm_layers")
+        planners[name] = planner
+    runs = {k: [] for k in planners}
+    for _ in range(a.rounds):
+        for name, planner in planners.items():
+            runs[name].append(control_frequency(planner, task, sampler="ddpm", steps=20, episode_steps=64,
+                                                device="cpu", setting=setting))
+    rec = {"task": task_id, "setting": setting, "plan_horizon": runs["jit"][0]["plan_horizon"],
+           "replan_every": runs["jit"][0]["replan_every"]}
+    for name, rs in runs.items():
+        rec[name] = {"plan_ms": statistics.median(r["plan_ms"] for r in rs), "plan_ms_all": [r["plan_ms"] for r in rs],
+                     "control_hz": statistics.median(r["control_hz"] for r in rs),
+                     "control_hz_all": [r["control_hz"] for r in rs]}
+    rec["gemm_over_gemm_layers_plan_ms"] = rec["gemm"]["plan_ms"] / rec["gemm_layers"]["plan_ms"]
+    print(f"{task_id} {setting}: plan ms jit {rec['jit']['plan_ms']:.1f}, gemm_layers {rec['gemm_layers']['plan_ms']:.1f}"
+          f", gemm {rec['gemm']['plan_ms']:.1f} (x{rec['gemm_over_gemm_layers_plan_ms']:.3f}); Hz "
+          f"{rec['jit']['control_hz']:.1f} / {rec['gemm_layers']['control_hz']:.1f} / {rec['gemm']['control_hz']:.1f}",
+          flush=True)
+    out.append(rec)
+Path(a.json).write_text(json.dumps({
+    "command_line": "python " + " ".join(sys.argv), "git": git_info(), "threads": 1, "rounds": a.rounds,
+    "method": "dexhanddiff (untrained, paper size, full guidance, graph guide)", "sampler": "ddpm:20",
+    "wall_s": time.perf_counter() - t0, "cells": out}, indent=1))
