@@ -1,0 +1,51 @@
+"""In-process A/B on the trained 3000-step DexHandDiff -disc. door model (unguided, goal inpainted): batch-1
+plans of 64-step door_open90 episodes (K = 20, plan 32 / execute 8) with the jit denoiser, the time-major gemm
+U-Net and the channels-first gemm layer rewrite, alternating round by round. Needs the cpu preset's checkpoint and
+the door dataset (``make data-door-full``; the checkpoint trains on first use of ``bench.run`` with that model).
+
+    python results/benchmarks/gemm_unet_ab/trained_ab.py [--rounds 4] [--json FILE]
+"""
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
+
+import torch  # noqa: E402
+
+from bench.cell import prepare  # noqa: E402
+from bench.efficiency import control_frequency  # noqa: E402
+from bench.profile_methods import git_info  # noqa: E402
+from methods.backbone.fast_infer import TracedDenoiser  # noqa: E402
+from methods.backbone.gemm_conv import gemm_copy  # noqa: E402
+
+p = argparse.ArgumentParser()
+p.add_argument("--rounds", type=int, default=4)
+p.add_argument("--data-root", default=str(Path.home() / ".minari" / "datasets"))
+p.add_argument("--ckpt-dir", default=str(Path.home() / ".cache" / "dexbench" / "checkpoints"))
+p.add_argument("--json", default="results/benchmarks/gemm_unet_ab/trained_ab.json")
+a = p.parse_args()
+torch.set_num_threads(1)
+t0 = time.perf_counter()
+prep = prepare("dexhanddiff_disc", "door_open90", "cpu", data_source="auto", data_root=a.data_root, max_episodes=None,
+               ckpt_dir=a.ckpt_dir, device="cpu", max_episode_steps=None, train=False, log=lambda m: None,
+               planner_overrides=None, lazy_data=True)
+prep.ensure_trained("cpu", False, lambda m: None)
+planner, task = prep.planner.eval(), prep.task
+diffusion = planner.diffusion
+diffusion.set_inference_backend("gemm")
+backends = {"jit": TracedDenoiser(diffusion.model), "gemm": diffusion._fast_model,
+            "gemm_layers": TracedDenoiser(diffusion.model, rewrite=gemm_copy, name="gemm_layers")}
+runs = {k: [] for k in backends}
+for _ in range(a.rounds):
+    for name, backend in backends.items():
+        diffusion.__dict__["_fast_model"] = backend
+        runs[name].append(control_frequency(planner, task, sampler="ddpm", steps=20, episode_steps=64, device="cpu"))
+out = {name: {"plan_ms_all": [r["plan_ms"] for r in rs], "control_hz_all": [r["control_hz"] for r in rs]}
+       for name, rs in runs.items()}
+print({name: [round(v, 1) for v in rec["plan_ms_all"]] for name, rec in out.items()})
+Path(a.json).write_text(json.dumps({"command_line": "python " + " ".join(sys.argv), "git": git_info(), "threads": 1,
+                                    "model": "dexhanddiff_disc, cpu preset (3000 steps), door_open90",
+                                    "wall_s": time.perf_counter() - t0, "backends": out}, indent=1))
