@@ -169,7 +169,10 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv_list = list(sys.argv[1:] if argv is None else argv)
-    a = _parser().parse_args(argv_list)
+    p = _parser()
+    a = p.parse_args(argv_list)
+    if a.net_rounds < 2 or a.rounds < 2:
+        p.error("--rounds and --net-rounds must be at least 2 (the record gives quartiles)")
     import torch
 
     from methods.backbone import gemm_conv as gc

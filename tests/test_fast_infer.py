@@ -123,13 +123,18 @@ def gemm_everywhere(monkeypatch):
     monkeypatch.setattr(gemm_conv, "MAX_ROWS_BATCHED", 1 << 30)
 
 
+def _conv_layers():
+    """Convolutions of every kind the rewrites handle: kernels 1-5, strides 1-2, with and without bias, transposed."""
+    torch.manual_seed(0)
+    return [torch.nn.Conv1d(5, 7, 5, padding=2), torch.nn.Conv1d(6, 4, 3, stride=2, padding=1),
+            torch.nn.Conv1d(8, 3, 1), torch.nn.Conv1d(3, 5, 5, stride=2, padding=2), torch.nn.Conv1d(4, 4, 4),
+            torch.nn.Conv1d(4, 2, 3, bias=False), torch.nn.ConvTranspose1d(4, 5, 4, stride=2, padding=1),
+            torch.nn.ConvTranspose1d(3, 3, 3, stride=1, padding=1, bias=False)]
+
+
 @torch.no_grad()
 def test_gemm_layers_equal_the_convolutions(gemm_everywhere):
-    torch.manual_seed(0)
-    layers = [torch.nn.Conv1d(5, 7, 5, padding=2), torch.nn.Conv1d(6, 4, 3, stride=2, padding=1),
-              torch.nn.Conv1d(8, 3, 1), torch.nn.Conv1d(3, 5, 5, stride=2, padding=2), torch.nn.Conv1d(4, 4, 4),
-              torch.nn.Conv1d(4, 2, 3, bias=False), torch.nn.ConvTranspose1d(4, 5, 4, stride=2, padding=1),
-              torch.nn.ConvTranspose1d(3, 3, 3, stride=1, padding=1, bias=False)]
+    layers = _conv_layers()
     checked = 0
     for layer in layers:
         fast = gemm_conv.gemm_copy(torch.nn.Sequential(layer))[0]
@@ -190,11 +195,7 @@ def test_gemm_backend_matches_eager_and_follows_weights(gemm_everywhere):
 
 @torch.no_grad()
 def test_time_major_convs_equal_the_convolutions_in_float64():
-    torch.manual_seed(0)
-    layers = [torch.nn.Conv1d(5, 7, 5, padding=2), torch.nn.Conv1d(6, 4, 3, stride=2, padding=1),
-              torch.nn.Conv1d(8, 3, 1), torch.nn.Conv1d(3, 5, 5, stride=2, padding=2), torch.nn.Conv1d(4, 4, 4),
-              torch.nn.Conv1d(4, 2, 3, bias=False), torch.nn.ConvTranspose1d(4, 5, 4, stride=2, padding=1),
-              torch.nn.ConvTranspose1d(3, 3, 3, stride=1, padding=1, bias=False)]
+    layers = _conv_layers()
     checked = 0
     for layer in layers:
         layer = layer.double()
@@ -286,7 +287,9 @@ def test_conv_gemm_benchmark_writes_the_network_record(tmp_path):
     from bench import conv_gemm
 
     out = tmp_path / "conv_gemm.json"
-    assert conv_gemm.main(["--json", str(out), "--horizons", "8", "--net-rounds", "1", "--skip-layers"]) == 0
+    with pytest.raises(SystemExit):
+        conv_gemm.main(["--json", str(out), "--net-rounds", "1"])
+    assert conv_gemm.main(["--json", str(out), "--horizons", "8", "--net-rounds", "2", "--skip-layers"]) == 0
     import json
 
     (net,) = json.loads(out.read_text())["network"]
