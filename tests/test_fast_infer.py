@@ -5,6 +5,7 @@ other denoisers picks the wide, short layers; a sampling loop checks the weights
 from __future__ import annotations
 
 import copy
+import json
 
 import pytest
 import torch
@@ -290,8 +291,6 @@ def test_conv_gemm_benchmark_writes_the_network_record(tmp_path):
     with pytest.raises(SystemExit):
         conv_gemm.main(["--json", str(out), "--net-rounds", "1"])
     assert conv_gemm.main(["--json", str(out), "--horizons", "8", "--net-rounds", "2", "--skip-layers"]) == 0
-    import json
-
     (net,) = json.loads(out.read_text())["network"]
     assert {"eager", "jit", "gemm", "gemm_layers"} <= set(net) and net["horizon"] == 8
     assert net["jit"]["max_abs_diff_vs_eager"] == 0.0, "jit is bitwise"
