@@ -49,8 +49,8 @@ from methods.provenance import load1
 
 PAPER_HZ = {"door": 5.04, "pen": 5.88, "hammer": 5.86, "relocate": 5.78, "block": 6.92}  # RTX 3090
 DEFAULT_TASKS = ("door_open90", "pen_full", "hammer_full", "relocate_full", "block_full")
-# DPM-Solver++ 6 and 4 steps matched K = 20's success on the trained door model (results/benchmarks/README.md)
-DEFAULT_VARIANTS = ("ddpm:20", "dpmsolver++:10", "dpmsolver++:6", "dpmsolver++:4")
+# DPM-Solver++ 6, 4 and 3 steps matched K = 20's success on the trained door model (results/benchmarks/README.md)
+DEFAULT_VARIANTS = ("ddpm:20", "dpmsolver++:10", "dpmsolver++:6", "dpmsolver++:4", "dpmsolver++:3")
 # The paper's efficiency section times "receding horizon 8 for all tasks except Door (32 instead)" with the
 # inference horizons of its implementation details (door and block plan 8, the others 32). Our result tables plan
 # 32 and execute 8 everywhere (docs/protocol.md section 4), so only the door and the block differ: (plan, execute).
