@@ -71,7 +71,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--denoiser", default=None, choices=["eager", "jit", "gemm", "inductor"],
                    help="how planning runs the denoiser (default jit: a traced graph, bitwise the same plans as "
                         "eager; gemm: jit of the U-Net run time-major, convolutions as matrix products, equal to "
-                        "float rounding, 1.5x jit's forward at batch 1 and 1.4-3.1x at batch 10 on an AMD EPYC "
+                        "float rounding, 1.5x jit's forward at batch 1 and 1.4-3.2x at batch 10 on an AMD EPYC "
                         "(results/benchmarks/README.md); inductor: torch.compile, float-tolerance "
                         "equal, compiles per shape)")
     p.add_argument("--compile", action="store_true", help="same as --denoiser inductor")
