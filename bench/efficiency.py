@@ -19,8 +19,8 @@ One untimed warm-up plan, then an episode of `--episode-steps` env steps through
 Each variant runs once per denoiser backend (`--backends`, `methods.backbone.fast_infer`; `--repeats N`: N
 episodes each, in rounds that visit every backend and variant once, the record giving the median and every
 episode, since a shared machine's speed drifts from minute to minute): `eager` is the plain module (the
-reference), `jit` the default traced graph (bitwise the same plans), `gemm` the named option with wide
-convolutions as time-major matrix products (plans equal to float rounding; `bench.conv_gemm`); `--compile` adds
+reference), `jit` the default traced graph (bitwise the same plans), `gemm` the named option that runs the U-Net
+time-major, convolutions as matrix products (plans equal to float rounding; `bench.conv_gemm`); `--compile` adds
 `inductor` (torch.compile; compile time reported separately as `warmup_s`).
 
 Peers (`--peers`, `bench.peers`), training throughput (`--train`, `bench.train_speed`), the guidance's share of a

@@ -339,10 +339,10 @@ class DexHandDiff(Planner):
         """``Guidance.value_and_grad`` of the composed guide: the captured graph once this episode's scaling factors
         are all measured (until then, and where capture fails, None: the sampler runs it eagerly)."""
         composed = self.composed
-        # the tensors the graph holds as constants, listed once per plan (a parameter replaced by a new tensor object
-        # mid-plan would not be seen; load_state_dict and optimiser steps update in place and are)
-        tensors = guide_graph.module_tensors((self.dynamics, self.inv_dyn, self.state_normalizer,
-                                              self.action_normalizer))
+        # what the graphs hold as constants (the modules' weights, the guide's settings), keyed once per plan: a plan
+        # changes neither, and the key reads every tensor's version and storage
+        state = (id(composed), repr(composed.spec), guide_graph.tensors_key(guide_graph.module_tensors(
+            (self.dynamics, self.inv_dyn, self.state_normalizer, self.action_normalizer))))
 
         def value_and_grad(x: torch.Tensor, ctx: GuideContext):
             fixed = composed.fixed_factors(x.shape[0])
@@ -354,8 +354,7 @@ class DexHandDiff(Planner):
                 total, terms, m = composed.evaluate(self._view(x, goal), dict(zip(names, factors)))
                 return (total, *terms.values(), m)
 
-            key = (id(composed), repr(composed.spec), names, guide_graph.tensors_key(tensors))
-            out = self.guide_graphs(evaluate, x, (goal, *fixed.values()), key)
+            out = self.guide_graphs(evaluate, x, (goal, *fixed.values()), (*state, names))
             if out is None:
                 return None
             composed.last_terms = dict(zip((t.name for t in composed.spec.terms), out[1:-2]))
@@ -365,7 +364,8 @@ class DexHandDiff(Planner):
         return value_and_grad
 
     def make_guidance(self, goal: torch.Tensor, user: UserGuide | None = None) -> Guidance | None:
-        """The backbone ``Guidance`` for a batch of goals (None when this configuration does not guide)."""
+        """The backbone ``Guidance`` for a batch of goals (None when this configuration does not guide). Made for one
+        plan: its captured graph is keyed on the weights and guide settings as they are now."""
         if user is None and self.composed is None:
             return None
         c = self.config

@@ -89,17 +89,18 @@ class Diffuser(StateDiffusionPlanner):
         return float(self.problem.guidance_scale if c.guidance_scale is None else c.guidance_scale)
 
     def guidance(self, goal: torch.Tensor, scale: float | None = None) -> Guidance:
-        """``J(tau) = problem.goal_energy(unnormalize(tau), goal)`` as a backbone ``Guidance``."""
+        """``J(tau) = problem.goal_energy(unnormalize(tau), goal)`` as a backbone ``Guidance``, made for one plan: its
+        captured graph is keyed on the normaliser as it is now."""
         problem, norm = self.problem, self.state_normalizer
 
         def reward(x: torch.Tensor, ctx: GuideContext) -> torch.Tensor:
             return problem.goal_energy(norm.unnormalize(x), goal)
 
-        tensors = guide_graph.module_tensors((norm,))
+        state = ("goal_energy", guide_graph.tensors_key(guide_graph.module_tensors((norm,))))  # once per plan
 
         def value_and_grad(x: torch.Tensor, ctx: GuideContext):  # the same reward as a captured graph
             out = self.guide_graphs(lambda x, goal: (problem.goal_energy(norm.unnormalize(x), goal),), x, (goal,),
-                                    ("goal_energy", guide_graph.tensors_key(tensors)))
+                                    state)
             return None if out is None else (out[0], out[-1])
 
         c = self.config

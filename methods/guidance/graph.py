@@ -59,7 +59,6 @@ def module_tensors(modules: Iterable[torch.nn.Module | None]) -> list[torch.Tens
     return [t for m in modules if m is not None for t in (*m.parameters(), *m.buffers())]
 
 
-
 def _eval_batch_norm_backward(grad_out, inp, weight, running_mean, running_var, save_mean, save_invstd, train, eps,
                               output_mask):
     if train or running_var is None or grad_out.dim() != 2 or output_mask[1] or output_mask[2]:
