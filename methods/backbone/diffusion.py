@@ -366,50 +366,6 @@ class GaussianDiffusion(nn.Module):
         c_xt = (alpha ** 0.5) * (1 - a_prev) / (1 - a_t)
         return c_x0.to(x0) * x0 + c_xt.to(x0) * x_t
 
-    def _guide(
-        self, g: Guidance, x: torch.Tensor, ctx: GuideContext, inp: Inpaint | None, variance: float,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        b = x.shape[0]
-        reward = None
-        for _ in range(g.n_steps):
-            if ctx.target == "x_t":
-                ctx.x_t = x.detach()
-            elif ctx.target == "x0":
-                ctx.x0 = x.detach()
-            fast = g.value_and_grad(x, ctx) if g.value_and_grad is not None else None
-            if fast is not None:
-                reward, grad = fast
-            else:
-                with torch.enable_grad():
-                    xg = x.detach().requires_grad_(True)
-                    reward = g.fn(xg, ctx)
-                    if reward.ndim == 0:
-                        reward = reward.expand(b)
-                    if reward.shape != (b,):
-                        raise ValueError(f"guide must return a reward of shape ({b},), got {tuple(reward.shape)}")
-                    (grad,) = torch.autograd.grad(reward.sum(), xg, allow_unused=True)
-            if grad is None:
-                grad = torch.zeros_like(x)
-            if g.grad_mask is not None:
-                grad = grad * g.grad_mask.to(grad.device, grad.dtype)
-            if inp is not None:
-                grad = grad.masked_fill(inp.mask, 0.0)
-            if g.clip_grad_value is not None:
-                grad = grad.clamp(-g.clip_grad_value, g.clip_grad_value)
-            if g.clip_grad_norm is not None:
-                norm = grad.flatten(1).norm(dim=1).clamp_min(1e-12)
-                grad = grad * (g.clip_grad_norm / norm).clamp(max=1.0).reshape(b, 1, 1)
-            if g.scale_by_variance:
-                grad = grad * variance
-            step = g.scale * grad
-            if g.max_step_norm is not None:
-                norm = step.flatten(1).norm(dim=1).clamp_min(1e-12)
-                step = step * (g.max_step_norm / norm).clamp(max=1.0).reshape(b, 1, 1)
-            x = x + step
-            if inp is not None:
-                x = inp.apply(x)
-        return x, reward.detach()
-
     @torch.no_grad()
     def sample(
         self,
@@ -470,7 +426,7 @@ class GaussianDiffusion(nn.Module):
                 var = self._posterior_variance(timesteps, i, dtype) if guided and guide.scale_by_variance else 1.0
                 if guided and guide.target == "x_t":
                     ctx = GuideContext(i, n, t_int, x.detach(), None, "x_t")
-                    x, r = self._guide(guide, x, ctx, inp, var)
+                    x, r = guide.step(x, ctx, inp, var)
                     guide_values.append(r)
                 out = self.network(x, t_batch, cond, cond_mask, cfg_weight)
                 x0 = self.to_x0(out, x, t_batch)
@@ -480,7 +436,7 @@ class GaussianDiffusion(nn.Module):
                     x0 = inp.apply(x0)
                 if guided and guide.target == "x0":
                     ctx = GuideContext(i, n, t_int, x.detach(), x0.detach(), "x0")
-                    x0, r = self._guide(guide, x0, ctx, inp, var)
+                    x0, r = guide.step(x0, ctx, inp, var)
                     guide_values.append(r)
                     if clip:
                         x0 = x0.clamp(-lim, lim)
@@ -490,7 +446,7 @@ class GaussianDiffusion(nn.Module):
                 if guided and guide.target == "mean":  # Eq. 5: x_{t-1} = mu + step(mu) + sigma z = prev + step(mu)
                     mu = self._posterior_mean(sched, sampler, x0, x, t_int, prev, eta)
                     ctx = GuideContext(i, n, t_int, x.detach(), x0.detach(), "mean")
-                    mu_guided, r = self._guide(guide, mu, ctx, inp, var)
+                    mu_guided, r = guide.step(mu, ctx, inp, var)
                     prev = prev + (mu_guided - mu)
                     guide_values.append(r)
                 x = prev

@@ -1,7 +1,8 @@
 """Sampling hooks of the diffusion process: inpainting (fixed entries) and classifier guidance (reward gradients).
 
-`methods.backbone.diffusion.GaussianDiffusion.sample` applies them; the order of operations is in its module
-docstring. Both act in normalised trajectory space, ``(batch, horizon, transition_dim)``.
+`methods.backbone.diffusion.GaussianDiffusion.sample` applies them (a guide's gradient steps are ``Guidance.step``);
+the order of operations is in its module docstring. Both act in normalised trajectory space,
+``(batch, horizon, transition_dim)``.
 """
 from __future__ import annotations
 
@@ -121,3 +122,49 @@ class Guidance:
             raise ValueError(f"guidance target must be one of {', '.join(GUIDE_TARGETS)}, got {self.target!r}")
         if self.max_step_norm is not None and not self.max_step_norm > 0:
             raise ValueError(f"max_step_norm must be positive or None, got {self.max_step_norm}")
+
+    def step(self, x: torch.Tensor, ctx: GuideContext, inp: Inpaint | None,
+             variance: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """``n_steps`` gradient steps on ``x`` (the sample of ``ctx.target``): the reward's gradient, zeroed where
+        inpainted or outside ``grad_mask``, clipped, times ``variance`` when ``scale_by_variance``, times ``scale``,
+        capped at ``max_step_norm``; inpainting re-applied after each. Returns the moved ``x`` and the last reward."""
+        b = x.shape[0]
+        reward = None
+        for _ in range(self.n_steps):
+            if ctx.target == "x_t":
+                ctx.x_t = x.detach()
+            elif ctx.target == "x0":
+                ctx.x0 = x.detach()
+            fast = self.value_and_grad(x, ctx) if self.value_and_grad is not None else None
+            if fast is not None:
+                reward, grad = fast
+            else:
+                with torch.enable_grad():
+                    xg = x.detach().requires_grad_(True)
+                    reward = self.fn(xg, ctx)
+                    if reward.ndim == 0:
+                        reward = reward.expand(b)
+                    if reward.shape != (b,):
+                        raise ValueError(f"guide must return a reward of shape ({b},), got {tuple(reward.shape)}")
+                    (grad,) = torch.autograd.grad(reward.sum(), xg, allow_unused=True)
+            if grad is None:
+                grad = torch.zeros_like(x)
+            if self.grad_mask is not None:
+                grad = grad * self.grad_mask.to(grad.device, grad.dtype)
+            if inp is not None:
+                grad = grad.masked_fill(inp.mask, 0.0)
+            if self.clip_grad_value is not None:
+                grad = grad.clamp(-self.clip_grad_value, self.clip_grad_value)
+            if self.clip_grad_norm is not None:
+                norm = grad.flatten(1).norm(dim=1).clamp_min(1e-12)
+                grad = grad * (self.clip_grad_norm / norm).clamp(max=1.0).reshape(b, 1, 1)
+            if self.scale_by_variance:
+                grad = grad * variance
+            step = self.scale * grad
+            if self.max_step_norm is not None:
+                norm = step.flatten(1).norm(dim=1).clamp_min(1e-12)
+                step = step * (self.max_step_norm / norm).clamp(max=1.0).reshape(b, 1, 1)
+            x = x + step
+            if inp is not None:
+                x = inp.apply(x)
+        return x, reward.detach()
