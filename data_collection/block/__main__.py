@@ -1,4 +1,6 @@
-"""python -m data_collection.block {train,collect} ... (see data_collection/block/__init__.py)."""
+"""python -m data_collection.block {train,export-learner,collect,curve} ...
+
+See data_collection/block/__init__.py."""
 from __future__ import annotations
 
 import argparse
@@ -40,7 +42,20 @@ def _parser():
     t.add_argument("--init-from", default=None, metavar="CKPT_DIR",
                    help="start a new run (in --run-dir) from another run's checkpoint folder; the config may change "
                         "only the optimisation settings (learning rate, batch size, tau, gradient steps)")
+    t.add_argument("--learner", default=None, metavar="DIR",
+                   help="with no checkpoint in --run-dir, resume from this compact learner (default: the committed "
+                        "results/block_expert/learner/ when it exists); its identity must match the config")
+    t.add_argument("--no-learner", action="store_true", help="with no checkpoint in --run-dir, start fresh")
+    t.add_argument("--warmup-steps", type=int, default=10_000,
+                   help="after resuming from a learner: env steps of the current policy that refill the empty "
+                        "replay buffer before any update (they count as env steps; default 10000)")
+    t.add_argument("--save-learner", default=None, metavar="DIR",
+                   help="write the compact learner there when the session ends (e.g. results/block_expert/learner)")
     t.add_argument("--quiet", action="store_true")
+    x = sub.add_parser("export-learner", help="write a run folder's latest checkpoint as the compact, committable "
+                                              "learner (safetensors + JSON, no replay buffer)")
+    x.add_argument("--run-dir", required=True)
+    x.add_argument("--out", default=None, help="default results/block_expert/learner (in the repository)")
     v = sub.add_parser("curve", help="learning-curve figure of one or more training run folders")
     v.add_argument("runs", nargs="+")
     v.add_argument("--out", default="results/block_expert/learning_curve.png")
@@ -82,16 +97,33 @@ def main(argv: list[str] | None = None) -> int:
                     raise UserError(f"--{name.replace('_', '-')} must be positive")
             if a.device not in ("auto", "cpu", "cuda"):
                 raise UserError(f"unknown device {a.device!r}; valid: auto, cpu, cuda")
+            from data_collection.block.learner import default_learner
+
+            if a.no_learner and a.learner:
+                raise UserError("give --learner or --no-learner, not both")
+            learner = None if a.no_learner or (a.init_from and not a.learner) else (a.learner or default_learner())
             try:
                 out = train(cfg, a.steps, a.run_dir, eval_every=a.eval_every, eval_episodes=a.eval_episodes,
                             checkpoint_every=a.checkpoint_every, log_every=a.log_every, seed=a.seed, device=a.device,
                             max_minutes=a.max_minutes, target=a.target, stop_at_target=a.stop_at_target,
-                            progress=not a.quiet, argv=full, init_from=a.init_from)
+                            progress=not a.quiet, argv=full, init_from=a.init_from, learner=learner,
+                            warmup_steps=a.warmup_steps, save_learner=a.save_learner)
             except TrainError as e:
                 raise UserError(str(e)) from None
             out.pop("model")
             print(json.dumps({k: out[k] for k in ("run_dir", "steps", "stopped", "wall_s",
                                                    "session_env_steps_per_s", "best")}))
+        elif a.cmd == "export-learner":
+            from data_collection.block.learner import DEFAULT_DIR, MAX_BYTES, LearnerError, export_bytes, export_run
+            from data_collection.block.train import TrainError
+
+            try:
+                path = export_run(a.run_dir, a.out or DEFAULT_DIR)
+            except (LearnerError, TrainError) as e:
+                raise UserError(str(e)) from None
+            size = export_bytes(path.parent)
+            print(f"wrote {path.parent} ({json.loads(path.read_text())['steps']} steps, {size / 2**20:.2f} MB"
+                  f"{'' if size <= MAX_BYTES else ', OVER the 12 MB commit budget'})")
         elif a.cmd == "collect":
             from data_collection.block.collect import CollectError, collect
 
@@ -112,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
             except FileNotFoundError as e:
                 raise UserError(str(e)) from None
         else:
-            raise UserError("give a command: train, collect or curve")
+            raise UserError("give a command: train, export-learner, collect or curve")
         return 0
     except (UserError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)

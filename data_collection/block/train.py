@@ -14,6 +14,10 @@ A checkpoint folder is written under a temporary name and renamed; older ones ar
 the new one. Resume restores the model, optimisers, replay buffer, python/numpy/torch RNGs, the action-space RNG
 and each training env's exact MuJoCo integration state, goal, RNG and wrapper counters, so a resumed run continues
 the very episode it stopped in and is bit-identical to an uninterrupted one (same machine, same thread count).
+
+A run folder without a checkpoint can start from a compact learner checkpoint instead (`learner=`, the CLI's
+default results/block_expert/learner/; learner.py): everything but the replay buffer, which a warm-up of
+`warmup_steps` policy steps without updates refills first; `save_learner=` writes one when the session ends.
 """
 from __future__ import annotations
 
@@ -229,9 +233,17 @@ def _round_up(x: int, m: int) -> int:
 def train(cfg: BlockTrainConfig, steps: int, run_dir=None, *, eval_every: int = 25_000, eval_episodes: int = 100,
           checkpoint_every: int = 25_000, log_every: int = 2_000, seed: int = 0, device: str = "auto",
           max_minutes: float | None = None, target: float = 0.9, stop_at_target: bool = False,
-          progress: bool = True, argv: list[str] | None = None, init_from: Path | str | None = None) -> dict:
+          progress: bool = True, argv: list[str] | None = None, init_from: Path | str | None = None,
+          learner: Path | str | None = None, warmup_steps: int = 10_000,
+          save_learner: Path | str | None = None) -> dict:
+    """Train (or resume) the run in ``run_dir`` to ``steps`` env steps. Without a checkpoint there, it starts from
+    ``init_from`` (another run's checkpoint), else from ``learner`` (a compact learner folder whose identity must
+    match; ``warmup_steps`` policy steps refill the replay buffer first), else fresh. ``save_learner``: write the
+    compact learner there when the session ends (steps, max_minutes or target)."""
     import torch
     from sb3_contrib import TQC
+
+    from data_collection.block import learner as blearner
 
     run_dir = Path(run_dir) if run_dir is not None else default_run_dir()
     if cfg.learning_starts < MAX_STEPS * cfg.n_envs:
@@ -252,6 +264,19 @@ def train(cfg: BlockTrainConfig, steps: int, run_dir=None, *, eval_every: int = 
             identity["init_from"] = prev  # resuming this run from its own checkpoint: the parent may be gone
         else:
             identity["init_from"], custom = init_source(ck, cfg, seed, eval_episodes)
+    lmeta = lstate = None
+    if learner is not None and init_from is not None:
+        raise TrainError("give --init-from or --learner, not both")
+    if learner is not None and latest_checkpoint(run_dir) is None:
+        warmup_steps = _round_up(warmup_steps, n)
+        if warmup_steps < blearner.min_warmup_steps(cfg):
+            raise TrainError(f"--warmup-steps must be at least {blearner.min_warmup_steps(cfg)} (one episode per env: "
+                             "HER samples finished episodes only)")
+        lmeta, lstate = blearner.read_learner(learner)
+        blearner.check_identity(lmeta, identity, learner)
+        if lmeta["steps"] + warmup_steps >= steps:
+            raise TrainError(f"--steps {steps}: the learner is at {lmeta['steps']} steps, + {warmup_steps} warm-up; "
+                             "ask for more")
     run_dir.mkdir(parents=True, exist_ok=True)
     run_file = run_dir / "run.json"
     if run_file.is_file():
@@ -280,6 +305,12 @@ def train(cfg: BlockTrainConfig, steps: int, run_dir=None, *, eval_every: int = 
                    "init_from": identity["init_from"]}
         log(f"[block train] new run in {run_dir} from {identity['init_from']['checkpoint']} "
             f"({model.num_timesteps} steps), changing {identity['init_from']['changed']}")
+    elif lstate is not None:
+        model = blearner.build_model(cfg, seed, str(resolved))
+        blearner.set_learner_state(model, lstate)
+        history = lmeta["history"]
+        log(f"[block train] new run folder {run_dir} from the learner {learner} ({model.num_timesteps} steps, "
+            f"{history['wall_s']:.0f} s); warm-up of {warmup_steps} policy steps without updates")
     else:
         model = TQC("MultiInputPolicy", make_vec_env(cfg), seed=seed, device=str(resolved), verbose=0,
                     **cfg.sb3_kwargs())
@@ -297,6 +328,14 @@ def train(cfg: BlockTrainConfig, steps: int, run_dir=None, *, eval_every: int = 
     def predict(obs):
         return model.predict(norm.normalize_obs(obs) if norm is not None else obs, deterministic=True)[0]
 
+    def curve_row() -> dict:
+        now, elapsed = model.num_timesteps, time.perf_counter() - t_session
+        history["wall_s"] = wall0 + elapsed
+        succ = [float(x) for x in (model.ep_success_buffer or [])]
+        return {"steps": now, "wall_s": round(history["wall_s"], 2), "episodes": int(model._episode_num),
+                "train_success_last100": float(np.mean(succ)) if succ else None,
+                "env_steps_per_s": round((now - steps_session0) / max(elapsed, 1e-9), 2)}
+
     def export_info(ev: dict) -> dict:
         return {"env_id": ENV_ID, "config": cfg.name, "hyperparameters": cfg.hyperparameters(),
                 "hyperparameter_sources": cfg.sources, "seed": seed, "steps": int(model.num_timesteps),
@@ -305,17 +344,25 @@ def train(cfg: BlockTrainConfig, steps: int, run_dir=None, *, eval_every: int = 
                 "command_line": " ".join(argv) if argv else None}
 
     try:
+        if lstate is not None:  # the replay buffer is empty: refill it with the current policy, no updates
+            s0 = model.num_timesteps
+            blearner.warm_up(model, warmup_steps)
+            row = curve_row()
+            history["warmup_steps"] = history.get("warmup_steps", 0) + warmup_steps
+            history.setdefault("warmups", []).append(
+                {"steps_before": s0, "steps": warmup_steps, "wall_s": row["wall_s"], "learner": str(learner),
+                 "learner_weights_sha256": lmeta["weights_sha256"]})
+            history["curve"].append({**row, "warmup_steps": warmup_steps})
+            _atomic_text(run_dir / "curve.jsonl", _jsonl(history["curve"]))
+            log(f"[block train] warm-up done at {row['steps']} steps; training continues")
         while model.num_timesteps < steps:
             now = model.num_timesteps
             nxt = min(steps, *(((now // k) + 1) * k for k in (eval_every, checkpoint_every, log_every)))
             model.learn(total_timesteps=nxt - now, reset_num_timesteps=False, progress_bar=False)
             now = model.num_timesteps
             elapsed = time.perf_counter() - t_session
-            history["wall_s"] = wall0 + elapsed
-            sps = (now - steps_session0) / max(elapsed, 1e-9)
-            succ = [float(x) for x in (model.ep_success_buffer or [])]
-            row = {"steps": now, "wall_s": round(history["wall_s"], 2), "episodes": int(model._episode_num),
-                   "train_success_last100": float(np.mean(succ)) if succ else None, "env_steps_per_s": round(sps, 2)}
+            row = curve_row()
+            sps = row["env_steps_per_s"]
             if now % log_every == 0 or now >= steps:
                 history["curve"].append(row)
                 _atomic_text(run_dir / "curve.jsonl", _jsonl(history["curve"]))
@@ -346,6 +393,9 @@ def train(cfg: BlockTrainConfig, steps: int, run_dir=None, *, eval_every: int = 
                     "to continue")
             if stopped != "steps":
                 break
+        if save_learner is not None:
+            path = blearner.export_learner(model, history, identity, save_learner)
+            log(f"[block train] wrote the learner {path.parent} ({blearner.export_bytes(path.parent) / 2**20:.1f} MB)")
     finally:
         eval_env.close()
         model.get_env().close()
