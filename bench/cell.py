@@ -57,12 +57,16 @@ def _trained_step(run_dir: Path) -> int | None:
 
 
 def is_trained(run_dir: Path, steps: int) -> bool:
+    """A finished local model of at least `steps`, or a shipped model (`bench.shipped`) of exactly `steps`."""
+    from bench.shipped import shipped_step
+
     step = _trained_step(run_dir)
-    return step is not None and step >= steps
+    return (step is not None and step >= steps) or shipped_step(run_dir.name) == steps
 
 
 def train_or_load(planner, data, preset, meta, run_dir: Path, device: str, retrain: bool = False) -> dict:
     """Reuse a finished model in `run_dir`, else train (resuming from its checkpoints); returns what happened."""
+    from bench.shipped import load_into as load_shipped, shipped_model, shipped_step
     from methods.base import EpisodeBatch
     from methods.checkpoint import CheckpointError, checkpoint_at, checkpoint_step, keep_checkpoint, latest_checkpoint
 
@@ -87,6 +91,12 @@ def train_or_load(planner, data, preset, meta, run_dir: Path, device: str, retra
                                       f"checkpoint of that step is gone: {e}. Retrain it (--retrain) or use "
                                       f"another --ckpt-dir") from None
             return {"trained": False, "loaded_step": step, "run_dir": str(run_dir),
+                    "wall_s": time.perf_counter() - t0}
+        shipped = None if retrain else shipped_model(run_dir.name)
+        if shipped is not None and shipped_step(run_dir.name) == preset.train.steps:
+            planner.to(device)
+            step = load_shipped(planner, shipped, meta)
+            return {"trained": False, "loaded_step": step, "run_dir": str(run_dir), "shipped": str(shipped),
                     "wall_s": time.perf_counter() - t0}
         if not isinstance(data, EpisodeBatch):
             raise CheckpointError(f"model {run_dir.name} is not trained to step {preset.train.steps}, and only "
@@ -174,7 +184,7 @@ def prepare(method: str, task, preset, *, data_source: str = "auto", data_root=N
     nothing more, since its normalisers come from the checkpoint."""
     import torch
 
-    from bench.data import dataset_identity, dataset_summary, training_episodes
+    from bench.data import DataError, dataset_identity, dataset_summary, training_episodes
     from bench.presets import get_preset
     from bench.problem import planning_problem
     from bench.tasks import get_task
@@ -194,10 +204,28 @@ def prepare(method: str, task, preset, *, data_source: str = "auto", data_root=N
     except TypeError as e:
         raise MethodUnavailable(f"method {method} does not take these settings ({e})") from None
     if data is None and lazy_data and not retrain:
-        dataset_id, dataset_hash = dataset_identity(task, data_source, data_root, max_episodes)
+        try:
+            dataset_id, dataset_hash = dataset_identity(task, data_source, data_root, max_episodes)
+        except DataError:  # no dataset here: a shipped model of this method and preset still evaluates
+            from bench.shipped import find_by_identity, load_summary
+
+            shipped = find_by_identity(preset, checkpoint_meta(type(planner), planner.config, "", "", None),
+                                       task.train_data) if max_episodes is None else None
+            if shipped is None:
+                raise
+            data = load_summary(shipped)
+            dataset_id, dataset_hash = data.dataset_id, data.dataset_hash
+            if log:
+                log(f"{task.id}: no local training data; using the shipped model {shipped.name} "
+                    f"({shipped.relative_to(shipped.parents[3])}), trained on {dataset_id} (hash {dataset_hash})")
         meta = checkpoint_meta(type(planner), planner.config, dataset_id, dataset_hash, preset.key())
-        if is_trained(default_ckpt_dir(ckpt_dir) / meta.key(), preset.train.steps):
-            data = dataset_summary(task, data_source, data_root, max_episodes)
+        if data is None and is_trained(default_ckpt_dir(ckpt_dir) / meta.key(), preset.train.steps):
+            from bench.shipped import load_summary, shipped_model
+
+            local = _trained_step(default_ckpt_dir(ckpt_dir) / meta.key())
+            shipped = shipped_model(meta.key()) if local is None else None
+            data = load_summary(shipped) if shipped is not None else dataset_summary(
+                task, data_source, data_root, max_episodes)
             if log:
                 log(f"{task.id}: model {meta.key()} is trained; its data is read as a summary ({len(data)} "
                     f"episodes of {data.dataset_id}, hash {data.dataset_hash})")

@@ -1,0 +1,64 @@
+"""Shipped models (bench.shipped): exported once, found without training, and without the dataset."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parent.parent
+DAPG_DIR = Path(os.environ.get("HAND_DAPG_DIR") or (REPO / ".." / "shared" / "data" / "hand_dapg")).resolve()
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    if not (DAPG_DIR / "policies").is_dir():
+        pytest.skip(f"hand_dapg files not found at {DAPG_DIR}")
+    from data_collection import adroit
+
+    root = tmp_path_factory.mktemp("shipped_data")
+    adroit.build_dapg("door", episodes=4, seed=0, root=root, dapg_dir=DAPG_DIR, workers=1, chunk_size=4,
+                      progress=False)
+    return root
+
+
+def test_export_then_evaluate_without_training_or_data(data_root, tmp_path, monkeypatch):
+    from bench import shipped
+    from bench.cell import prepare
+    from bench.data import DatasetSummary
+
+    monkeypatch.setattr(shipped, "REPO", tmp_path / "repo")
+    trained = prepare("dexhanddiff", "door_open30", "smoke", data_source="dapg", data_root=data_root,
+                      ckpt_dir=tmp_path / "ckpt_a")
+    assert trained.train_info["trained"] is True
+    out = shipped.export(trained, command="test")
+    assert out == tmp_path / "repo" / "results" / "smoke" / "models" / trained.model_key
+    assert {p.name for p in out.iterdir()} == {"model.safetensors", "config.json", "summary.json", "provenance.json"}
+    with pytest.raises(FileExistsError):
+        shipped.export(trained)
+
+    # a machine with the dataset but an empty checkpoint folder: the shipped weights, no training
+    again = prepare("dexhanddiff", "door_open30", "smoke", data_source="dapg", data_root=data_root,
+                    ckpt_dir=tmp_path / "ckpt_b", lazy_data=True)
+    assert again.train_info["trained"] is False and again.train_info["shipped"] == str(out)
+    for (k, a), (_, b) in zip(trained.planner.state_dict().items(), again.planner.state_dict().items()):
+        assert torch.equal(a, b), k
+
+    # a machine without the dataset: found by method, config, preset and env; evaluated with the shipped summary
+    bare = prepare("dexhanddiff", "door_open30", "smoke", data_source="dapg", data_root=tmp_path / "no_data",
+                   ckpt_dir=tmp_path / "ckpt_c", lazy_data=True)
+    assert isinstance(bare.data, DatasetSummary) and bare.model_key == trained.model_key
+    assert bare.train_info["trained"] is False
+    obs = torch.zeros(1, 39)
+    g = torch.Generator().manual_seed(0)
+    p1 = trained.planner.eval().plan(obs, torch.ones(1, 1), generator=g)
+    p2 = bare.planner.eval().plan(obs, torch.ones(1, 1), generator=torch.Generator().manual_seed(0))
+    assert torch.equal(p1.actions, p2.actions)
+
+    # nothing shipped and no dataset: the usual data error
+    from bench.data import DataError
+
+    with pytest.raises(DataError):
+        prepare("diffuser", "door_open30", "smoke", data_source="dapg", data_root=tmp_path / "no_data",
+                ckpt_dir=tmp_path / "ckpt_d", lazy_data=True)
