@@ -78,6 +78,9 @@ class _EnvProblem:
     contact_distance: Callable
     cond_dim: int
     in_hand: bool = False
+    # (states (..., S), current observation (B, S)) -> states with every entry that is a function of others
+    # re-derived (guidance moves them together: DexHandDiff's consistent_encodings); None where none is
+    derive_encodings: Callable | None = None
 
 
 def _door(f) -> _EnvProblem:
@@ -96,6 +99,11 @@ def _door(f) -> _EnvProblem:
     def contact_distance(states):
         return _norm(states[..., off])
 
+    def derive_encodings(states, ref):  # the handle, palm - handle and open flag follow the hinge and latch
+        from bench.tasks.door import angle_encodings
+
+        return angle_encodings(states, ref)
+
     roles = {
         "hand": ("hand_joints", "palm"),
         "palm": ("palm",),
@@ -106,7 +114,8 @@ def _door(f) -> _EnvProblem:
         "fingers": ("fingers",),
         "wrist": ("wrist",),
     }
-    return _EnvProblem((), roles, energy, condition, inpaint, contact_distance, cond_dim=1)
+    return _EnvProblem((), roles, energy, condition, inpaint, contact_distance, cond_dim=1,
+                       derive_encodings=derive_encodings)
 
 
 def _hammer(f) -> _EnvProblem:
@@ -292,6 +301,7 @@ def planning_problem(task, *, max_episode_steps: int | None = None) -> PlanningP
             "env_family": fam,
             "obs_key": layout.obs_key,
             "contact_distance": env.contact_distance,
+            **({"derive_encodings": env.derive_encodings} if env.derive_encodings is not None else {}),
         },
     )
 

@@ -95,10 +95,10 @@ def sampling_settings(config) -> dict:
     from methods.checkpoint import to_jsonable
 
     cls = type(config)
-    defaults = {f.name: f.default for f in dataclasses.fields(cls)}
-    # fields added after cells were stored: left out of the key while at their default (which reproduces the
-    # behaviour from before the field existed), so adding one keeps the finished cells
-    omit = {f for f in getattr(cls, "KEY_OMIT_AT_DEFAULT", ()) if getattr(config, f) == defaults.get(f)}
+    # fields added after cells were stored: left out of the key while at the value that reproduces the behaviour
+    # from before the field existed (not the current default, which may have changed since), so adding one keeps
+    # the finished cells and a changed default makes new keys
+    omit = {f for f, legacy in getattr(cls, "KEY_OMIT_AT", {}).items() if getattr(config, f) == legacy}
     d = to_jsonable(config.to_dict())
     return json.loads(json.dumps({f: d[f] for f in getattr(cls, "SAMPLING_FIELDS", ()) if f in d and f not in omit}))
 

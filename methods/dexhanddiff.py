@@ -76,7 +76,7 @@ from methods.common import (
     normalize_inpaint_values,
     resolve_horizon,
 )
-from methods.dynamics import DynamicsModel, InverseDynamics
+from methods.dynamics import DynamicsModel, InverseDynamics, dynamics_consistent_actions
 from methods.guidance import ComposedGuide, TrajectoryView, UserGuide, goal_spec, interaction_spec, load_guide_file
 from methods.guidance import graph as guide_graph
 from methods.planner import Planner, PlannerConfig
@@ -111,6 +111,10 @@ class DexHandDiffConfig(PlannerConfig):
     object_delta: float = 0.0  # delta_2 of the object-change penalty
     finger_delta: float = 0.01  # delta_3 of the active-finger term (rad per step)
     adaptive_scale: bool = True  # the paper's per-term adaptive scaling factors (cached per episode)
+    factor_measure: str = "first"  # when they are measured: "first" evaluation or a "clean" plan (compose.GuideSpec)
+    # move every state entry that encodes the guided quantity with it (problem.extras["derive_encodings"], e.g. the
+    # door's handle position, palm - handle and open flag with the hinge)
+    consistent_encodings: bool = False
     term_weights: tuple[tuple[str, float], ...] = ()  # e.g. (("align", 2.0),)
     guidance_scale: float | None = None  # alpha; None: problem.guidance_scale
     scale_by_variance: bool = False  # the Sigma of Eq. 5 (see the module docstring for why it is off)
@@ -121,6 +125,10 @@ class DexHandDiffConfig(PlannerConfig):
     n_guide_steps: int = 1
     stop_grad_timestep: int = 0
     guide_file: str | None = None  # a user guidance file replacing the composed guide
+    # after sampling, the planned actions are refined so the learned dynamics model reproduces the planned states
+    # (joint model only; 0 = off): Adam steps on the actions, states fixed (methods.dynamics)
+    action_projection_steps: int = 0
+    action_projection_lr: float = 0.05
     # ---- training
     action_weight: float = 10.0  # Diffuser's loss weight of the first action (joint only)
     loss_discount: float = 1.0
@@ -135,9 +143,14 @@ class DexHandDiffConfig(PlannerConfig):
         "plan_horizon", "guide", "dynamics_guide", "soft_goal", "align_phase", "phase_width", "object_delta",
         "finger_delta", "adaptive_scale", "term_weights", "guidance_scale", "scale_by_variance", "guide_target",
         "guide_max_step", "guide_max_norm", "guide_clip_grad_norm", "n_guide_steps", "stop_grad_timestep",
-        "guide_file", "clip_actions")
+        "guide_file", "clip_actions", "action_projection_steps", "action_projection_lr", "factor_measure",
+        "consistent_encodings")
 
-    KEY_OMIT_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("guide_target", "guide_max_norm")  # see bench.sweep
+    # sampling fields added after cells were stored, with the value that reproduces the behaviour from before
+    # (bench.sweep.sampling_settings leaves them out of a cell key at that value)
+    KEY_OMIT_AT: ClassVar[dict[str, Any]] = {"guide_target": "x0", "guide_max_norm": None,
+                                             "action_projection_steps": 0, "action_projection_lr": 0.05,
+                                             "factor_measure": "first", "consistent_encodings": False}
 
     def training_identity(self) -> dict:
         d = super().training_identity()
@@ -155,6 +168,10 @@ class DexHandDiffConfig(PlannerConfig):
             raise ValueError(f"guide_max_step must be positive or None, got {self.guide_max_step}")
         if self.guide_max_norm is not None and self.guide_max_norm <= 0:
             raise ValueError(f"guide_max_norm must be positive or None, got {self.guide_max_norm}")
+        if self.factor_measure not in ("first", "clean"):
+            raise ValueError(f"factor_measure must be 'first' or 'clean', got {self.factor_measure!r}")
+        if self.action_projection_steps < 0:
+            raise ValueError(f"action_projection_steps must be >= 0, got {self.action_projection_steps}")
         if self.guide_target not in GUIDE_TARGETS:
             raise ValueError(f"guide_target must be one of {', '.join(GUIDE_TARGETS)}, got {self.guide_target!r}")
 
@@ -207,10 +224,10 @@ class DexHandDiff(Planner):
             spec = interaction_spec(self.problem, dynamics=c.dynamics_guide, soft_goal=c.soft_goal,
                                     align_phase=c.align_phase, object_delta=c.object_delta,
                                     finger_delta=c.finger_delta, adaptive=c.adaptive_scale,
-                                    phase_width=c.phase_width, weights=weights)
+                                    phase_width=c.phase_width, weights=weights, measure=c.factor_measure)
         elif c.guide in ("goal", "naive"):
             spec = goal_spec(dynamics=c.dynamics_guide, object_only=c.guide == "naive", adaptive=c.adaptive_scale,
-                             weights=weights)
+                             weights=weights, measure=c.factor_measure)
         else:
             return None
         return ComposedGuide(spec, self.problem)
@@ -331,6 +348,7 @@ class DexHandDiff(Planner):
             if user is not None:
                 return user.call(view.states_n, view.actions_n, self._dyn_fn, goal=goal, goal_normed_dims=list(gd),
                                  goal_normed=gv_n, step=ctx.step, num_steps=ctx.num_steps)
+            self.composed.measuring = ctx.step == ctx.num_steps - 1
             return self.composed(view)
 
         return fn
@@ -377,8 +395,27 @@ class DexHandDiff(Planner):
             scale_by_variance=c.scale_by_variance,
             clip_grad_value=None if c.guide_max_step is None else c.guide_max_step / alpha,
             clip_grad_norm=c.guide_clip_grad_norm, stop_grad_timestep=c.stop_grad_timestep,
-            max_step_norm=c.guide_max_norm,
+            max_step_norm=c.guide_max_norm, post_step=self._encoding_step() if c.consistent_encodings else None,
         )
+
+    def _encoding_step(self) -> Callable | None:
+        """``Guidance.post_step`` moving every state entry that encodes a guided quantity with it: each entry the
+        task derives from others (``problem.extras["derive_encodings"](states, ref)``, physical units, ``ref`` the
+        current observation) changes by the change of its derived value; every other entry keeps its step."""
+        derive = (self.problem.extras or {}).get("derive_encodings")
+        if derive is None:
+            return None
+        sl, sn = self.state_slice, self.state_normalizer
+
+        def post(x_old: torch.Tensor, x_new: torch.Tensor) -> torch.Tensor:
+            old, new = sn.unnormalize(x_old[..., sl]), sn.unnormalize(x_new[..., sl])
+            ref = old[:, 0]
+            delta = sn.normalize(derive(new, ref)) - sn.normalize(derive(old, ref))
+            out = x_new.clone()
+            out[..., sl] = x_old[..., sl] + delta
+            return out
+
+        return post
 
     @torch.no_grad()
     def plan(self, obs, goal, *, history=None, sampler: str = "ddpm", steps: int | None = None,
@@ -417,6 +454,10 @@ class DexHandDiff(Planner):
             s_n, a_n = self._split(traj)
             if a_n is None:
                 a_n = actions_from_states(self.inv_dyn, s_n)
+            elif c.action_projection_steps:
+                a_n = dynamics_consistent_actions(
+                    self.dynamics, s_n, a_n, steps=c.action_projection_steps, lr=c.action_projection_lr,
+                    bound=1.0 if c.clip_actions and self.action_normalizer.mode_name == "limits" else None)
             if c.clip_actions and self.action_normalizer.mode_name == "limits":
                 a_n = a_n.clamp(-1.0, 1.0)
             actions = self.action_normalizer.unnormalize(a_n)

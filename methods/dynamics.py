@@ -24,7 +24,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["DynamicsModel", "InverseDynamics", "transitions_from_episodes"]
+__all__ = ["DynamicsModel", "InverseDynamics", "dynamics_consistent_actions", "transitions_from_episodes"]
 
 
 def _flat(x: torch.Tensor) -> tuple[torch.Tensor, tuple[int, ...]]:
@@ -55,6 +55,29 @@ class DynamicsModel(nn.Module):
         pred = self(batch["s"], batch["a"])
         loss = F.mse_loss(pred, batch["s_next"])
         return loss, {"dynamics_loss": loss.detach()}
+
+
+def dynamics_consistent_actions(dynamics: DynamicsModel, states: torch.Tensor, actions: torch.Tensor, *,
+                                steps: int, lr: float, bound: float | None = 1.0) -> torch.Tensor:
+    """The actions ``(B, H, A)`` that make the learned dynamics reproduce the planned states ``(B, H, S)`` (both
+    normalised): ``min_a sum_t |s_{t+1} - T(s_t, a_t)|^2`` with the states held fixed, by ``steps`` Adam steps from
+    ``actions``, each action kept within ``+-bound`` (the data range under the limits normaliser). The last action
+    has no next state and is kept. ``dynamics`` must be in eval mode (BatchNorm running statistics)."""
+    if steps <= 0 or states.shape[1] < 2:
+        return actions
+    s, s_next = states[:, :-1].detach(), states[:, 1:].detach()
+    a = actions[:, :-1].detach().clone().requires_grad_(True)
+    opt = torch.optim.Adam([a], lr=lr)
+    with torch.enable_grad():
+        for _ in range(steps):
+            err = ((dynamics(s, a) - s_next) ** 2).sum()
+            opt.zero_grad(set_to_none=True)
+            err.backward()
+            opt.step()
+            if bound is not None:
+                with torch.no_grad():
+                    a.clamp_(-bound, bound)
+    return torch.cat([a.detach(), actions[:, -1:]], dim=1)
 
 
 class InverseDynamics(nn.Module):

@@ -313,18 +313,23 @@ def test_one_worker_evaluates_each_model_right_after_training_it():
     assert order_jobs(train, evals, workers=2) == train + evals
 
 
-def test_sampling_fields_added_later_leave_keys_alone_at_their_default():
-    """A sampling field added after cells were stored (guide_target, guide_max_norm) is not in the key while at
-    its default, which reproduces the old behaviour, so the store's finished cells stay valid; set, it is."""
+def test_sampling_fields_added_later_leave_keys_alone_at_their_legacy_value():
+    """A sampling field added after cells were stored is not in the key while at the value that reproduces the old
+    behaviour (DexHandDiffConfig.KEY_OMIT_AT, not the current default), so the store's finished cells stay valid
+    and a changed default makes new keys; set to anything else, it is in the key."""
     from bench.problem import planning_problem
     from bench.sweep import sampling_settings
     from methods import registry
+    from methods.dexhanddiff import DexHandDiffConfig
 
     problem = planning_problem("door_open30")
-    base = sampling_settings(registry.method_config("dexhanddiff", problem))
-    assert "guide_target" not in base and "guide_max_norm" not in base and "guide_max_step" in base
-    mean = sampling_settings(registry.method_config("dexhanddiff", problem, guide_target="mean", guide_max_norm=0.5))
-    assert mean == {**base, "guide_target": "mean", "guide_max_norm": 0.5}
+    legacy = dict(DexHandDiffConfig.KEY_OMIT_AT)
+    base = sampling_settings(registry.method_config("dexhanddiff", problem, **legacy))
+    assert not set(legacy) & set(base) and "guide_max_step" in base
+    changed = {"guide_target": "mean", "guide_max_norm": 0.5, "action_projection_steps": 50,
+               "factor_measure": "clean", "consistent_encodings": True}
+    mean = sampling_settings(registry.method_config("dexhanddiff", problem, **{**legacy, **changed}))
+    assert mean == {**base, **changed}
 
 
 def test_cell_keys_follow_sampling_settings_but_models_do_not(data_root, monkeypatch):

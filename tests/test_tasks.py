@@ -546,3 +546,24 @@ def test_layouts_match_the_simulator():
     np.testing.assert_allclose(L.get(obs, "object_qvel"), u._utils.get_joint_qvel(u.model, u.data, "object:joint"))
     assert len([n for n in u._model_names.joint_names if n.startswith("robot0:")]) == 24
     env.close()
+
+
+def test_door_angle_encodings_match_the_simulator():
+    """The handle position, palm - handle and the open flag that `angle_encodings` derives from the hinge and latch
+    angles (and the door frame of another observation of the episode) are what the simulator observes."""
+    import mujoco
+    import torch
+
+    env = get_task("door_open110").make_env()  # widened: hinge angles past 90 degrees too
+    u = env.unwrapped
+    for seed in range(3):
+        ref, _ = env.reset(seed=seed)
+        for hinge, latch in ((0.3, 0.2), (1.2, 1.0), (1.5, 0.0), (2.2, 1.5)):
+            u.data.qpos[door_mod.QPOS_HINGE], u.data.qpos[door_mod.QPOS_LATCH] = hinge, latch
+            mujoco.mj_forward(u.model, u.data)
+            obs = u._get_obs()
+            guess = ref.copy()
+            guess[door_mod.OBS_HINGE], guess[door_mod.OBS_LATCH], guess[29:32] = hinge, latch, obs[29:32]
+            enc = door_mod.angle_encodings(torch.tensor(guess[None]), torch.tensor(ref[None]))[0].numpy()
+            np.testing.assert_allclose(enc, obs, atol=1e-9)
+    env.close()

@@ -34,6 +34,14 @@ JAM_ANGLE = 0.312  # measured: where closing stops when the handle is not turned
 
 PAPER_ANGLES = (30, 50, 70, 90, 110)
 
+# Door geometry (DAPG's door XML, checked against the simulator in tests): the hinge turns the door leaf about the
+# world z axis through its anchor; the latch turns the handle about the leaf's y axis. In the leaf's frame at
+# hinge 0, the latch axis sits at LATCH_FROM_HINGE from the hinge anchor and the handle site at HANDLE_FROM_LATCH
+# from the latch anchor (latch 0). The frame's position is randomised per episode; the observation fixes it.
+LATCH_FROM_HINGE = (-0.46, 0.0, -0.025)
+HANDLE_FROM_LATCH = (0.15, -0.15, 0.0)
+OPEN_FLAG_AT = 1.0  # rad: the env's open flag is +1 above this hinge angle
+
 LAYOUT = StateLayout(
     obs_dim=39,
     fields=(
@@ -68,6 +76,50 @@ LAYOUT = StateLayout(
         ("open_flag", "+1 if hinge > 1.0 rad else -1 (hard-coded in the env)"),
     ),
 )
+
+
+FIELDS = {n: slice(a, b) for n, a, b in LAYOUT.fields}
+
+
+def _rot_z(t):
+    import torch
+
+    c, s, z, o = torch.cos(t), torch.sin(t), torch.zeros_like(t), torch.ones_like(t)
+    return torch.stack([torch.stack([c, -s, z], -1), torch.stack([s, c, z], -1), torch.stack([z, z, o], -1)], -2)
+
+
+def _rot_y(t):
+    import torch
+
+    c, s, z, o = torch.cos(t), torch.sin(t), torch.zeros_like(t), torch.ones_like(t)
+    return torch.stack([torch.stack([c, z, s], -1), torch.stack([z, o, z], -1), torch.stack([-s, z, c], -1)], -2)
+
+
+def _handle_offset(hinge, latch):
+    """Handle site minus hinge anchor (..., 3), world frame, for hinge and latch angles (...)."""
+    import torch
+
+    lf = torch.as_tensor(LATCH_FROM_HINGE, dtype=hinge.dtype, device=hinge.device)
+    hl = torch.as_tensor(HANDLE_FROM_LATCH, dtype=hinge.dtype, device=hinge.device)
+    leaf = lf + (_rot_y(latch) @ hl[:, None])[..., 0]
+    return (_rot_z(hinge) @ leaf[..., None])[..., 0]
+
+
+def angle_encodings(states, ref):
+    """`states` (B, H, S) or (B, S) with the handle position, palm - handle and the open flag re-derived from each
+    state's hinge and latch angles and the door frame of `ref` (B, S), an observation of the same episode (the
+    frame does not move within one). Differentiable in the hinge and latch (the flag is a step)."""
+    import torch
+
+    hinge_sl, latch_sl = FIELDS["hinge"], FIELDS["latch"]
+    h_sl, p_sl, f_sl = FIELDS["handle"], FIELDS["palm"], FIELDS["open_flag"]
+    anchor = ref[:, h_sl] - _handle_offset(ref[:, hinge_sl.start], ref[:, latch_sl.start])
+    if states.ndim == 3:
+        anchor = anchor[:, None]
+    handle = anchor + _handle_offset(states[..., hinge_sl.start], states[..., latch_sl.start])
+    flag = torch.where(states[..., hinge_sl] > OPEN_FLAG_AT, 1.0, -1.0).to(states.dtype)
+    return torch.cat([states[..., :h_sl.start], handle, states[..., p_sl] - handle, flag,
+                      states[..., f_sl.stop:]], -1)
 
 
 # ---- predicates ----

@@ -116,6 +116,9 @@ class Guidance:
     # a faster route to ``(reward, d reward.sum() / dx)`` of the same ``fn`` (e.g. a captured graph,
     # methods.guidance.graph); it returns None where ``fn`` and autograd should be used instead
     value_and_grad: Callable[[torch.Tensor, GuideContext], tuple[torch.Tensor, torch.Tensor] | None] | None = None
+    # (x before, x after) -> x: applied after each step, e.g. moving every entry that encodes a guided quantity
+    # with it (DexHandDiff's consistent goal encodings)
+    post_step: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None
 
     def __post_init__(self):
         if self.target not in GUIDE_TARGETS:
@@ -164,7 +167,8 @@ class Guidance:
             if self.max_step_norm is not None:
                 norm = step.flatten(1).norm(dim=1).clamp_min(1e-12)
                 step = step * (self.max_step_norm / norm).clamp(max=1.0).reshape(b, 1, 1)
-            x = x + step
+            moved = x + step
+            x = moved if self.post_step is None else self.post_step(x, moved)
             if inp is not None:
                 x = inp.apply(x)
         return x, reward.detach()

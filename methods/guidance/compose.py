@@ -63,11 +63,17 @@ class GuideSpec:
     adaptive: bool = True
     max_factor: float = 1e4
     min_magnitude: float = 1e-6
+    # when the adaptive factors are measured: "first" (the paper's listings: the term's first evaluation in the
+    # episode, i.e. on the first denoising step's near-noise plan) or "clean" (on the last denoising step of a
+    # plan, and for a phase-gated term only once its phase is on, e.g. at contact; unmeasured factors are 1)
+    measure: str = "first"
 
     def __post_init__(self):
         names = [t.name for t in self.terms]
         if len(set(names)) != len(names):
             raise ValueError(f"duplicate guidance terms {names}")
+        if self.measure not in ("first", "clean"):
+            raise ValueError(f"measure must be 'first' or 'clean', got {self.measure!r}")
         for t in self.terms:
             if t.phase not in PHASES:
                 raise ValueError(f"term {t.name}: phase must be one of {PHASES}, got {t.phase!r}")
@@ -80,7 +86,7 @@ class GuideSpec:
 def interaction_spec(problem: PlanningProblem, *, dynamics: bool = True, soft_goal: bool = False,
                      align_phase: str = "always", object_delta: float = 0.0, finger_delta: float = 0.01,
                      adaptive: bool = True, phase_width: float = 0.02,
-                     weights: dict[str, float] | None = None) -> GuideSpec:
+                     weights: dict[str, float] | None = None, measure: str = "first") -> GuideSpec:
     """DexHandDiff's composed guidance for ``problem``.
 
     Manipulation after contact (door, hammer, relocate): align (+ dynamics) before contact, goal + object change
@@ -98,11 +104,11 @@ def interaction_spec(problem: PlanningProblem, *, dynamics: bool = True, soft_go
     if w:
         raise ValueError(f"weights for terms not in this guide: {sorted(w)}")
     return GuideSpec(tuple(t for t in terms if t.applicable(problem)), phased=True, phase_width=phase_width,
-                     adaptive=adaptive)
+                     adaptive=adaptive, measure=measure)
 
 
 def goal_spec(*, dynamics: bool = False, object_only: bool = False, adaptive: bool = True,
-              weights: dict[str, float] | None = None) -> GuideSpec:
+              weights: dict[str, float] | None = None, measure: str = "first") -> GuideSpec:
     """Naive goal guidance (the ablation rows): the task's goal energy (+ dynamics), no phases, no contact terms."""
     w = dict(weights or {})
     terms: list[EnergyTerm] = [GoalTerm(weight=w.pop("goal", 1.0), phase="always", object_only=object_only)]
@@ -110,7 +116,7 @@ def goal_spec(*, dynamics: bool = False, object_only: bool = False, adaptive: bo
         terms.append(DynamicsTerm(weight=w.pop("dynamics", 1.0)))
     if w:
         raise ValueError(f"weights for terms not in this guide: {sorted(w)}")
-    return GuideSpec(tuple(terms), phased=False, adaptive=adaptive)
+    return GuideSpec(tuple(terms), phased=False, adaptive=adaptive, measure=measure)
 
 
 class ComposedGuide:
@@ -123,6 +129,7 @@ class ComposedGuide:
         self.last_terms: dict[str, torch.Tensor] = {}
         self.last_mask: torch.Tensor | None = None
         self._fixed: set[str] = set()  # terms whose factors are all set (skips the bookkeeping)
+        self.measuring = True  # spec.measure == "clean": the caller says whether this evaluation is of a clean plan
 
     def reset(self) -> None:
         """Start a new episode: forget the adaptive scaling factors."""
@@ -134,7 +141,7 @@ class ComposedGuide:
             return view.zeros() + 1.0
         return phase_mask(self.problem, view.states[:, 0].detach(), self.spec.phase_width)
 
-    def _factor(self, name: str, r: torch.Tensor) -> torch.Tensor | float:
+    def _factor(self, name: str, r: torch.Tensor, gate=1.0) -> torch.Tensor | float:
         if not self.spec.adaptive:
             return 1.0
         have = self.scaling_factors.get(name)
@@ -147,6 +154,8 @@ class ComposedGuide:
         if have is None:
             have = torch.full_like(mag, float("nan"))
         todo = torch.isnan(have) & (mag > self.spec.min_magnitude)
+        if self.spec.measure == "clean":  # only on a finished plan, and a gated term only where its phase is on
+            todo = todo & self.measuring & (torch.as_tensor(gate, dtype=mag.dtype, device=mag.device) > 0.5)
         new = (target / mag.clamp_min(self.spec.min_magnitude)).clamp(0.0, self.spec.max_factor)
         have = torch.where(todo, new, have)
         self.scaling_factors[name] = have
@@ -177,8 +186,8 @@ class ComposedGuide:
         terms = {}
         for term in self.spec.terms:
             r = term.reward(view)
-            c = self._factor(term.name, r) if factors is None else factors.get(term.name, 1.0)
             gate = 1.0 if not self.spec.phased or term.phase == "always" else (m if term.phase == "contact" else 1 - m)
+            c = self._factor(term.name, r, gate) if factors is None else factors.get(term.name, 1.0)
             total = total + gate * term.weight * c * r
             terms[term.name] = r
         return total, terms, m

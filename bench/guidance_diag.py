@@ -1,0 +1,282 @@
+"""Diagnostics of DexHandDiff's goal adaptation on the door, on a trained model and held-out goals only.
+
+    python -m bench.guidance_diag jacobian [--preset cpu] [--out FILE]
+    python -m bench.guidance_diag oracle --mode hinge|encodings|freeze [--goals 40 80] [--out FILE]
+
+``jacobian`` (no simulator): from 16 training states with the door at 12-28 degrees and the palm at the handle,
+an unguided sampling run is recorded; at several denoising steps the sample x_t is perturbed along a direction in
+normalised units and the rest of the run is repeated with the same noise. It reports how much the first 8 planned
+actions (what gets executed) change per unit of perturbation, for the network's own x0 prediction at that step
+and for the final plan. Directions: the hinge entries of every planned step after the first (``hinge``); the hinge
+with every other door-angle encoding moved consistently by the door's geometry (``encodings``: handle position,
+palm - handle, open flag; `bench.tasks.door.angle_encodings`); the mean state change per unit of hinge change in
+the demonstrations while the hand holds the handle (``data_tangent``: arm and fingers too); and, as a reference,
+the same-size move of the hand-joint entries alone (``hand``). Near-zero responses to the door directions mean
+that no guidance on the door state can change what is executed.
+
+``oracle`` (closed loop, bench.evaluate on the tune split): once a door has reached the goal angle (observed
+hinge >= goal - 2 degrees), every later plan has, for all its steps after the first, (``hinge``) the hinge entry
+inpainted at the goal, (``encodings``) also the latch, handle, palm - handle and flag at their observed values
+(the door is at the goal, so these are its consistent encodings), or (``freeze``) the whole state held at the
+observation. Does the executed door stop there?
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bench.tasks.door import LAYOUT, OBS_HINGE
+
+FIELDS = {n: (a, b) for n, a, b in LAYOUT.fields}
+
+
+def _load(preset: str, data_source: str, task: str = "door_open@40", overrides=None):
+    from bench.cell import prepare
+
+    prep = prepare("dexhanddiff", task, preset, data_source=data_source, train=False, lazy_data=False,
+                   planner_overrides=overrides)
+    prep.ensure_trained()
+    return prep
+
+
+def start_states(data, n=16, seed=0) -> torch.Tensor:
+    """Training states with the door at 12-28 degrees and the palm within 6 cm of the handle."""
+    obs = np.concatenate([np.asarray(o) for o in data.observations[:300]])
+    off = np.linalg.norm(obs[:, slice(*FIELDS["palm_minus_handle"])], axis=1)
+    idx = np.where((obs[:, OBS_HINGE] > 0.2) & (obs[:, OBS_HINGE] < 0.5) & (off < 0.06))[0]
+    return torch.tensor(obs[np.random.default_rng(seed).choice(idx, n, replace=False)], dtype=torch.float32)
+
+
+def data_tangent(data, n_episodes=1000) -> np.ndarray:
+    """Mean state change per radian of hinge change over demonstration steps with the palm at the handle and the
+    door moving (least squares through the origin)."""
+    ds, dh = [], []
+    for o in data.observations[:n_episodes]:
+        o = np.asarray(o, dtype=np.float64)
+        d = np.diff(o, axis=0)
+        held = np.linalg.norm(o[:-1, slice(*FIELDS["palm_minus_handle"])], axis=1) < 0.06
+        moving = np.abs(d[:, OBS_HINGE]) > 1e-3
+        keep = held & moving
+        ds.append(d[keep])
+        dh.append(d[keep, OBS_HINGE])
+    ds, dh = np.concatenate(ds), np.concatenate(dh)
+    return (ds * dh[:, None]).sum(0) / (dh * dh).sum()
+
+
+def _directions(pl, s0, data) -> dict[str, torch.Tensor]:
+    """Unit directions (1 normalised hinge unit) in state space, (S,) or (B, S), normalised coordinates."""
+    from bench.tasks.door import angle_encodings
+
+    sn = pl.state_normalizer
+    eps = 1e-3
+    unit = sn.unnormalize(torch.zeros(1, pl.state_dim) + 0.0)
+    dphys = (sn.unnormalize(torch.full((1, pl.state_dim), eps)) - unit)[0] / eps  # d phys / d norm, per dim
+    hinge_per_unit = float(dphys[OBS_HINGE])
+    out = {}
+    v = torch.zeros(pl.state_dim)
+    v[OBS_HINGE] = 1.0
+    out["hinge"] = v
+    moved = s0.clone().double()
+    moved[:, OBS_HINGE] += hinge_per_unit * eps
+    d_enc = (angle_encodings(moved, s0.double()) - angle_encodings(s0.double(), s0.double())) / eps
+    enc = torch.zeros_like(s0)
+    enc[:, OBS_HINGE] = 1.0
+    for name, (a, b) in FIELDS.items():
+        if name in ("handle", "palm_minus_handle", "open_flag"):
+            enc[:, a:b] = (d_enc[:, a:b] * hinge_per_unit / dphys[a:b].double()).float()
+    out["encodings"] = enc
+    tan = torch.as_tensor(data_tangent(data), dtype=torch.float32) * hinge_per_unit / dphys
+    out["data_tangent"] = tan
+    hand = torch.zeros(pl.state_dim)
+    a, b = FIELDS["hand_joints"]
+    hand[a:b] = tan[a:b] / tan[a:b].norm().clamp_min(1e-9)
+    out["hand"] = hand  # unit norm, for scale
+    return out
+
+
+@torch.no_grad()
+def jacobian(prep, steps=(0, 5, 10, 15, 19), eps=0.05, n_exec=8) -> dict:
+    from methods.backbone.hooks import make_inpaint
+
+    pl = prep.planner.eval()
+    diff = pl.diffusion
+    s0 = start_states(prep.data)
+    b, h = s0.shape[0], pl.config.horizon
+    a_dim = pl.action_dim
+    shape = (b, h, pl.transition_dim)
+    inp = make_inpaint({0: (pl.state_slice, pl.state_normalizer.normalize(s0))}, shape, "cpu")
+    dirs = _directions(pl, s0, prep.data)
+
+    def run_from(i0, x, gen_state):
+        """Continue a DDPM run from step i0 with sample x and the generator in `gen_state`; returns
+        (x0 prediction at step i0, final plan)."""
+        sched = diff.make_sampler("ddpm")
+        gen = torch.Generator().manual_seed(0)
+        gen.set_state(gen_state)
+        first = None
+        for i, t in enumerate(sched.timesteps):
+            if i < i0:
+                continue
+            t_int = int(t)
+            out = diff.network(x, torch.full((b,), t_int, dtype=torch.long))
+            x0 = inp.apply(diff.to_x0(out, x, torch.full((b,), t_int)).clamp(-1, 1))
+            if first is None:
+                first = x0
+            x = inp.apply(sched.step(x0, t_int, x, generator=gen).prev_sample)
+        return first, x
+
+    # the reference run, remembering x_t and the generator state before every step
+    sched = diff.make_sampler("ddpm")
+    gen = torch.Generator().manual_seed(1)
+    x = inp.apply(torch.randn(shape, generator=gen))
+    xs, states = [], []
+    for t in sched.timesteps:
+        xs.append(x.clone())
+        states.append(gen.get_state())
+        t_int = int(t)
+        out = diff.network(x, torch.full((b,), t_int, dtype=torch.long))
+        x0 = inp.apply(diff.to_x0(out, x, torch.full((b,), t_int)).clamp(-1, 1))
+        x = inp.apply(sched.step(x0, t_int, x, generator=gen).prev_sample)
+    rows = {}
+    for i in steps:
+        x0_ref, fin_ref = run_from(i, xs[i], states[i])
+        assert torch.allclose(fin_ref, x, atol=1e-5), "replay of the reference run diverged"
+        row = {"timestep": int(sched.timesteps[i])}
+        for name, v in dirs.items():
+            pert = torch.zeros(shape)
+            pert[:, 1:, pl.state_slice] = v.reshape(-1, 1, pl.state_dim) if v.ndim == 2 else v
+            x0_p, fin_p = run_from(i, xs[i] + eps * pert, states[i])
+            da_x0 = (x0_p - x0_ref)[:, :n_exec, :a_dim].abs().mean() / eps
+            da_fin = (fin_p - fin_ref)[:, :n_exec, :a_dim].abs().mean() / eps
+            dh_fin = (fin_p - fin_ref)[:, 1:, a_dim + OBS_HINGE].mean() / eps
+            row[name] = {"actions_x0": round(float(da_x0), 5), "actions_final": round(float(da_fin), 5),
+                         "hinge_final": round(float(dh_fin), 4),
+                         "perturbation_norm_per_step": round(float(v.norm(dim=-1).mean()), 3)}
+        rows[f"step_{i}"] = row
+        print(f"step {i} (t={row['timestep']}): " + ", ".join(
+            f"{k} {row[k]['actions_x0']:.4f}/{row[k]['actions_final']:.4f}" for k in dirs), file=sys.stderr)
+    tan = data_tangent(prep.data)
+    return {"what": "mean |d action| of the first 8 planned actions per normalised unit along each direction "
+                    "(actions_x0: the network's x0 at that step; actions_final: the finished plan), "
+                    "and the mean change of the final plan's hinge (normalised) per unit",
+            "eps": eps, "n_states": b, "start_hinge_deg": [round(math.degrees(v)) for v in s0[:, OBS_HINGE].tolist()],
+            "data_tangent_top": {LAYOUT_NAME(i): round(float(tan[i]), 4) for i in np.argsort(-np.abs(tan))[:12]},
+            "steps": rows}
+
+
+def LAYOUT_NAME(i: int) -> str:  # noqa: N802 - a lookup, named like the constant it reads
+    """The narrowest named door field of state index i, e.g. 'fingers[3]'."""
+    best = min(((b - a, n, a) for n, (a, b) in FIELDS.items() if a <= i < b), default=None)
+    return f"{best[1]}[{i - best[2]}]" if best else str(i)
+
+
+class OracleInpaint:
+    """Wraps a DexHandDiff planner: plans of a door that has reached the goal get extra inpainted entries."""
+
+    def __init__(self, planner, mode: str, reach_tol=math.radians(2.0)):
+        self.pl, self.mode, self.tol = planner, mode, reach_tol
+        self._sample = planner.diffusion.sample
+        self._obs = self._goal = None
+        planner.diffusion.sample = self._wrapped_sample
+
+    def _wrapped_sample(self, batch_size, horizon, *, inpaint=None, **kw):
+        from methods.backbone.hooks import Inpaint, make_inpaint
+
+        pl = self.pl
+        shape = (batch_size, horizon, pl.transition_dim)
+        base = make_inpaint(inpaint, shape, "cpu")
+        mask = base.mask.expand(shape).clone()
+        values = base.values.expand(shape).clone()
+        obs, goal = self._obs, self._goal
+        reached = obs[:, OBS_HINGE] >= goal[:, 0] - self.tol
+        if reached.any():
+            target = obs.clone()
+            target[:, OBS_HINGE] = goal[:, 0]
+            tn = pl.state_normalizer.normalize(target)
+            if self.mode == "hinge":
+                dims = [OBS_HINGE]
+            elif self.mode == "encodings":
+                dims = [OBS_HINGE] + [d for n in ("latch", "handle", "palm_minus_handle", "open_flag")
+                                      for d in range(*FIELDS[n])]
+            else:
+                dims = list(range(pl.state_dim))
+            cols = [pl.state_slice.start + d for d in dims]
+            for b in torch.nonzero(reached).flatten().tolist():
+                mask[b, 1:, cols] = True
+                values[b, 1:, cols] = tn[b, dims]
+        return self._sample(batch_size, horizon, inpaint=Inpaint(mask, values), **kw)
+
+    def plan(self, obs, goal, **kw):
+        self._obs, self._goal = torch.as_tensor(obs, dtype=torch.float32), torch.as_tensor(goal, dtype=torch.float32)
+        return self.pl.plan(obs, goal, **kw)
+
+    def __getattr__(self, name):
+        return getattr(self.pl, name)
+
+
+def oracle(preset: str, data_source: str, mode: str, goals, tries: int, seeds: int, overrides=None) -> dict:
+    from bench.data import state_scale
+    from bench.evaluate import evaluate
+    from bench.tasks import get_task
+
+    out = {"mode": mode, "goals": {}}
+    for g in goals:
+        prep = _load(preset, data_source, f"door_open@{g}", overrides)
+        pl = prep.planner.eval()
+        wrapped = OracleInpaint(pl, mode)
+        cfg = prep.eval_config(tries=tries, seeds=seeds, split="tune", timing_episodes=0, progress=False)
+        res = evaluate(wrapped, get_task(f"door_open@{g}"), cfg, scale=state_scale(prep.data), method_id="oracle")
+        eps = res.records
+        finals = [math.degrees(e["final_goal_quantity"][0]) for e in eps]
+        out["goals"][str(g)] = {"success": res.summary["success_mean"], "ghost_l2": res.summary["ghost_l2"],
+                                "final_hinge_deg_median": round(float(np.median(finals)), 1),
+                                "final_hinge_deg": [round(f, 1) for f in finals],
+                                "episodes": [{k: e[k] for k in ("seed", "success", "final_goal_quantity",
+                                                                "goal_trace")} for e in eps]}
+        print(f"oracle {mode} open {g}: success {res.summary['success_mean']:.2f}, median final hinge "
+              f"{np.median(finals):.1f}, ghost {res.summary['ghost_l2']:.2f}", file=sys.stderr)
+    return out
+
+
+def main(argv=None) -> int:
+    from bench.run import git_commit
+
+    p = argparse.ArgumentParser(prog="python -m bench.guidance_diag")
+    p.add_argument("what", choices=["jacobian", "oracle"])
+    p.add_argument("--preset", default="cpu")
+    p.add_argument("--data-source", default="dapg")
+    p.add_argument("--mode", default="hinge", choices=["hinge", "encodings", "freeze"])
+    p.add_argument("--goals", type=float, nargs="+", default=[40, 80])
+    p.add_argument("--tries", type=int, default=2)
+    p.add_argument("--seeds", type=int, default=10)
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="sampling settings")
+    p.add_argument("--out", default=None)
+    a = p.parse_args(argv)
+    torch.set_num_threads(1)
+    from bench.run import parse_overrides
+
+    over = parse_overrides(a.set, "dexhanddiff", "door_open@40") if a.set else None
+    if a.what == "jacobian":
+        rec = jacobian(_load(a.preset, a.data_source, overrides=over))
+    else:
+        rec = oracle(a.preset, a.data_source, a.mode, [g if g % 1 else int(g) for g in a.goals], a.tries, a.seeds,
+                     over)
+    rec.update(command="python -m bench.guidance_diag " + " ".join(argv if argv is not None else sys.argv[1:]),
+               preset=a.preset, git=git_commit(), settings=a.set)
+    text = json.dumps(rec, indent=1)
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(text + "\n")
+    else:
+        print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
