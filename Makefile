@@ -15,7 +15,7 @@ TABLE_DEPS = data-smoke
 endif
 SWEEP = $(PY) -m bench.sweep --preset $(PRESET) --executor $(EXECUTOR) --workers $(WORKERS) $(DATA_ARGS)
 
-.PHONY: install test test-fast tasks data-door data-smoke quick clean table1 table2 table3 table4 ablation \
+.PHONY: install test test-fast tasks data-door data-smoke quick quick-train clean table1 table2 table3 table4 ablation \
 	efficiency efficiency-table door-curve tables data-door-full door-cpu
 
 # One command installs everything into .venv (torch first, so no CUDA build is pulled in).
@@ -35,12 +35,18 @@ test-fast:
 tasks:
 	$(PY) -m bench.tasks
 
-# A small DAPG-regenerated door expert set (what `make quick` trains on).
+# A small DAPG-regenerated door expert set (what `make quick-train` trains on).
 data-door:
 	$(PY) -m data_collection.adroit --task door --source dapg --episodes 100
 
-# The main job on the quick preset: train and evaluate DexHandDiff on the 30-degree door goal.
+# The main job, quickly: the shipped cpu-preset DexHandDiff door model (results/cpu/models/, no training and no
+# dataset needed) evaluated on the training goal and on a held-out one, 1 try x 5 seeds each (a few minutes).
+# `make quick-train` trains and evaluates the `quick` preset instead (about 11 minutes; needs `make data-door`).
 quick:
+	$(PY) -m bench.run --method dexhanddiff --task door_open90 --preset cpu --shipped --tries 1 --seeds 5
+	$(PY) -m bench.run --method dexhanddiff --task door_open50 --preset cpu --shipped --tries 1 --seeds 5
+
+quick-train:
 	$(PY) -m bench.run --method dexhanddiff --task door_open30 --preset quick --data-source dapg
 
 # 10-episode DAPG sets per Adroit task for the smoke preset (seconds); block needs the TQC expert's set.

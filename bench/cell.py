@@ -176,12 +176,14 @@ class Prepared:
 def prepare(method: str, task, preset, *, data_source: str = "auto", data_root=None, max_episodes=None,
             ckpt_dir=None, device: str = "cpu", retrain: bool = False, train: bool = True,
             max_episode_steps: int | None = None, data=None, log=None,
-            planner_overrides: dict | None = None, lazy_data: bool = False) -> Prepared:
+            planner_overrides: dict | None = None, lazy_data: bool = False, shipped_only: bool = False) -> Prepared:
     """Load data, build the planner and (if `train`) train or reuse its model. Raises DataError or
     MethodUnavailable for user-facing problems. `data` may pass an already loaded `EpisodeBatch`. `lazy_data`:
     when the model is already trained (and not `retrain`), `data` is only the dataset's `DatasetSummary`
     (identity, size, ghost-L2 scale; cached on disk) instead of every episode: evaluating a trained model needs
-    nothing more, since its normalisers come from the checkpoint."""
+    nothing more, since its normalisers come from the checkpoint. `shipped_only`: the model of this method,
+    config and preset shipped in the repository (`bench.shipped`), whatever data this machine has (MethodUnavailable
+    when there is none)."""
     import torch
 
     from bench.data import DataError, dataset_identity, dataset_summary, training_episodes
@@ -203,6 +205,15 @@ def prepare(method: str, task, preset, *, data_source: str = "auto", data_root=N
         planner = registry.build_planner(method, problem, **{**dict(preset.planner), **(planner_overrides or {})})
     except TypeError as e:
         raise MethodUnavailable(f"method {method} does not take these settings ({e})") from None
+    if shipped_only:
+        from bench.shipped import find_by_identity, load_summary
+
+        shipped = find_by_identity(preset, checkpoint_meta(type(planner), planner.config, "", "", None),
+                                   task.train_data)
+        if shipped is None:
+            raise MethodUnavailable(f"no shipped {method} model of preset {preset.name} for {task.train_data} tasks "
+                                    f"under results/{preset.name}/models (python -m bench.shipped exports one)")
+        data = load_summary(shipped)
     if data is None and lazy_data and not retrain:
         try:
             dataset_id, dataset_hash = dataset_identity(task, data_source, data_root, max_episodes)

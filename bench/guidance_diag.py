@@ -2,6 +2,7 @@
 
     python -m bench.guidance_diag jacobian [--preset cpu] [--out FILE]
     python -m bench.guidance_diag oracle --mode hinge|encodings|freeze [--goals 40 80] [--out FILE]
+    python -m bench.guidance_diag sweep NAME=FIELD=VALUE[;FIELD=VALUE...] ... [--out-dir DIR]
 
 ``jacobian`` (no simulator): from 16 training states with the door at 12-28 degrees and the palm at the handle,
 an unguided sampling run is recorded; at several denoising steps the sample x_t is perturbed along a direction in
@@ -19,6 +20,11 @@ hinge >= goal - 2 degrees), every later plan has, for all its steps after the fi
 inpainted at the goal, (``encodings``) also the latch, handle, palm - handle and flag at their observed values
 (the door is at the goal, so these are its consistent encodings), or (``freeze``) the whole state held at the
 observation. Does the executed door stop there?
+
+``sweep`` (closed loop): each named setting of sampling fields evaluated on the held-out goals (tune split), one
+record per setting and goal (``<out-dir>/<name>_a<goal>.json``, skipped when present): success, ghost L2, the final
+hinge of every episode and, from the episodes' goal traces, the median hinge the plans promised at their end while
+the door was open but short of the goal (does the plan follow the goal?).
 """
 from __future__ import annotations
 
@@ -244,11 +250,59 @@ def oracle(preset: str, data_source: str, mode: str, goals, tries: int, seeds: i
     return out
 
 
+def _promised_end_deg(episodes, goal_rad) -> float | None:
+    ends = [row[3] for e in episodes for row in (e["goal_trace"] or []) if 0.2 < row[1] < goal_rad - 0.05]
+    return round(math.degrees(float(np.median(ends))), 1) if ends else None
+
+
+def sweep(preset: str, data_source: str, specs: list[str], goals, tries: int, seeds: int, out_dir: Path) -> dict:
+    from bench.data import state_scale
+    from bench.evaluate import evaluate
+    from bench.run import parse_overrides
+    from bench.tasks import get_task
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    table = {}
+    for spec in specs:
+        name, _, sets = spec.partition("=")
+        sets = [x for x in sets.split(";") if x]
+        over = parse_overrides(sets, "dexhanddiff", "door_open@40") if sets else None
+        for g in goals:
+            f = out_dir / f"{name}_a{g}.json"
+            if f.is_file():
+                rec = json.loads(f.read_text())
+            else:
+                prep = _load(preset, data_source, f"door_open@{g}", over)
+                cfg = prep.eval_config(tries=tries, seeds=seeds, split="tune", timing_episodes=0, progress=False)
+                res = evaluate(prep.planner, get_task(f"door_open@{g}"), cfg, scale=state_scale(prep.data),
+                               method_id="dexhanddiff")
+                finals = [math.degrees(e["final_goal_quantity"][0]) for e in res.records]
+                rec = {"setting": name, "set": sets, "goal_deg": g, "tries": tries, "seeds": seeds,
+                       "success": res.summary["success_mean"], "success_per_try": res.summary["success_per_try"],
+                       "ghost_l2": res.summary["ghost_l2"], "plan_ms_mean": res.summary["plan_ms_mean"],
+                       "final_hinge_deg_median": round(float(np.median(finals)), 1),
+                       "final_hinge_deg": [round(x, 1) for x in finals],
+                       "plan_end_deg_median_below_goal": _promised_end_deg(res.records, math.radians(g)),
+                       "model": prep.model_key,
+                       "episodes": [{k: e[k] for k in ("seed", "try", "success", "final_goal_quantity",
+                                                       "ghost_l2", "min_contact_distance", "goal_trace")}
+                                    for e in res.records]}
+                f.write_text(json.dumps(rec, indent=1) + "\n")
+            table[f"{name}@{g}"] = {k: rec[k] for k in ("success", "final_hinge_deg_median", "ghost_l2",
+                                                         "plan_end_deg_median_below_goal")}
+            print(f"{name:>14} open {g}: success {rec['success']:.2f}, final hinge {rec['final_hinge_deg_median']}, "
+                  f"plan end {rec['plan_end_deg_median_below_goal']}, ghost {rec['ghost_l2']:.2f}", file=sys.stderr,
+                  flush=True)
+    return table
+
+
 def main(argv=None) -> int:
     from bench.run import git_commit
 
     p = argparse.ArgumentParser(prog="python -m bench.guidance_diag")
-    p.add_argument("what", choices=["jacobian", "oracle"])
+    p.add_argument("what", choices=["jacobian", "oracle", "sweep"])
+    p.add_argument("specs", nargs="*", help="sweep: NAME=FIELD=VALUE[;FIELD=VALUE...] (JSON values)")
+    p.add_argument("--out-dir", default="results/cpu/guidance_law", help="sweep: one record per setting and goal")
     p.add_argument("--preset", default="cpu")
     p.add_argument("--data-source", default="dapg")
     p.add_argument("--mode", default="hinge", choices=["hinge", "encodings", "freeze"])
@@ -262,11 +316,13 @@ def main(argv=None) -> int:
     from bench.run import parse_overrides
 
     over = parse_overrides(a.set, "dexhanddiff", "door_open@40") if a.set else None
-    if a.what == "jacobian":
+    goals = [g if g % 1 else int(g) for g in a.goals]
+    if a.what == "sweep":
+        rec = {"table": sweep(a.preset, a.data_source, a.specs, goals, a.tries, a.seeds, Path(a.out_dir))}
+    elif a.what == "jacobian":
         rec = jacobian(_load(a.preset, a.data_source, overrides=over))
     else:
-        rec = oracle(a.preset, a.data_source, a.mode, [g if g % 1 else int(g) for g in a.goals], a.tries, a.seeds,
-                     over)
+        rec = oracle(a.preset, a.data_source, a.mode, goals, a.tries, a.seeds, over)
     rec.update(command="python -m bench.guidance_diag " + " ".join(argv if argv is not None else sys.argv[1:]),
                preset=a.preset, git=git_commit(), settings=a.set)
     text = json.dumps(rec, indent=1)

@@ -87,6 +87,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="a sampling-time planner setting, e.g. guidance_scale=2000 (JSON values; repeatable). Only "
                         "fields that leave the trained model unchanged are allowed, so the checkpoint is reused")
     p.add_argument("--retrain", action="store_true", help="discard a cached model and train from scratch")
+    p.add_argument("--shipped", action="store_true",
+                   help="evaluate the model of this method, config and preset committed under results/<preset>/models "
+                        "(bench.shipped) whatever training data this machine has; an error if there is none")
     p.add_argument("--plan-horizon", type=int, default=None)
     p.add_argument("--replan-every", type=int, default=None)
     p.add_argument("--max-episode-steps", type=int, default=None)
@@ -278,7 +281,8 @@ def run(a) -> dict:
         prep = prepare(a.method, a.task, preset_arg, data_source=a.data_source, data_root=a.data_root,
                        max_episodes=a.max_episodes, ckpt_dir=a.ckpt_dir, device=a.device,
                        max_episode_steps=a.max_episode_steps, train=False, log=_log,
-                       planner_overrides=getattr(a, "planner_overrides", None), lazy_data=not a.retrain)
+                       planner_overrides=getattr(a, "planner_overrides", None), lazy_data=not a.retrain,
+                       shipped_only=a.shipped)
     except MethodUnavailable as e:
         raise UserError(str(e)) from None
     from methods.checkpoint import CheckpointError

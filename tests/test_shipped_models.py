@@ -56,6 +56,16 @@ def test_export_then_evaluate_without_training_or_data(data_root, tmp_path, monk
     p2 = bare.planner.eval().plan(obs, torch.ones(1, 1), generator=torch.Generator().manual_seed(0))
     assert torch.equal(p1.actions, p2.actions)
 
+    # --shipped: the committed model whatever data is here; a clear error where none is committed
+    only = prepare("dexhanddiff", "door_open30", "smoke", data_source="dapg", data_root=tmp_path / "no_data",
+                   ckpt_dir=tmp_path / "ckpt_e", shipped_only=True)
+    assert only.model_key == trained.model_key and only.train_info["shipped"] == str(out)
+    from bench.cell import MethodUnavailable
+
+    with pytest.raises(MethodUnavailable, match="no shipped diffuser model"):
+        prepare("diffuser", "door_open30", "smoke", data_root=data_root, ckpt_dir=tmp_path / "ckpt_f",
+                shipped_only=True)
+
     # nothing shipped and no dataset: the usual data error
     from bench.data import DataError
 
