@@ -81,6 +81,7 @@ class _EnvProblem:
     # (states (..., S), current observation (B, S)) -> states with every entry that is a function of others
     # re-derived (guidance moves them together: DexHandDiff's consistent_encodings); None where none is
     derive_encodings: Callable | None = None
+    object_free_change: tuple[float, ...] | None = None  # per object dim: change per step the penalty leaves free
 
 
 def _door(f) -> _EnvProblem:
@@ -114,8 +115,11 @@ def _door(f) -> _EnvProblem:
         "fingers": ("fingers",),
         "wrist": ("wrist",),
     }
+    # object_free_change: the 99th percentile of the per-step |change| of latch and hinge over the moving steps
+    # of 2000 episodes of the 5000-episode DAPG door set (0.178 and 0.094 rad): changes the demonstrations make
+    # are free, faster ("ghost") ones are penalised
     return _EnvProblem((), roles, energy, condition, inpaint, contact_distance, cond_dim=1,
-                       derive_encodings=derive_encodings)
+                       derive_encodings=derive_encodings, object_free_change=(0.178, 0.094))
 
 
 def _hammer(f) -> _EnvProblem:
@@ -302,6 +306,7 @@ def planning_problem(task, *, max_episode_steps: int | None = None) -> PlanningP
             "obs_key": layout.obs_key,
             "contact_distance": env.contact_distance,
             **({"derive_encodings": env.derive_encodings} if env.derive_encodings is not None else {}),
+            **({"object_free_change": env.object_free_change} if env.object_free_change is not None else {}),
         },
     )
 

@@ -108,7 +108,7 @@ class DexHandDiffConfig(PlannerConfig):
     soft_goal: bool = False  # the paper's soft goals (interpolated targets) instead of problem.goal_energy
     align_phase: str = "always"  # "pre": alignment only before contact (the paper's case equation)
     phase_width: float = 0.02  # m, softness of the contact mask
-    object_delta: float = 0.0  # delta_2 of the object-change penalty
+    object_delta: float | None = 0.0  # delta_2 of the object-change penalty (None: the task's free band)
     finger_delta: float = 0.01  # delta_3 of the active-finger term (rad per step)
     adaptive_scale: bool = True  # the paper's per-term adaptive scaling factors (cached per episode)
     factor_measure: str = "first"  # when they are measured: "first" evaluation or a "clean" plan (compose.GuideSpec)

@@ -45,7 +45,7 @@ def problem(**kw) -> PlanningProblem:
         task_id="toy_door", obs_dim=S, action_dim=A, goal_dim=G, cond_dim=1, fields=FIELDS, roles=ROLES,
         goal_energy=goal_energy, goal_condition=lambda s, g: g[:, :1] - s[:, :1],
         goal_inpaint=lambda g: ([0], g[:, :1]), in_hand=False, contact_threshold=0.1, guidance_scale=1000.0,
-        max_episode_steps=48, extras={"derive_encodings": derive_encodings, **kw})
+        max_episode_steps=48, extras={"derive_encodings": derive_encodings, "object_free_change": (0.1,), **kw})
 
 
 def state(theta: np.ndarray) -> np.ndarray:

@@ -124,3 +124,17 @@ def test_toy_door_data_only_opens_to_ninety():
     assert np.all(np.abs(finals - 90) < 8), finals
     s = toy.state(np.array([0.3]))
     assert np.allclose(toy.step(s, np.array([[1.0]]))[0, 0], 0.4) and math.isclose(s[0, 1], 0.5 * math.cos(0.3))
+
+
+def test_object_change_penalty_leaves_the_task_band_free():
+    """delta None: changes within the task's per-dim band (problem.extras["object_free_change"]) cost nothing,
+    faster ones cost their excess; delta 0 (the legacy setting) is an L1 penalty on every change."""
+    from methods.guidance.terms import ObjectChangeTerm
+
+    p = toy.problem()  # band 0.1 rad per step on the hinge
+    states = torch.zeros(1, 4, toy.S)
+    states[0, :, 0] = torch.tensor([0.0, 0.05, 0.1, 0.3])  # steps of 0.05, 0.05, 0.2
+    band = ObjectChangeTerm(delta=None).reward(_view(p, states))
+    l1 = ObjectChangeTerm(delta=0.0).reward(_view(p, states))
+    torch.testing.assert_close(band, torch.tensor([-(0.2 - 0.1) / 3]), atol=1e-4, rtol=0)
+    torch.testing.assert_close(l1, torch.tensor([-0.3 / 3]), atol=1e-4, rtol=0)

@@ -84,7 +84,7 @@ class GuideSpec:
 
 
 def interaction_spec(problem: PlanningProblem, *, dynamics: bool = True, soft_goal: bool = False,
-                     align_phase: str = "always", object_delta: float = 0.0, finger_delta: float = 0.01,
+                     align_phase: str = "always", object_delta: float | None = 0.0, finger_delta: float = 0.01,
                      adaptive: bool = True, phase_width: float = 0.02,
                      weights: dict[str, float] | None = None, measure: str = "first") -> GuideSpec:
     """DexHandDiff's composed guidance for ``problem``.

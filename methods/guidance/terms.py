@@ -211,7 +211,9 @@ class DynamicsTerm(EnergyTerm):
 class ObjectChangeTerm(EnergyTerm):
     target: float = 12.0
     phase: str = "contact"
-    delta: float = 0.0  # per-step, per-dim change allowed for free (physical units of the object dims)
+    # per-step change of each object dim allowed for free (physical units): a number for every dim, or None for
+    # the task's own band (problem.extras["object_free_change"], one value per object dim; 0 where it has none)
+    delta: float | None = 0.0
     name: ClassVar[str] = "object_change"
 
     def applicable(self, problem):
@@ -224,7 +226,11 @@ class ObjectChangeTerm(EnergyTerm):
         o = take(view.states, obj)
         ds = o[:, 1:] - o[:, :-1]
         mag = torch.sqrt(ds * ds + _EPS)
-        return -F.relu(mag - self.delta).sum(-1).mean(dim=1)
+        delta = self.delta
+        if delta is None:
+            band = (view.problem.extras or {}).get("object_free_change")
+            delta = torch.as_tensor(band, dtype=o.dtype, device=o.device) if band is not None else 0.0
+        return -F.relu(mag - delta).sum(-1).mean(dim=1)
 
 
 @dataclass
