@@ -107,7 +107,7 @@ def _directions(pl, s0, data) -> dict[str, torch.Tensor]:
 
 
 @torch.no_grad()
-def jacobian(prep, steps=(0, 5, 10, 15, 19), eps=0.05, n_exec=8) -> dict:
+def jacobian(prep, steps=None, eps=0.05, n_exec=8) -> dict:
     from methods.backbone.hooks import make_inpaint
 
     pl = prep.planner.eval()
@@ -150,7 +150,8 @@ def jacobian(prep, steps=(0, 5, 10, 15, 19), eps=0.05, n_exec=8) -> dict:
         x0 = inp.apply(diff.to_x0(out, x, torch.full((b,), t_int)).clamp(-1, 1))
         x = inp.apply(sched.step(x0, t_int, x, generator=gen).prev_sample)
     rows = {}
-    for i in steps:
+    n = len(sched.timesteps)
+    for i in sorted(set(steps or (0, n // 4, n // 2, (3 * n) // 4, n - 1))):
         x0_ref, fin_ref = run_from(i, xs[i], states[i])
         assert torch.allclose(fin_ref, x, atol=1e-5), "replay of the reference run diverged"
         row = {"timestep": int(sched.timesteps[i])}

@@ -1,26 +1,10 @@
 """Shipped models (bench.shipped): exported once, found without training, and without the dataset."""
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import pytest
 import torch
 
-REPO = Path(__file__).resolve().parent.parent
-DAPG_DIR = Path(os.environ.get("HAND_DAPG_DIR") or (REPO / ".." / "shared" / "data" / "hand_dapg")).resolve()
-
-
-@pytest.fixture(scope="module")
-def data_root(tmp_path_factory):
-    if not (DAPG_DIR / "policies").is_dir():
-        pytest.skip(f"hand_dapg files not found at {DAPG_DIR}")
-    from data_collection import adroit
-
-    root = tmp_path_factory.mktemp("shipped_data")
-    adroit.build_dapg("door", episodes=4, seed=0, root=root, dapg_dir=DAPG_DIR, workers=1, chunk_size=4,
-                      progress=False)
-    return root
+from tests.test_bench_run import data_root  # noqa: F401 - the 4-episode door set fixture
 
 
 def test_export_then_evaluate_without_training_or_data(data_root, tmp_path, monkeypatch):
