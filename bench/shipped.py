@@ -90,9 +90,9 @@ def load_into(planner, folder: Path, meta) -> int:
     return ck.step
 
 
-def export(prep, *, command: str | None = None, force: bool = False) -> Path:
+def export(prep, *, command: str | None = None, force: bool = False, compute_note: str | None = None) -> Path:
     """Write the trained model of `prep` (a `bench.cell.Prepared`, trained to its preset's steps) as a shipped
-    folder; returns it."""
+    folder; returns it. `compute_note`: how it was trained (threads, what shared the machine), for the record."""
     import dataclasses
 
     from bench.data import summarize
@@ -117,7 +117,8 @@ def export(prep, *, command: str | None = None, force: bool = False) -> Path:
         trained = {k: v for k, v in json.loads(marker.read_text()).items() if k != "meta"}
     (out / PROVENANCE_FILE).write_text(json.dumps({
         "method": prep.method, "task_family": prep.task.train_data, "preset": prep.preset.name,
-        "train": dataclasses.asdict(prep.preset.train), "step": ck.step, "training_run": trained,
+        "train": ck.config.get("train_config") or dataclasses.asdict(prep.preset.train), "step": ck.step,
+        "training_run": trained, "compute_note": compute_note,
         "exported_from": str(src), "git": git_commit(), "machine": machine("cpu"), "command": command},
         indent=1, default=str) + "\n")
     big = [f"{p.name} ({p.stat().st_size / 2**20:.1f} MiB)" for p in out.iterdir() if p.stat().st_size > MAX_FILE_BYTES]
@@ -137,6 +138,7 @@ def main(argv=None) -> int:
     p.add_argument("--data-root", default=None)
     p.add_argument("--ckpt-dir", default=None)
     p.add_argument("--force", action="store_true")
+    p.add_argument("--note", default=None, help="how the model was trained (threads, what shared the machine)")
     a = p.parse_args(argv)
     prep = prepare(a.method, a.task, a.preset, data_source=a.data_source, data_root=a.data_root,
                    ckpt_dir=a.ckpt_dir, train=False, lazy_data=True)
@@ -145,7 +147,8 @@ def main(argv=None) -> int:
     if not is_trained(prep.run_dir, prep.preset.train.steps):
         print(f"error: model {prep.model_key} is not trained in {prep.run_dir}", file=sys.stderr)
         return 2
-    out = export(prep, command="python -m bench.shipped " + " ".join(argv or sys.argv[1:]), force=a.force)
+    out = export(prep, command="python -m bench.shipped " + " ".join(argv or sys.argv[1:]), force=a.force,
+                 compute_note=a.note)
     print(f"wrote {out} ({sum(f.stat().st_size for f in out.iterdir()) / 2**20:.1f} MiB)")
     return 0
 
