@@ -3,6 +3,7 @@
     python -m bench.guidance_diag jacobian [--preset cpu] [--out FILE]
     python -m bench.guidance_diag oracle --mode hinge|encodings|freeze [--goals 40 80] [--out FILE]
     python -m bench.guidance_diag sweep NAME=FIELD=VALUE[;FIELD=VALUE...] ... [--out-dir DIR]
+    python -m bench.guidance_diag dynamics [--out FILE]
 
 ``jacobian`` (no simulator): from 16 training states with the door at 12-28 degrees and the palm at the handle,
 an unguided sampling run is recorded; at several denoising steps the sample x_t is perturbed along a direction in
@@ -20,6 +21,12 @@ hinge >= goal - 2 degrees), every later plan has, for all its steps after the fi
 inpainted at the goal, (``encodings``) also the latch, handle, palm - handle and flag at their observed values
 (the door is at the goal, so these are its consistent encodings), or (``freeze``) the whole state held at the
 observation. Does the executed door stop there?
+
+``dynamics`` (simulator): does the learned dynamics model know what an action change does? From 200 demonstration
+states with the palm at the handle and the door at 6-60 degrees, the simulator is stepped once with the data's action
+and once with that action moved by 0.3 normalised units along a random direction; the model's predicted change of
+the next state (normalised) is compared with the simulator's (ratio of norms, cosine), for the whole state and for
+the hinge.
 
 ``sweep`` (closed loop): each named setting of sampling fields evaluated on the held-out goals (tune split), one
 record per setting and goal (``<out-dir>/<name>_a<goal>.json``, skipped when present): success, ghost L2, the final
@@ -42,9 +49,14 @@ from bench.tasks.door import LAYOUT, OBS_HINGE
 FIELDS = {n: (a, b) for n, a, b in LAYOUT.fields}
 
 
+TRAIN_STEPS: int | None = None  # --train-steps: the preset's model trained further (bench.run --train-steps)
+
+
 def _load(preset: str, data_source: str, task: str = "door_open@40", overrides=None):
     from bench.cell import prepare
+    from bench.presets import get_preset
 
+    preset = get_preset(preset) if TRAIN_STEPS is None else get_preset(preset).with_train_steps(TRAIN_STEPS)
     prep = prepare("dexhanddiff", task, preset, data_source=data_source, train=False, lazy_data=False,
                    planner_overrides=overrides)
     prep.ensure_trained()
@@ -227,6 +239,14 @@ class OracleInpaint:
         return getattr(self.pl, name)
 
 
+def reached_summary(episodes, goal_deg: float, tol_deg: float = 2.0) -> dict:
+    """Of the episodes whose door reached the goal (the oracle's trigger), how many and where they ended."""
+    hit = [e for e in episodes if e["goal_trace"] and max(r[1] for r in e["goal_trace"]) >= math.radians(goal_deg - tol_deg)]
+    finals = sorted(round(math.degrees(e["final_goal_quantity"][0]), 1) for e in hit)
+    return {"reached_goal": len(hit), "of": len(episodes), "final_hinge_deg_of_reached": finals,
+            "stopped_within_10deg": sum(abs(f - goal_deg) <= 10 for f in finals)}
+
+
 def oracle(preset: str, data_source: str, mode: str, goals, tries: int, seeds: int, overrides=None) -> dict:
     from bench.data import state_scale
     from bench.evaluate import evaluate
@@ -244,11 +264,69 @@ def oracle(preset: str, data_source: str, mode: str, goals, tries: int, seeds: i
         out["goals"][str(g)] = {"success": res.summary["success_mean"], "ghost_l2": res.summary["ghost_l2"],
                                 "final_hinge_deg_median": round(float(np.median(finals)), 1),
                                 "final_hinge_deg": [round(f, 1) for f in finals],
+                                **reached_summary(eps, g),
                                 "episodes": [{k: e[k] for k in ("seed", "success", "final_goal_quantity",
                                                                 "goal_trace")} for e in eps]}
         print(f"oracle {mode} open {g}: success {res.summary['success_mean']:.2f}, median final hinge "
               f"{np.median(finals):.1f}, ghost {res.summary['ghost_l2']:.2f}", file=sys.stderr)
     return out
+
+
+@torch.no_grad()
+def dynamics_check(prep, n=200, delta=0.3, seed=0) -> dict:
+    from bench.tasks import get_task
+    from data_collection.adroit import load_adroit_dataset
+
+    pl = prep.planner.eval()
+    ds = load_adroit_dataset("door", source="dapg")
+    rng = np.random.default_rng(seed)
+    env = get_task("door_open90").make_env()
+    u = env.unwrapped
+    env.reset(seed=0)
+    sn, an = pl.state_normalizer, pl.action_normalizer
+    rows = []
+    for i in rng.permutation(ds.total_episodes)[:2 * n]:
+        ep = ds[int(i)]
+        obs = np.asarray(ep.observations)
+        ok = np.where((obs[:-1, OBS_HINGE] > 0.1) & (obs[:-1, OBS_HINGE] < 1.05)
+                      & (np.linalg.norm(obs[:-1, slice(*FIELDS["palm_minus_handle"])], axis=1) < 0.06))[0]
+        if not len(ok):
+            continue
+        t = int(rng.choice(ok))
+        state = {k: np.asarray(v[t], dtype=np.float64) for k, v in ep.infos["state"].items()}
+        a = torch.as_tensor(ep.actions[t], dtype=torch.float32)[None]
+        direction = torch.as_tensor(rng.normal(size=a.shape[1]), dtype=torch.float32)
+        a2n = (an.normalize(a) + delta * direction / direction.norm()).clamp(-1, 1)
+        a2 = an.unnormalize(a2n)
+        nxt = []
+        for act in (a, a2):
+            u.set_env_state(state)
+            o, *_ = env.step(act[0].numpy().astype(np.float64))
+            nxt.append(torch.as_tensor(o, dtype=torch.float32)[None])
+        s0 = sn.normalize(torch.as_tensor(obs[t], dtype=torch.float32)[None])
+        sim = sn.normalize(nxt[1]) - sn.normalize(nxt[0])
+        model = pl.dynamics(s0, a2n) - pl.dynamics(s0, an.normalize(a))
+        h = OBS_HINGE
+        rows.append((float(model.norm() / sim.norm().clamp_min(1e-9)),
+                     float(torch.nn.functional.cosine_similarity(model, sim).item()),
+                     float(model[0, h]), float(sim[0, h]),
+                     float(((pl.dynamics(s0, an.normalize(a)) - sn.normalize(nxt[0])) ** 2).sum())))
+        if len(rows) == n:
+            break
+    env.close()
+    r = np.array(rows)
+    hinge_corr = float(np.corrcoef(r[:, 2], r[:, 3])[0, 1])
+    return {"what": "change of the next state (normalised) when the action moves by `delta` normalised units "
+                    "along a random direction: learned dynamics model vs simulator, over `n` demonstration states",
+            "n": len(rows), "delta": delta,
+            "norm_ratio_model_over_sim": {"median": round(float(np.median(r[:, 0])), 3),
+                                          "p10": round(float(np.percentile(r[:, 0], 10)), 3),
+                                          "p90": round(float(np.percentile(r[:, 0], 90)), 3)},
+            "cosine_median": round(float(np.median(r[:, 1])), 3),
+            "hinge_change_correlation": round(hinge_corr, 3),
+            "hinge_change_abs_median": {"model": round(float(np.median(np.abs(r[:, 2]))), 5),
+                                        "sim": round(float(np.median(np.abs(r[:, 3]))), 5)},
+            "one_step_error_data_action_median": round(float(np.median(r[:, 4])), 4)}
 
 
 def _promised_end_deg(episodes, goal_rad) -> float | None:
@@ -301,7 +379,7 @@ def main(argv=None) -> int:
     from bench.run import git_commit
 
     p = argparse.ArgumentParser(prog="python -m bench.guidance_diag")
-    p.add_argument("what", choices=["jacobian", "oracle", "sweep"])
+    p.add_argument("what", choices=["jacobian", "oracle", "sweep", "dynamics"])
     p.add_argument("specs", nargs="*", help="sweep: NAME=FIELD=VALUE[;FIELD=VALUE...] (JSON values)")
     p.add_argument("--out-dir", default="results/cpu/guidance_law", help="sweep: one record per setting and goal")
     p.add_argument("--preset", default="cpu")
@@ -312,7 +390,10 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, default=10)
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="sampling settings")
     p.add_argument("--out", default=None)
+    p.add_argument("--train-steps", type=int, default=None, help="the preset's model trained to N steps")
     a = p.parse_args(argv)
+    global TRAIN_STEPS
+    TRAIN_STEPS = a.train_steps
     torch.set_num_threads(1)
     from bench.run import parse_overrides
 
@@ -320,6 +401,9 @@ def main(argv=None) -> int:
     goals = [g if g % 1 else int(g) for g in a.goals]
     if a.what == "sweep":
         rec = {"table": sweep(a.preset, a.data_source, a.specs, goals, a.tries, a.seeds, Path(a.out_dir))}
+    elif a.what == "dynamics":
+        rec = dynamics_check(_load(a.preset, a.data_source))
+        print(json.dumps(rec), file=sys.stderr)
     elif a.what == "jacobian":
         rec = jacobian(_load(a.preset, a.data_source, overrides=over))
     else:
