@@ -165,8 +165,9 @@ class Prepared:
         self.train_info = train_or_load(self.planner, self.data, self.preset, self.meta, self.run_dir, device,
                                         retrain)
         if log:
-            log(("trained" if self.train_info["trained"] else "reused")
-                + f" model in {self.run_dir} ({self.train_info['wall_s']:.1f} s)")
+            where = self.train_info.get("shipped") or self.run_dir
+            log(("trained" if self.train_info["trained"] else "reused shipped" if "shipped" in self.train_info
+                 else "reused") + f" model in {where} ({self.train_info['wall_s']:.1f} s)")
         return self.train_info
 
     def eval_config(self, **overrides):
