@@ -42,6 +42,15 @@ the planned actions (whose only gradient is the small dynamics term) move as far
 paper writes it). Both are measured on held-out door goals in ``results/cpu/README.md``; neither made the plans
 follow the goal at the CPU training budget, so the defaults stay.
 
+Further sampling options, all off by default (their effect on held-out door goals: results/cpu/guidance_law/):
+``consistent_encodings`` moves every state entry that the task derives from the guided quantity with it after each
+guide step (``problem.extras["derive_encodings"]``: the door's handle position, palm - handle and open flag follow
+the hinge and latch through the door's geometry); ``factor_measure="clean"`` measures the adaptive factors on a
+plan's last denoising step, and a contact-gated term's only once its phase is on, instead of on the first
+evaluation; ``object_delta=None`` gives the object-change penalty the task's free band
+(``problem.extras["object_free_change"]``); ``action_projection_steps`` replaces the planned actions by those that
+make the learned dynamics model reproduce the planned states (``methods.dynamics.dynamics_consistent_actions``).
+
 Variants (``guide`` and friends; see ``VARIANTS``, and ``methods.registry``)
 ---------------------------------------------------------------------------
 ``guide="interaction"`` the full dual-phase composition (``interaction_spec``), ``"goal"`` the task's goal energy
