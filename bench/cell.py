@@ -206,11 +206,15 @@ def prepare(method: str, task, preset, *, data_source: str = "auto", data_root=N
         planner = registry.build_planner(method, problem, **{**dict(preset.planner), **(planner_overrides or {})})
     except TypeError as e:
         raise MethodUnavailable(f"method {method} does not take these settings ({e})") from None
-    if shipped_only:
-        from bench.shipped import find_by_identity, load_summary
+    def shipped_by_identity():  # a shipped model of this method, training config, preset and env (any data)
+        from bench.shipped import find_by_identity
 
-        shipped = find_by_identity(preset, checkpoint_meta(type(planner), planner.config, "", "", None),
-                                   task.train_data)
+        return find_by_identity(preset, checkpoint_meta(type(planner), planner.config, "", "", None), task.train_data)
+
+    if shipped_only:
+        from bench.shipped import load_summary
+
+        shipped = shipped_by_identity()
         if shipped is None:
             raise MethodUnavailable(f"no shipped {method} model of preset {preset.name} for {task.train_data} tasks "
                                     f"under results/{preset.name}/models (python -m bench.shipped exports one)")
@@ -219,10 +223,9 @@ def prepare(method: str, task, preset, *, data_source: str = "auto", data_root=N
         try:
             dataset_id, dataset_hash = dataset_identity(task, data_source, data_root, max_episodes)
         except DataError:  # no dataset here: a shipped model of this method and preset still evaluates
-            from bench.shipped import find_by_identity, load_summary
+            from bench.shipped import load_summary
 
-            shipped = find_by_identity(preset, checkpoint_meta(type(planner), planner.config, "", "", None),
-                                       task.train_data) if max_episodes is None else None
+            shipped = shipped_by_identity() if max_episodes is None else None
             if shipped is None:
                 raise
             data = load_summary(shipped)
