@@ -93,7 +93,7 @@ def _directions(pl, s0, data) -> dict[str, torch.Tensor]:
 
     sn = pl.state_normalizer
     eps = 1e-3
-    unit = sn.unnormalize(torch.zeros(1, pl.state_dim) + 0.0)
+    unit = sn.unnormalize(torch.zeros(1, pl.state_dim))
     dphys = (sn.unnormalize(torch.full((1, pl.state_dim), eps)) - unit)[0] / eps  # d phys / d norm, per dim
     hinge_per_unit = float(dphys[OBS_HINGE])
     out = {}

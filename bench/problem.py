@@ -100,11 +100,6 @@ def _door(f) -> _EnvProblem:
     def contact_distance(states):
         return _norm(states[..., off])
 
-    def derive_encodings(states, ref):  # the handle, palm - handle and open flag follow the hinge and latch
-        from bench.tasks.door import angle_encodings
-
-        return angle_encodings(states, ref)
-
     roles = {
         "hand": ("hand_joints", "palm"),
         "palm": ("palm",),
@@ -115,11 +110,13 @@ def _door(f) -> _EnvProblem:
         "fingers": ("fingers",),
         "wrist": ("wrist",),
     }
+    from bench.tasks.door import angle_encodings  # the handle, palm - handle and open flag follow hinge and latch
+
     # object_free_change: the 99th percentile of the per-step |change| of latch and hinge over the moving steps
     # of 2000 episodes of the 5000-episode DAPG door set (0.178 and 0.094 rad): changes the demonstrations make
     # are free, faster ("ghost") ones are penalised
     return _EnvProblem((), roles, energy, condition, inpaint, contact_distance, cond_dim=1,
-                       derive_encodings=derive_encodings, object_free_change=(0.178, 0.094))
+                       derive_encodings=angle_encodings, object_free_change=(0.178, 0.094))
 
 
 def _hammer(f) -> _EnvProblem:
