@@ -128,6 +128,12 @@ class GoalSpace(ABC):
     def from_episode(self, episode) -> Goal:
         """The goal a recorded minari `EpisodeData` was pursuing."""
 
+    def relabel(self, observations: np.ndarray, old_vector, new_vector) -> np.ndarray:
+        """`observations` (..., obs_dim) of an episode recorded with goal vector `old_vector`, rewritten as if the
+        goal had been `new_vector` (the entries that encode the goal; nothing physical changes). The default
+        suits goal spaces whose goal is not in the observation (door angle, hammer depth): a copy."""
+        return np.array(observations, copy=True)
+
 
 @dataclass(frozen=True)
 class HalfSplit:

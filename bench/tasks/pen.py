@@ -92,6 +92,13 @@ class PenGoalSpace(GoalSpace):
         u.set_env_state(st)
         return u._get_obs()
 
+    def relabel(self, observations, old_vector, new_vector):
+        obs = np.array(observations, copy=True)
+        axis = np.asarray(new_vector, dtype=obs.dtype)
+        obs[..., 36:39] = axis
+        obs[..., 42:45] = obs[..., 33:36] - axis  # the target position (39:42) does not depend on the goal
+        return obs
+
     def from_episode(self, episode):
         obs = episode_step_observations(episode)
         goal = {"axis": np.asarray(obs[0, 36:39], dtype=np.float64)}

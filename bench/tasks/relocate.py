@@ -79,6 +79,13 @@ class RelocateGoalSpace(GoalSpace):
         u.set_env_state(st)  # right after reset, so obj_pos round-trips
         return u._get_obs()
 
+    def relabel(self, observations, old_vector, new_vector):
+        obs = np.array(observations, copy=True)
+        shift = (np.asarray(old_vector, dtype=np.float64) - np.asarray(new_vector, dtype=np.float64)).astype(obs.dtype)
+        obs[..., 33:36] += shift  # palm - target
+        obs[..., 36:39] += shift  # ball - target
+        return obs
+
     def from_episode(self, episode):
         try:
             state = episode_state(episode)

@@ -1,0 +1,102 @@
+"""The data prior of a task: what imitating its training data, with no goal adaptation, would score on its test goals.
+
+For every test goal of the protocol's seeds (the goals `TaskEnv` draws for `episode_seed(try, seed, split)`) and every
+training episode, the episode's recorded observations are relabelled to that goal (`GoalSpace.relabel`: only the
+entries that encode the goal change) and scored with the task's own success rule. Two numbers follow:
+
+* ``random_demo``: the mean over (goal, episode) pairs, the success of a planner that reproduces a random training
+  episode whatever the goal;
+* ``best_demo``: the share of test goals that at least one training episode meets, an upper bound for any planner
+  that only reproduces training trajectories (it would also have to pick the right one).
+
+A half-side split trains on one side and tests on the other, so both numbers say how much of a score needs real
+adaptation. Relabelling is exact only where the goal does not act on the physics, true of every Adroit task here
+(the pen and relocate targets are sites the hand never touches; the door angle and nail depth are scoring targets).
+
+    python -m bench.data_prior --task pen_half [--source dapg] [--max-episodes N] [--out FILE.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.data import DataError, training_episodes
+from bench.evaluate import EvalConfig, episode_seed
+
+PROTOCOL = EvalConfig()  # 3 tries x 10 seeds
+from bench.tasks import get_task
+
+
+def test_goals(task, tries: int = PROTOCOL.tries, seeds: int = PROTOCOL.seeds, split: str = "test") -> list:
+    """The goals the evaluation protocol draws for `tries` x `seeds` episodes of `split`."""
+    return [task.sample_goal_for_seed(episode_seed(t, s, split)) for t in range(tries) for s in range(seeds)]
+
+
+def score_matrix(task, observations, goal_vectors, goals) -> np.ndarray:
+    """success[g, e]: training episode e, relabelled to test goal g, meets the task's rule."""
+    if task.layout.obs_key is not None:
+        raise DataError(f"{task.id}: the data prior reads flat observations; this task's rule needs the dict ones")
+    space = task.goal_space
+    out = np.zeros((len(goals), len(observations)), dtype=bool)
+    for g, goal in enumerate(goals):
+        new = task.goal_vector(goal)
+        for e, (obs, old) in enumerate(zip(observations, goal_vectors)):
+            post = np.asarray(obs)[1:]  # the rule reads post-step observations; row 0 is the reset
+            out[g, e] = task.evaluate(space.relabel(post, old, new), goal)
+    return out
+
+
+def data_prior(task_id: str, source: str = "auto", root=None, max_episodes: int | None = None,
+               tries: int = PROTOCOL.tries, seeds: int = PROTOCOL.seeds, split: str = "test") -> dict:
+    task = get_task(task_id)
+    t0 = time.perf_counter()
+    data = training_episodes(task, source=source, root=root, max_episodes=max_episodes)
+    goals = test_goals(task, tries, seeds, split)
+    ok = score_matrix(task, data.observations, data.goals, goals)
+    return {
+        "task": task.id, "dataset": data.dataset_id, "dataset_hash": data.dataset_hash,
+        "train_episodes": len(data.observations), "split": split, "goals": len(goals),
+        "train_side": None if task.split is None else task.split.train_side,
+        "test_side": None if task.split is None else task.split.test_side,
+        "random_demo": float(ok.mean()), "best_demo": float(ok.any(axis=1).mean()),
+        "per_goal_share": [float(x) for x in ok.mean(axis=1)],
+        "wall_s": round(time.perf_counter() - t0, 1),
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.data_prior", description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", required=True, action="append", help="task id (repeatable)")
+    p.add_argument("--source", default="auto", help="dataset source (auto, minari, dapg)")
+    p.add_argument("--data-root", default=None)
+    p.add_argument("--max-episodes", type=int, default=None)
+    p.add_argument("--tries", type=int, default=PROTOCOL.tries)
+    p.add_argument("--seeds", type=int, default=PROTOCOL.seeds)
+    p.add_argument("--split", default="test", choices=["test", "tune"])
+    p.add_argument("--out", default=None, help="write the JSON here (default: print it)")
+    a = p.parse_args(argv)
+    try:
+        rows = [data_prior(t, a.source, a.data_root, a.max_episodes, a.tries, a.seeds, a.split) for t in a.task]
+    except (DataError, KeyError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    from bench.run import git_commit, machine, versions
+
+    provenance = {"git": git_commit(), "machine": machine("cpu"), "versions": versions()}
+    text = json.dumps({"command": "python -m bench.data_prior " + " ".join(sys.argv[1:] if argv is None else argv),
+                       "provenance": provenance, "tasks": rows}, indent=1)
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(text + "\n")
+    else:
+        print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
