@@ -16,12 +16,14 @@
    relocate and block episodes carry their own goal.
 
 Identity (goes into the checkpoint key): `dataset_id` is the loaded dataset's id, plus `#<split name>` when a split
-filter applies and `[:N]` when `max_episodes` cuts it; `dataset_hash` is a sha256 of (the dataset's
-`metadata.json` less the fields that say when, where and how fast it was built, the content of its `main_data.hdf5`
-(every array and attribute, not the file's bytes, which carry HDF5 timestamps), the selection), so a set rebuilt
-from the same seed gives the same hash and a results store committed by one machine matches the next one's models.
-The content digest is computed once and cached in `<dataset>/data/.dexbench_digest.json` keyed by the file's size
-and mtime (recomputed when either changes; when the folder is read-only it is simply recomputed each time).
+filter applies and `[:N]` when `max_episodes` cuts it; `dataset_hash` (`dataset_digest`) is a sha256 of the
+selection and the dataset's `metadata.json` less the fields that say when, where and how fast it was built. A set
+this harness generated is identified by that recipe alone (generator, source, seed, episode count, policy file,
+versions), because the same recipe gives other bits on another CPU (the BLAS kernels differ, the rollouts diverge):
+its models and stored cells stay valid on every machine that rebuilds it. Any other set (a downloaded Minari set)
+adds the content of its `main_data.hdf5` (every array and attribute, not the file's bytes, which carry HDF5
+timestamps); that digest is computed once and cached in `<dataset>/data/.dexbench_digest.json` keyed by the file's
+size and mtime (recomputed when either changes; when the folder is read-only it is simply recomputed each time).
 
 Within a process the last `CACHE_SIZE` loads are kept (keyed by the dataset file's path, size and mtime and by
 everything of the task that selects or labels episodes), so a sweep that runs many door cells in one worker reads
@@ -68,6 +70,14 @@ VOLATILE_METADATA = ("dataset_size",)
 VOLATILE_PROVENANCE = ("created_utc", "command_line", "machine", "collection_seconds", "chunks_reused",
                        "chunks_generated", "workers", "chunk_size", "wall_s", "git")
 DIGEST_VERSION = "content-v1"
+# A set this harness generated (its metadata's provenance names a `generator`) is identified by its recipe, not by its
+# content: the same recipe run on another CPU gives other bits (OpenBLAS picks its kernels by CPU, so the expert's
+# actions differ in the last bits and the rollouts diverge), and a content hash would tie every model key and stored
+# cell to the machine that built the data. These fields are what the episodes came out as, not how they were made.
+RECIPE_VERSION = "recipe-v1"
+CONTENT_METADATA = ("total_steps",)
+CONTENT_PROVENANCE = ("stats_d4rl_reward", "unstable_episodes", "per_demo_replay", "tries", "n_successful_tries",
+                      "success_rate", "rule_vs_info_flag_mismatches")
 
 
 def _hdf5_content_digest(path: Path) -> str:
@@ -115,29 +125,50 @@ def _file_digest(path: Path) -> str:
     return digest
 
 
-def _stable_metadata(meta_path: Path) -> bytes:
+def _read_metadata(meta_path: Path):
     try:
-        meta = json.loads(meta_path.read_text())
+        return json.loads(meta_path.read_text())
     except ValueError:
-        return meta_path.read_bytes()  # not JSON: Minari will refuse it anyway; hash what is there
+        return None  # not JSON: Minari will refuse it anyway
+
+
+def is_generated(meta) -> bool:
+    """Whether the metadata is of a set this harness generated (identified by its recipe)."""
+    prov = meta.get("dexbench_provenance") if isinstance(meta, dict) else None
+    return isinstance(prov, dict) and bool(prov.get("generator"))
+
+
+def _stable_metadata(meta, recipe: bool = False) -> bytes:
     if isinstance(meta, dict):
-        meta = {k: v for k, v in meta.items() if k not in VOLATILE_METADATA}
+        drop, drop_prov = VOLATILE_METADATA, VOLATILE_PROVENANCE
+        if recipe:
+            drop, drop_prov = drop + CONTENT_METADATA, drop_prov + CONTENT_PROVENANCE
+        meta = {k: v for k, v in meta.items() if k not in drop}
         prov = meta.get("dexbench_provenance")
         if isinstance(prov, dict):
-            meta["dexbench_provenance"] = {k: v for k, v in prov.items() if k not in VOLATILE_PROVENANCE}
+            meta["dexbench_provenance"] = {k: v for k, v in prov.items() if k not in drop_prov}
     return json.dumps(meta, sort_keys=True, separators=(",", ":"), default=str).encode()
 
 
-def dataset_digest(data_dir: str | os.PathLike, selection: str = "") -> str:
-    """sha256 over metadata.json (less how it was built: `VOLATILE_*`), the content of main_data.hdf5 and
-    `selection` (16 hex digits). Rebuilding a set with the same generator, seed and versions gives the same digest."""
+def dataset_digest(data_dir: str | os.PathLike, selection: str = "", content: bool = False) -> str:
+    """The dataset's identity (16 hex digits), over `selection` and metadata.json less how and where it was built
+    (`VOLATILE_*`). A set this harness generated is identified by its recipe (the metadata less `CONTENT_*` too), so
+    the same generator, seed, episode count and versions give the same digest on any machine; any other set (a
+    downloaded Minari dataset) by the content of its main_data.hdf5 as well. `content=True` adds the content for a
+    generated set too: which bits this machine produced (for provenance, never for keys)."""
     data_dir = Path(data_dir)
     main = data_dir / "main_data.hdf5"
     h = hashlib.sha256()
-    meta = data_dir / "metadata.json"
-    if meta.is_file():
-        h.update(_stable_metadata(meta))
-    if main.is_file():
+    meta_path = data_dir / "metadata.json"
+    meta = _read_metadata(meta_path) if meta_path.is_file() else None
+    recipe = is_generated(meta) and not content
+    if meta is not None:
+        h.update(_stable_metadata(meta, recipe))
+    elif meta_path.is_file():
+        h.update(meta_path.read_bytes())
+    if recipe:
+        h.update(RECIPE_VERSION.encode())
+    elif main.is_file():
         h.update(f"{DIGEST_VERSION}:{_file_digest(main)}".encode())
     h.update(selection.encode())
     return h.hexdigest()[:16]

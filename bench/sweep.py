@@ -71,7 +71,7 @@ def model_identity(method: str, task, preset, data_source: str, data_root, cache
     dataset_id, dataset_hash = cache[dkey]
     problem = planning_problem(task, max_episode_steps=preset.protocol.max_episode_steps)
     entry = registry.get_method(method).resolve(problem)
-    config = entry.make_config(**dict(preset.planner))
+    config = entry.make_config(defaults=preset.planner)
     meta = checkpoint_meta(entry.planner_class(), config, dataset_id, dataset_hash, preset.key())
     return meta.key(), config
 
@@ -166,11 +166,15 @@ def plan_sweep(tables, preset, *, data_source="auto", data_root=None, device="cp
 
 
 def restrict(table, methods=None, tasks=None):
-    """The table with only the entries of the given method and task ids (None: all)."""
+    """The table with only the entries of the given method and task ids (None: all); a method the table does not
+    list gets a row of its own (`bench.tables.with_methods`)."""
     import dataclasses
+
+    from bench.tables import with_methods
 
     if not methods and not tasks:
         return table
+    table = with_methods(table, methods)
     entries = tuple(e for e in table.entries if (not methods or e.method in methods) and (not tasks or e.task in tasks))
     rows = tuple(r for r in table.rows if any(e.row == r for e in entries))
     cols = tuple(c for c in table.cols if any(e.col == c for e in entries))
@@ -209,6 +213,7 @@ def model_status_lines(plan: SweepPlan, store, preset, ckpt_dir=None) -> list:
     """One line a model: its key, the methods whose cells it serves, its training state and its cells' progress,
     so a resumed sweep says up front what it will train and from which checkpoint."""
     from bench.cell import default_ckpt_dir, is_trained
+    from bench.shipped import REPO, shipped_model, shipped_step
     from methods.checkpoint import CheckpointError, checkpoint_at, latest_checkpoint
 
     methods: dict = {}
@@ -224,7 +229,9 @@ def model_status_lines(plan: SweepPlan, store, preset, ckpt_dir=None) -> list:
                 checkpoint_at(run_dir, preset.train.steps)
                 state = "trained"
             except CheckpointError:
-                state = f"trained past step {preset.train.steps}, whose checkpoint is gone (retrain it)"
+                shipped = shipped_model(mkey) if shipped_step(mkey) == preset.train.steps else None
+                state = (f"shipped in {shipped.relative_to(REPO)}" if shipped is not None else
+                         f"trained past step {preset.train.steps}, whose checkpoint is gone (retrain it)")
         else:
             try:
                 ck = latest_checkpoint(run_dir)
@@ -375,7 +382,7 @@ def main(argv=None) -> int:
             preset = get_preset(a.preset)
         except (UnknownTableError, UnknownPresetError) as e:
             raise SweepError(str(e)) from None
-        methods = set(a.methods.split(",")) if a.methods else None
+        methods = list(dict.fromkeys(a.methods.split(","))) if a.methods else None
         tasks = set(a.tasks.split(",")) if a.tasks else None
         _check_ids(methods, tasks)
         # the tables are rendered whole (every cell the store has, the rest marked not run): running a few

@@ -39,7 +39,7 @@ def test_door_episodes(root):
     assert all(np.allclose(g, [np.pi / 2], atol=1e-3) for g in b.goals)
     b2 = training_episodes("door_close", root=root)
     assert b2.dataset_id == b.dataset_id and b2.dataset_hash == b.dataset_hash  # one model serves all door tasks
-    assert len(b.dataset_hash) == 16 and (Path(root) / b.dataset_id / "data" / DIGEST_CACHE).is_file()
+    assert len(b.dataset_hash) == 16
     assert training_episodes("door_open90", root=root, source="dapg").dataset_hash == b.dataset_hash
     cut = training_episodes("door_open90", root=root, max_episodes=3)
     assert len(cut) == 3 and cut.dataset_id.endswith("[:3]") and cut.dataset_hash != b.dataset_hash
@@ -163,3 +163,34 @@ def test_dataset_summary_matches_the_episodes_and_is_read_from_its_cache(root, t
         assert json.loads(cached.read_text())["n_episodes"] == 8, "the bad cache file was not replaced"
     with pytest.raises(ValueError, match="floor"):
         state_scale(s, floor=0.5)
+
+
+@needs_dapg
+def test_a_generated_set_keeps_its_identity_under_other_cpu_kernels(tmp_path):
+    """The same recipe built with other BLAS kernels (what another CPU picks) holds other bits, so a content hash
+    would tie models and stored cells to one machine; the recipe identity does not change. A downloaded-style set
+    (no generator in its provenance) is still identified by its content, which is cached beside it."""
+    import json
+    import subprocess
+    import sys
+
+    from bench.data import dataset_digest
+
+    def build(root, env):
+        code = ("from data_collection import adroit; adroit.build_dapg('door', episodes=3, seed=0, root=%r, "
+                "dapg_dir=%r, workers=1, chunk_size=3, progress=False)" % (str(root), str(DAPG_DIR)))
+        subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO, env={**os.environ, **env})
+        return root / "dexbench/door/dapg-expert-v0/data"
+
+    a = build(tmp_path / "a", {})
+    b = build(tmp_path / "b", {"OPENBLAS_CORETYPE": "Haswell"})
+    if dataset_digest(a, content=True) == dataset_digest(b, content=True):
+        pytest.skip("this CPU's default BLAS kernels give the same bits as Haswell's: nothing to compare")
+    assert dataset_digest(a) == dataset_digest(b)
+    meta = json.loads((b / "metadata.json").read_text())
+    meta["dexbench_provenance"]["seed"] = 1  # another recipe is another dataset
+    (b / "metadata.json").write_text(json.dumps(meta))
+    assert dataset_digest(a) != dataset_digest(b)
+    del meta["dexbench_provenance"]["generator"]  # not generated here: identified by its content
+    (b / "metadata.json").write_text(json.dumps(meta))
+    assert dataset_digest(b) == dataset_digest(b, content=True) and (b / DIGEST_CACHE).is_file()
