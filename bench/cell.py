@@ -203,7 +203,7 @@ def prepare(method: str, task, preset, *, data_source: str = "auto", data_root=N
         raise MethodUnavailable(f"method {method} is not available: {e}") from None
     torch.manual_seed(preset.train.seed)
     try:
-        planner = registry.build_planner(method, problem, **{**dict(preset.planner), **(planner_overrides or {})})
+        planner = registry.build_planner(method, problem, defaults=preset.planner, **(planner_overrides or {}))
     except TypeError as e:
         raise MethodUnavailable(f"method {method} does not take these settings ({e})") from None
     def shipped_by_identity():  # a shipped model of this method, training config, preset and env (any data)

@@ -145,8 +145,7 @@ def run_batch(planner, task, seeds: list[int], cfg: EvalConfig, *, scale: np.nda
     device = torch.device(cfg.device)
     kw = {} if cfg.max_episode_steps is None else {"max_episode_steps": int(cfg.max_episode_steps)}
     envs = [task.make_env(rule=cfg.rule, **kw) for _ in seeds]
-    if hasattr(planner, "reset"):  # per-episode planner state (e.g. DexHandDiff's adaptive guidance scales)
-        planner.reset()
+    planner.reset()  # per-episode planner state (e.g. DexHandDiff's adaptive guidance scales)
     bar = tqdm(total=envs[0].spec.max_episode_steps if envs[0].spec else None, desc=f"{task.id} x{len(seeds)}",
                unit="step", leave=False, disable=not cfg.progress)
     try:

@@ -376,7 +376,7 @@ def _validate_names(a) -> None:
         from bench.evaluate import horizons_for
 
         try:
-            config = registry.method_config(a.method, planning_problem(a.task_spec), **dict(preset.planner))
+            config = registry.method_config(a.method, planning_problem(a.task_spec), defaults=preset.planner)
         except TypeError as e:
             raise UserError(f"method {a.method} does not take the {preset.name} settings ({e})") from None
         every = horizons_for(a.task_spec, train_horizon=getattr(config, "horizon", None)).replan_every

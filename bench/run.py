@@ -301,7 +301,7 @@ def run(a) -> dict:
             raise UserError(" ".join(line.strip() for line in str(e).splitlines())) from None
         guide_info = {"file": str(guide_path), "sha256": hashlib.sha256(guide_path.read_bytes()).hexdigest()}
 
-    planner.diffusion.set_inference_backend("inductor" if a.compile else a.denoiser)
+    planner.set_inference_backend("inductor" if a.compile else a.denoiser)
     planner.set_guide_backend(a.guide_backend)
     cfg = prep.eval_config(tries=a.tries, seeds=a.seeds, sampler=a.sampler, steps=a.steps,
                            plan_horizon=a.plan_horizon, replan_every=a.replan_every,
@@ -332,7 +332,7 @@ def run(a) -> dict:
         "summary": res.summary,
         "per_try": res.per_try,
         "timing": res.timing,
-        "denoiser_backend": planner.diffusion.inference_backend,
+        "denoiser_backend": planner.inference_backend,
         "guide_backend": planner.guide_backend,
         "episodes": res.records,
         "git": git_commit(),

@@ -94,12 +94,12 @@ def eval_job(job: dict) -> list[str]:
         if cell["spec"].get("sampling") != built:
             raise RuntimeError(f"sampling settings mismatch for {job['method']} on {job['task']}: planned "
                                f"{cell['spec'].get('sampling')}, built {built}")
-    denoiser = denoiser_spec(prep.planner.diffusion.inference_backend)
+    denoiser = denoiser_spec(prep.planner.inference_backend)
     for cell in todo:  # likewise the denoiser backend, where it changes results (the sweep's and workers' env)
         if cell["spec"].get("denoiser") != denoiser.get("denoiser"):
             raise RuntimeError(f"denoiser backend mismatch for {job['method']} on {job['task']}: planned "
                                f"{cell['spec'].get('denoiser', 'jit')}, built "
-                               f"{prep.planner.diffusion.inference_backend} (set DEXBENCH_DENOISER alike)")
+                               f"{prep.planner.inference_backend} (set DEXBENCH_DENOISER alike)")
     train_info = prep.ensure_trained(job.get("device", "cpu"))
     guide = None
     if job.get("guide"):
@@ -128,7 +128,7 @@ def eval_job(job: dict) -> list[str]:
             "summary": out["summary"], "episodes": out["episodes"], "timing": to_jsonable(timing),
             "wall_s": {"setup": setup_s, "cell": time.perf_counter() - t1},
             "concurrent_workers": job.get("workers", 1),
-            "denoiser_backend": prep.planner.diffusion.inference_backend,
+            "denoiser_backend": prep.planner.inference_backend,
             "guide_backend": prep.planner.guide_backend,
             "git": git_commit(), "machine": machine(job.get("device", "cpu")), "versions": versions(),
         }

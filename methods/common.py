@@ -41,7 +41,7 @@ from torch import nn
 from methods.backbone import DiffusionConfig, GaussianDiffusion, Normalizer, TemporalUnet, make_loss_weights
 from methods.base import EpisodeBatch, Plan, PlanningProblem
 from methods.dynamics import InverseDynamics
-from methods.planner import Planner, PlannerConfig
+from methods.planner import DiffusionPlanner, DiffusionPlannerConfig
 from methods.training import WindowDataset
 
 __all__ = [
@@ -255,7 +255,7 @@ def problem_env(problem: PlanningProblem) -> str:
 
 
 @dataclass(frozen=True)
-class StateDiffusionConfig(PlannerConfig):
+class StateDiffusionConfig(DiffusionPlannerConfig):
     """Fields of planners that diffuse over states ``tau = (s_0 .. s_{H-1})`` and infer actions by inverse dynamics."""
 
     plan_horizon: int | None = None  # sampling horizon (None: the training horizon); plan(horizon=...) overrides
@@ -269,7 +269,7 @@ class StateDiffusionConfig(PlannerConfig):
             raise ValueError(f"plan_horizon must be >= 2 (an action needs two states), got {self.plan_horizon}")
 
 
-class StateDiffusionPlanner(Planner):
+class StateDiffusionPlanner(DiffusionPlanner):
     """Diffusion over normalised state trajectories with the current state inpainted at ``t = 0``, plus Decision
     Diffuser's inverse dynamics ``a_t = f(s_t, s_{t+1})``, trained jointly: ``loss = L_diffusion + w L_invdyn``.
 

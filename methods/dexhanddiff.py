@@ -88,7 +88,7 @@ from methods.common import (
 from methods.dynamics import DynamicsModel, InverseDynamics, dynamics_consistent_actions
 from methods.guidance import ComposedGuide, TrajectoryView, UserGuide, goal_spec, interaction_spec, load_guide_file
 from methods.guidance import graph as guide_graph
-from methods.planner import Planner, PlannerConfig
+from methods.planner import DiffusionPlanner, DiffusionPlannerConfig
 
 __all__ = ["DexHandDiff", "DexHandDiffConfig", "GUIDES", "VARIANTS"]
 
@@ -108,7 +108,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
 
 
 @dataclass(frozen=True)
-class DexHandDiffConfig(PlannerConfig):
+class DexHandDiffConfig(DiffusionPlannerConfig):
     plan_horizon: int | None = None  # sampling horizon (None: training horizon); the paper: 8 door/block, 32 else
     joint: bool = True  # diffuse [a, s]; False: states only + inverse dynamics
     # ---- guidance
@@ -185,7 +185,7 @@ class DexHandDiffConfig(PlannerConfig):
             raise ValueError(f"guide_target must be one of {', '.join(GUIDE_TARGETS)}, got {self.guide_target!r}")
 
 
-class DexHandDiff(Planner):
+class DexHandDiff(DiffusionPlanner):
     method_id = "dexhanddiff"
     Config = DexHandDiffConfig
     predicts_states = True

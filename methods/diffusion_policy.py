@@ -41,13 +41,13 @@ from methods.common import (
     model_device,
     resolve_horizon,
 )
-from methods.planner import Planner, PlannerConfig
+from methods.planner import DiffusionPlanner, DiffusionPlannerConfig
 
 __all__ = ["DiffusionPolicyConfig", "DiffusionPolicy"]
 
 
 @dataclass(frozen=True)
-class DiffusionPolicyConfig(PlannerConfig):
+class DiffusionPolicyConfig(DiffusionPlannerConfig):
     horizon: int = 16  # T_p, DP's prediction horizon (a multiple of 8 for dim_mults (1,2,4,8))
     n_obs_steps: int = 2  # T_o
     n_action_steps: int = 8  # T_a, reported in Plan.info (capped at the plan horizon); the runner executes
@@ -64,7 +64,7 @@ class DiffusionPolicyConfig(PlannerConfig):
             raise ValueError(f"cond_drop_prob must be in [0, 1], got {self.cond_drop_prob}")
 
 
-class DiffusionPolicy(Planner):
+class DiffusionPolicy(DiffusionPlanner):
     method_id = "diffusion_policy"
     Config = DiffusionPolicyConfig
     predicts_states = False

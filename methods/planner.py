@@ -4,7 +4,7 @@ A planner is a config dataclass plus a subclass of `Planner`, registered by id i
 normalisers are submodules, so they live in the state dict and are saved with the checkpoint. Everything a
 planner needs from the task comes in the `PlanningProblem`; it never imports `bench`.
 
-Subclasses implement:
+Subclasses implement (`DiffusionPlanner` is the base of the ones that sample with the shared diffusion backbone):
   * `fit_normalizers(data)`: fit the normalisers on the training episodes (called once, before training);
   * `training_data(data, device)`: the in-memory training set (a tensor dict or a `WindowDataset`);
   * `loss(batch) -> (loss, logs)`: the whole training objective (diffusion + dynamics / inverse dynamics ...);
@@ -27,14 +27,9 @@ from methods.training import TrainConfig, TrainResult, train
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """Fields every planner shares; subclasses add their own. Defaults are the paper's appendix values."""
+    """Fields every planner has; subclasses add their own. Defaults are the paper's appendix values."""
 
     horizon: int = 32  # training horizon (the paper: 32)
-    dim: int = 32
-    dim_mults: tuple[int, ...] = (1, 2, 4, 8)
-    n_diffusion_steps: int = 20  # K
-    prediction_type: str = "sample"  # x0 prediction, as the paper does for DexHandDiff and the CFG baselines
-    beta_schedule: str = "squaredcos_cap_v2"
     normalizer: str = "limits"
 
     # Fields that change only how a trained model samples, never what is trained. They are left out of the
@@ -51,6 +46,17 @@ class PlannerConfig:
         for f in self.SAMPLING_FIELDS:
             d.pop(f, None)
         return d
+
+
+@dataclass(frozen=True)
+class DiffusionPlannerConfig(PlannerConfig):
+    """The shared diffusion backbone's fields (a temporal U-Net and a diffusers scheduler)."""
+
+    dim: int = 32
+    dim_mults: tuple[int, ...] = (1, 2, 4, 8)
+    n_diffusion_steps: int = 20  # K
+    prediction_type: str = "sample"  # x0 prediction, as the paper does for DexHandDiff and the CFG baselines
+    beta_schedule: str = "squaredcos_cap_v2"
 
 
 def checkpoint_meta(planner_cls: type, config: PlannerConfig, dataset_id: str, dataset_hash: str,
@@ -100,6 +106,19 @@ class Planner(nn.Module):
         return result
 
     # ---- inference ------------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget per-episode state; the evaluation calls it before every episode. Stateless planners keep this."""
+
+    @property
+    def inference_backend(self) -> str | None:
+        """How plans run the denoiser (`methods.backbone.fast_infer`); None: this planner has none."""
+        return None
+
+    def set_inference_backend(self, name: str | None) -> None:
+        """Choose the denoiser backend (None: the default). A planner without a denoiser accepts only None."""
+        if name is not None:
+            raise ValueError(f"{type(self).__name__} has no denoiser, so no denoiser backend ({name!r}) applies")
+
     @property
     def guide_backend(self) -> str:
         """How plans evaluate the planner's own reward guidance: ``"graph"`` (default: reward and gradient as one
@@ -149,3 +168,16 @@ class Planner(nn.Module):
         ck = load_checkpoint(path, expected=meta, map_location=next(self.parameters()).device)
         self.load_state_dict(ck.group("ema" if use_ema else "model"))
         return ck.step
+
+
+class DiffusionPlanner(Planner):
+    """A planner whose sampler is a `methods.backbone.GaussianDiffusion` held as ``self.diffusion``."""
+
+    Config: ClassVar[type[PlannerConfig]] = DiffusionPlannerConfig
+
+    @property
+    def inference_backend(self) -> str | None:
+        return self.diffusion.inference_backend
+
+    def set_inference_backend(self, name: str | None) -> None:
+        self.diffusion.set_inference_backend(name)

@@ -75,11 +75,14 @@ class MethodEntry:
         except AttributeError:
             raise ImportError(f"method {self.id!r}: {module_name} has no {cls_name}") from None
 
-    def make_config(self, **overrides) -> PlannerConfig:
+    def make_config(self, defaults: Mapping[str, Any] | None = None, **overrides) -> PlannerConfig:
+        """The config: class defaults, then ``defaults`` where the config has such a field (a preset's model size
+        means nothing to a planner without a U-Net), then this entry's settings, then ``overrides`` (strict: an
+        unknown field is an error)."""
         cls = self.planner_class()
         config_cls = cls.Config
         valid = {f.name for f in dataclasses.fields(config_cls)}
-        values = {**self.config, **overrides}
+        values = {**{k: v for k, v in (defaults or {}).items() if k in valid}, **self.config, **overrides}
         unknown = sorted(set(values) - valid)
         if unknown:
             raise TypeError(
@@ -118,15 +121,18 @@ def list_methods() -> list[MethodEntry]:
     return list(METHODS.values())
 
 
-def method_config(method_id: str, problem: PlanningProblem | None = None, **overrides) -> PlannerConfig:
-    return get_method(method_id).resolve(problem).make_config(**overrides)
+def method_config(method_id: str, problem: PlanningProblem | None = None, *,
+                  defaults: Mapping[str, Any] | None = None, **overrides) -> PlannerConfig:
+    return get_method(method_id).resolve(problem).make_config(defaults, **overrides)
 
 
-def build_planner(method_id: str, problem: PlanningProblem, **overrides) -> Planner:
-    """A fresh (untrained) planner for ``problem``; ``overrides`` are config fields. Seed torch before calling
-    for a reproducible initialisation."""
+def build_planner(method_id: str, problem: PlanningProblem, *, defaults: Mapping[str, Any] | None = None,
+                  **overrides) -> Planner:
+    """A fresh (untrained) planner for ``problem``; ``defaults`` (a preset's planner settings) apply where the
+    config has the field, ``overrides`` are config fields. Seed torch before calling for a reproducible
+    initialisation."""
     entry = get_method(method_id).resolve(problem)
-    planner = entry.planner_class()(entry.make_config(**overrides), problem)
+    planner = entry.planner_class()(entry.make_config(defaults, **overrides), problem)
     planner.method_id = method_id
     planner.resolved_method_id = entry.id
     return planner
@@ -176,3 +182,8 @@ register("dyn_guide", "methods.dexhanddiff:DexHandDiff", "Ablation Dyn-guide: st
 register("joint_sa", "methods.dexhanddiff:DexHandDiff", "Ablation Joint S&A: joint S&A diffusion, naive goal guidance", guide="goal", dynamics_guide=False)
 register("dyn_joint", "methods.dexhanddiff:DexHandDiff", "Ablation Dyn+Joint: joint S&A diffusion, goal + dynamics guidance, no dual phase", guide="goal", dynamics_guide=True)
 register("naive_guide", "methods.dexhanddiff:DexHandDiff", "LLM ablation Naive Guide: joint S&A diffusion, goal guidance on the object state only", guide="naive", dynamics_guide=False)
+
+# ---------------------------------------------------------------------------------------------------------------
+# Not in the paper (methods/bc.py): the example planner of docs/planners.md
+# ---------------------------------------------------------------------------------------------------------------
+register("bc", "methods.bc:BehaviourCloning", "Behaviour cloning (not in the paper): MLP from observation + goal condition to a chunk of actions")
