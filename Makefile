@@ -67,7 +67,7 @@ efficiency-table: $(TABLE_DEPS)
 # Speed benchmarks at the paper's model size (control Hz per task and sampler, peers, training throughput).
 DEVICE ?= cpu
 efficiency:
-	$(PY) -m bench.efficiency --device $(DEVICE) --compile --repeats 3 --horizons both --peers --train --json results/benchmarks/efficiency_$(DEVICE).json
+	$(PY) -m bench.perf.efficiency --device $(DEVICE) --compile --repeats 3 --horizons both --peers --train --json results/benchmarks/efficiency_$(DEVICE).json
 
 tables: table1 table2 table3 table4 ablation efficiency-table
 

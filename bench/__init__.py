@@ -1,4 +1,4 @@
-"""The experiment side: tasks, and later the runner, sweeps and tables."""
+"""The experiment side: tasks, data, evaluation, sweeps and reports (README.md, "Layout")."""
 from data_collection._quiet import import_gymnasium_robotics
 
 import_gymnasium_robotics()

@@ -368,7 +368,7 @@ def summarize(data: EpisodeBatch, floor: float = 1e-3) -> DatasetSummary:
 
 
 def _summary_path(dataset_hash: str, cache_dir=None) -> Path:
-    from bench.cell import dexbench_home
+    from methods.provenance import dexbench_home
 
     return (Path(cache_dir) if cache_dir else dexbench_home() / "data_summaries") / f"{dataset_hash}.json"
 

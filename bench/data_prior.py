@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.data import DataError, training_episodes
-from bench.evaluate import EvalConfig, episode_seed
+from bench.evaluation import EvalConfig, episode_seed
 
 PROTOCOL = EvalConfig()  # 3 tries x 10 seeds
 from bench.tasks import get_task
@@ -85,7 +85,7 @@ def main(argv=None) -> int:
     except (DataError, KeyError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    from bench.run import git_commit, machine, versions
+    from methods.provenance import git_commit, machine, versions
 
     provenance = {"git": git_commit(), "machine": machine("cpu"), "versions": versions()}
     text = json.dumps({"command": "python -m bench.data_prior " + " ".join(sys.argv[1:] if argv is None else argv),

@@ -16,7 +16,7 @@ the demonstrations while the hand holds the handle (``data_tangent``: arm and fi
 the same-size move of the hand-joint entries alone (``hand``). Near-zero responses to the door directions mean
 that no guidance on the door state can change what is executed.
 
-``oracle`` (closed loop, bench.evaluate on the tune split): once a door has reached the goal angle (observed
+``oracle`` (closed loop, bench.evaluation on the tune split): once a door has reached the goal angle (observed
 hinge >= goal - 2 degrees), every later plan has, for all its steps after the first, (``hinge``) the hinge entry
 inpainted at the goal, (``encodings``) also the latch, handle, palm - handle and flag at their observed values
 (the door is at the goal, so these are its consistent encodings), or (``freeze``) the whole state held at the
@@ -53,7 +53,7 @@ TRAIN_STEPS: int | None = None  # --train-steps: the preset's model trained furt
 
 
 def _load(preset: str, data_source: str, task: str = "door_open@40", overrides=None):
-    from bench.cell import prepare
+    from bench.evaluation.cell import prepare
     from bench.presets import get_preset
 
     preset = get_preset(preset) if TRAIN_STEPS is None else get_preset(preset).with_train_steps(TRAIN_STEPS)
@@ -249,7 +249,7 @@ def reached_summary(episodes, goal_deg: float, tol_deg: float = 2.0) -> dict:
 
 def oracle(preset: str, data_source: str, mode: str, goals, tries: int, seeds: int, overrides=None) -> dict:
     from bench.data import state_scale
-    from bench.evaluate import evaluate
+    from bench.evaluation import evaluate
     from bench.tasks import get_task
 
     out = {"mode": mode, "goals": {}}
@@ -336,7 +336,7 @@ def _promised_end_deg(episodes, goal_rad) -> float | None:
 
 def sweep(preset: str, data_source: str, specs: list[str], goals, tries: int, seeds: int, out_dir: Path) -> dict:
     from bench.data import state_scale
-    from bench.evaluate import evaluate
+    from bench.evaluation import evaluate
     from bench.run import parse_overrides
     from bench.tasks import get_task
 
@@ -376,7 +376,7 @@ def sweep(preset: str, data_source: str, specs: list[str], goals, tries: int, se
 
 
 def main(argv=None) -> int:
-    from bench.run import git_commit
+    from methods.provenance import git_commit
 
     p = argparse.ArgumentParser(prog="python -m bench.guidance_diag")
     p.add_argument("what", choices=["jacobian", "oracle", "sweep", "dynamics"])

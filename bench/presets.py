@@ -17,7 +17,7 @@ steps, the same for every method, sized so the heaviest model (the joint DexHand
 on an AVX2-only EPYC; diffuser 0.86, diffusion policy 1.05) trains in about 70 minutes, so that one session trains
 a model and evaluates its cells (it was 8000 steps, sized on an AVX-512 Xeon where the same step is ~2.5x faster);
 `paper` is the appendix (Adam 2e-4, batch 256, 5e5 steps, K = 20, train horizon 32, 3 tries x 10 seeds).
-The planning horizon and replanning period are per task (`bench.evaluate.TASK_HORIZONS`), capped at the preset's
+The planning horizon and replanning period are per task (`bench.evaluation.TASK_HORIZONS`), capped at the preset's
 training horizon (a smoke model trained on 8-step windows plans 8 steps).
 """
 from __future__ import annotations

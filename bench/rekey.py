@@ -19,7 +19,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-from bench.store import Store, _canonical, cell_key
+from bench.sweep.store import Store, _canonical, cell_key
 
 
 def _utc() -> str:
@@ -38,7 +38,7 @@ def _new_identity(task, data_source, data_root, cache):
 def rekey_store(store_root, data_source: str = "auto", data_root=None, dry_run: bool = False) -> Counter:
     from bench.presets import get_preset
     from bench.problem import planning_problem
-    from bench.sweep import cell_preset_spec
+    from bench.sweep.plan import cell_preset_spec
     from bench.tasks import get_task
     from methods import registry
     from methods.planner import checkpoint_meta

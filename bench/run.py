@@ -21,19 +21,15 @@ import datetime as _dt
 import hashlib
 import json
 import os
-import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-from bench.cell import dexbench_home
-from methods.provenance import cpu_name
+from methods.provenance import dexbench_home, git_commit, machine, versions  # noqa: F401 (re-exported)
 
 SAMPLERS = ("ddpm", "ddim", "dpmsolver++")
 DATA_SOURCES = ("auto", "dapg", "minari")
 DEVICES = ("cpu", "cuda")
-REPO = Path(__file__).resolve().parent.parent
 
 
 class UserError(Exception):
@@ -202,36 +198,6 @@ def _validate(a) -> None:
     a.planner_overrides = parse_overrides(a.overrides, a.method, a.task)
 
 
-def git_commit() -> dict:
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=10)
-        if head.returncode != 0:
-            return {"commit": "unknown", "dirty": None}
-        st = subprocess.run(["git", "status", "--porcelain"], cwd=REPO, capture_output=True, text=True, timeout=10)
-        return {"commit": head.stdout.strip(), "dirty": bool(st.stdout.strip()) if st.returncode == 0 else None}
-    except (OSError, subprocess.SubprocessError):
-        return {"commit": "unknown", "dirty": None}
-
-
-
-
-def machine(device: str) -> dict:
-    import torch
-
-    name = cpu_name()
-    if device == "cuda" and torch.cuda.is_available():
-        name = torch.cuda.get_device_name(0)
-    return {"platform": platform.platform(), "nproc": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-            "device": device, "device_name": name, "hostname": platform.node()}
-
-
-def versions() -> dict:
-    from methods.provenance import package_versions
-
-    return package_versions(("torch", "numpy", "diffusers", "mujoco", "gymnasium", "gymnasium-robotics", "minari",
-                             "dexbench"))
-
-
 def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
@@ -253,9 +219,9 @@ def _prevalidate_guide(path: str, problem) -> None:
 
 
 def run(a) -> dict:
-    from bench.cell import MethodUnavailable, prepare
+    from bench.evaluation.cell import MethodUnavailable, prepare
     from bench.data import state_scale
-    from bench.evaluate import evaluate
+    from bench.evaluation import evaluate
     from methods.checkpoint import to_jsonable
     from methods.guidance import GuideFileError
     from bench.problem import planning_problem

@@ -10,9 +10,9 @@ ghost-state L2 as printed; control frequency in Hz on an RTX 3090). `None` marks
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
-REPO = Path(__file__).resolve().parent.parent
+from methods.provenance import REPO
+
 LLM_GUIDE_DIR = REPO / "results" / "llm_guides"  # <task>.py: generated guidance files (the LLM issue writes them)
 
 METRICS = {

@@ -1,5 +1,5 @@
 """Speed options of the training loop: named ``TrainConfig`` fields that change how fast a step runs, never what
-is trained (beyond float round-off). Measured by ``python -m bench.train_speed`` (see that module for numbers).
+is trained (beyond float round-off). Measured by ``python -m bench.perf.train_speed`` (see that module for numbers).
 
 * ``adam_impl`` (default ``"default"``): ``"default"`` is ``torch.optim.Adam(params, lr)`` as always (the
   for-loop kernel on CPU, foreach on CUDA); ``"foreach"`` sets ``foreach=True`` (multi-tensor kernels; bit-identical
@@ -38,7 +38,7 @@ trained without, and a run may be resumed with other speed options. Bit-exact re
 2N steps) holds when the speed options are the same on both sides (same kernels); across a change of options the
 continuation agrees to float tolerance only.
 
-Not options, because measuring showed nothing to gain (``bench.train_speed --profile``): batch gathering (one
+Not options, because measuring showed nothing to gain (``bench.perf.train_speed --profile``): batch gathering (one
 index per step, ~1 ms of a ~1 s CPU step), the EMA (every 10 steps, <0.1%), logging (interval means accumulated on
 the device, read once per ``log_every``), channels-last 2-D convolutions alone (oneDNN is as slow on them as on
 the 1-D ones; ``unet_layout`` takes the layout and replaces the slow convolutions).

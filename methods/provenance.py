@@ -1,11 +1,13 @@
 """Provenance helpers shared by datasets, checkpoints, run records and benchmarks: file digests, package versions,
-the CPU model and the load average."""
+the commit, the machine, the CPU model and the load average; and where the harness keeps its files
+(`dexbench_home`)."""
 from __future__ import annotations
 
 import hashlib
 import importlib.metadata as md
 import os
 import platform
+import subprocess
 from pathlib import Path
 from typing import Iterable
 
@@ -48,3 +50,40 @@ def load1() -> float | None:
         return os.getloadavg()[0]
     except OSError:
         return None
+
+
+REPO = Path(__file__).resolve().parents[1]
+RECORD_PACKAGES = ("torch", "numpy", "diffusers", "mujoco", "gymnasium", "gymnasium-robotics", "minari", "dexbench")
+
+
+def dexbench_home() -> Path:
+    """Where checkpoints, run records, stores and caches go: ``$DEXBENCH_HOME``, else ``~/.cache/dexbench``."""
+    env = os.environ.get("DEXBENCH_HOME")
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "dexbench"
+
+
+def git_commit() -> dict:
+    """``{"commit": HEAD, "dirty": bool}`` of the repository ("unknown" outside a git checkout)."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=10)
+        if head.returncode != 0:
+            return {"commit": "unknown", "dirty": None}
+        st = subprocess.run(["git", "status", "--porcelain"], cwd=REPO, capture_output=True, text=True, timeout=10)
+        return {"commit": head.stdout.strip(), "dirty": bool(st.stdout.strip()) if st.returncode == 0 else None}
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": "unknown", "dirty": None}
+
+
+def machine(device: str = "cpu") -> dict:
+    import torch
+
+    name = cpu_name()
+    if device == "cuda" and torch.cuda.is_available():
+        name = torch.cuda.get_device_name(0)
+    return {"platform": platform.platform(), "nproc": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "device": device, "device_name": name, "hostname": platform.node()}
+
+
+def versions() -> dict:
+    """The versions a result record carries."""
+    return package_versions(RECORD_PACKAGES)

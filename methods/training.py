@@ -334,7 +334,7 @@ class TrainStep:
     """One optimisation step exactly as ``train`` runs it: draw a batch, ``loss`` (compiled when ``config.compile``),
     the NaN guard, ``zero_grad``, ``backward``, optional gradient clipping, the Adam step, then the EMA update.
     ``step()`` returns ``(loss, logs)`` (``logs`` with ``loss`` first and ``grad_norm`` when clipping), tensors left
-    on the device. ``bench.train_speed`` times this object, so what it measures is what ``train`` does per step
+    on the device. ``bench.perf.train_speed`` times this object, so what it measures is what ``train`` does per step
     (less the per-interval logging and the checkpoints)."""
 
     def __init__(self, module: nn.Module, sampler: BatchSampler, optimizer: torch.optim.Optimizer,

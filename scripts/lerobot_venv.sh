@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Create a SEPARATE venv holding lerobot's DiffusionPolicy beside our pins (torch 2.13.0 CPU, diffusers 0.43.0),
-# for the lerobot row of bench.peers (bench/peers_lerobot.py). The project's own venv is never touched.
+# for the lerobot row of bench.perf.peers (bench/perf/peers_lerobot.py). The project's own venv is never touched.
 #
 #   bash scripts/lerobot_venv.sh [VENV]        (default: ~/.cache/dexbench/lerobot-venv; env LEROBOT_VENV too)
 #
@@ -28,7 +28,7 @@ printf '%s\n' "$TORCH_SPEC" "$DIFFUSERS_SPEC" > "$CONS"
 "${PIP[@]}" install -c "$CONS" "lerobot==$LEROBOT_VERSION" "$DIFFUSERS_SPEC"
 # Check: DiffusionPolicy imports. The registry's only torchvision for torch 2.13 is 0.28.0+cu130 (a CUDA build):
 # its C ops cannot load on the CPU torch wheel and its unguarded fake registration of torchvision::nms then makes
-# `import torchvision` fail; bench/peers_lerobot.py (stdlib-only at module level) carries the shim its timing child uses.
+# `import torchvision` fail; bench/perf/peers_lerobot.py (stdlib-only at module level) carries the shim its timing child uses.
 REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 "$VENV/bin/python" - "$REPO/bench" <<'PY'
 import importlib, sys
@@ -37,7 +37,7 @@ try:
     import torchvision  # noqa: F401
     shim = False
 except RuntimeError as e:
-    print("[lerobot_venv] torchvision import failed (" + str(e) + "); using bench/peers_lerobot.py's shim")
+    print("[lerobot_venv] torchvision import failed (" + str(e) + "); using bench/perf/peers_lerobot.py's shim")
     for k in [k for k in sys.modules if k == "torchvision" or k.startswith("torchvision.")]:
         del sys.modules[k]
     sys.path.insert(0, bench_dir)

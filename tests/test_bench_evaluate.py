@@ -1,4 +1,4 @@
-"""bench.evaluate: batched receding-horizon mechanics (stub planner) and real registry planners (smoke)."""
+"""bench.evaluation: batched receding-horizon mechanics (stub planner) and real registry planners (smoke)."""
 from __future__ import annotations
 
 import os
@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch import nn
 
-from bench.evaluate import EvalConfig, episode_seed, evaluate, horizons_for
+from bench.evaluation import EvalConfig, episode_seed, evaluate, horizons_for
 from bench.problem import planning_problem
 from bench.tasks import get_task
 from methods.base import Plan
@@ -27,6 +27,9 @@ class StubPlanner(nn.Module):
         super().__init__()
         self.action_dim, self.with_states = action_dim, with_states
         self.calls = []
+
+    def reset(self):  # the evaluation calls it before every episode (methods.planner.Planner.reset)
+        pass
 
     def plan(self, obs, goal, *, history=None, sampler="ddpm", steps=None, generator=None, horizon=None):
         self.calls.append({"B": obs.shape[0], "horizon": horizon, "history": tuple(history.shape),

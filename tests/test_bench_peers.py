@@ -1,4 +1,4 @@
-"""bench.peers: the diffusers pipeline adapter, the tiny end-to-end measurement, lerobot absent. No speed asserted."""
+"""bench.perf.peers: the diffusers pipeline adapter, the tiny end-to-end measurement, lerobot absent. No speed asserted."""
 from __future__ import annotations
 
 import json
@@ -9,7 +9,7 @@ import pytest
 pytest.importorskip("diffusers")
 torch = pytest.importorskip("torch")
 
-from bench import peers  # noqa: E402
+from bench.perf import peers  # noqa: E402
 
 TINY_CHANNELS = (32, 64)  # the value function's mid block needs >= 32 at its last level (GroupNorm of 8 groups)
 
@@ -34,7 +34,7 @@ def test_value_guided_adapter_plans(batch, n_guide):
 
 
 def test_stock_pipeline_fails_at_batch_one():
-    """Why the adapter exists: the stock __call__ drops the batch axis at batch 1 (documented in bench.peers)."""
+    """Why the adapter exists: the stock __call__ drops the batch axis at batch 1 (documented in bench.perf.peers)."""
     from diffusers.experimental import ValueGuidedRLPipeline
 
     torch.set_num_threads(1)

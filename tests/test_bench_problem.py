@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from bench.evaluate import TASK_HORIZONS, episode_seed, horizons_for
+from bench.evaluation import TASK_HORIZONS, episode_seed, horizons_for
 from bench.presets import PRESETS, UnknownPresetError, get_preset
 from bench.problem import GUIDANCE_SCALES, env_family, planning_problem
 from bench.tasks import TASK_IDS, get_task

@@ -1,4 +1,4 @@
-"""python -m bench.profile_methods with tiny settings writes a JSON record with the documented fields.
+"""python -m bench.perf.profile_methods with tiny settings writes a JSON record with the documented fields.
 
 No timing is asserted (speed is measured by the benchmark itself, not by tests)."""
 from __future__ import annotations
@@ -15,20 +15,20 @@ REPO = Path(__file__).resolve().parent.parent
 
 def test_profile_methods_tiny_run_writes_json(tmp_path):
     out = tmp_path / "prof.json"
-    cmd = [sys.executable, "-m", "bench.profile_methods", "--json", str(out), "--methods", "dexhanddiff",
+    cmd = [sys.executable, "-m", "bench.perf.profile_methods", "--json", str(out), "--methods", "dexhanddiff",
            "--tasks", "door_open30", "--preset", "smoke", "--train-steps", "2", "--train-warmup", "1",
            "--plan-reps", "1", "--ddpm-steps", "5", "--dpm-steps", "3", "--episodes", "4", "--episode-len", "20"]
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     rec = json.loads(out.read_text())
-    assert rec["kind"] == "dexbench.profile_methods" and rec["complete"] is True
+    assert rec["kind"] == "dexbench.perf.profile_methods" and rec["complete"] is True
     assert rec["torch"]["num_threads"] == 2
     for key in ("commit", "dirty"):
         assert key in rec["git"]
     for key in ("platform", "nproc", "device"):
         assert key in rec["machine"]
     assert "loadavg_1min_before" in rec["load"] and "loadavg_1min_after" in rec["load"]
-    assert "bench.profile_methods" in rec["command_line"]
+    assert "bench.perf.profile_methods" in rec["command_line"]
     [cell] = rec["results"]
     assert cell["method"] == "dexhanddiff" and cell["task"] == "door_open30" and "error" not in cell
     assert 0 < cell["params"]["denoiser"] < cell["params"]["total"]

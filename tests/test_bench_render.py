@@ -1,5 +1,5 @@
-"""bench.render: the observation -> qpos mapping of the ghost, offscreen frames, and the film of a smoke episode
-(its ghost L2 equals bench.evaluate's for the same seed), plus one-line user errors."""
+"""bench.report.render: the observation -> qpos mapping of the ghost, offscreen frames, and the film of a smoke episode
+(its ghost L2 equals bench.evaluation's for the same seed), plus one-line user errors."""
 from __future__ import annotations
 
 import json
@@ -12,8 +12,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from bench import render
-from bench.evaluate import episode_seed
+from bench.report import render
+from bench.evaluation import episode_seed
 from bench.tasks import get_task
 
 REPO = Path(__file__).resolve().parent.parent
@@ -24,7 +24,7 @@ W, H = 64, 48
 
 def _run(args, home, timeout=300):
     env = {**os.environ, "DEXBENCH_HOME": str(home), "OMP_NUM_THREADS": "1", "DEXBENCH_OFFLINE": "1"}
-    return subprocess.run([sys.executable, "-m", "bench.render", *args], cwd=REPO, env=env, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "bench.report.render", *args], cwd=REPO, env=env, capture_output=True,
                           text=True, timeout=timeout)
 
 
@@ -144,19 +144,19 @@ def test_film_matches_evaluate(data_root, tmp_path, offscreen_gl):
         assert im.size[0] > 0
     m = json.loads(meta.read_text())
     assert (m["method"], m["task"], m["seed"], m["steps"]) == ("diffuser", "door_open30", episode_seed(0, 0), 16)
-    assert m["command_line"].startswith("python -m bench.render --method diffuser")
+    assert m["command_line"].startswith("python -m bench.report.render --method diffuser")
     assert (ckpt / m["checkpoint"]["key"] / "TRAINED.json").is_file()
     assert [f["step"] for f in m["frames"]] == list(range(17)) and len(m["ghost_l2_per_frame"]) == 17
     assert m["ghost_l2_per_frame"] == [f["ghost_l2"] for f in m["frames"]]
     # the smoke model plans 8 states (its training horizon) and executes 8: state k=8 of a plan does not exist
     assert [f["ghost_l2"] is None for f in m["frames"]] == [k == 8 for k in (f["k"] for f in m["frames"])]
 
-    # the same episode through bench.evaluate (same model, seed and generator seed)
+    # the same episode through bench.evaluation (same model, seed and generator seed)
     import torch
 
-    from bench.cell import prepare
+    from bench.evaluation.cell import prepare
     from bench.data import state_scale
-    from bench.evaluate import evaluate, generator_seed, run_batch
+    from bench.evaluation import evaluate, generator_seed, run_batch
 
     prep = prepare("diffuser", "door_open30", "smoke", data_root=data_root, ckpt_dir=ckpt, max_episode_steps=16)
     assert prep.train_info["trained"] is False and prep.model_key == m["checkpoint"]["key"]

@@ -1,12 +1,12 @@
-"""bench.stats (stratified-bootstrap CIs, probability of improvement) and bench.figures, on hand-made frames."""
+"""bench.report.stats (stratified-bootstrap CIs, probability of improvement) and bench.report.figures, on hand-made frames."""
 from __future__ import annotations
 
 import numpy as np
 import pandas as pd
 import pytest
 
-from bench import stats
-from bench.figures import bar_chart, goal_curve
+from bench.report import stats
+from bench.report.figures import bar_chart, goal_curve
 
 N_BOOT = 500  # enough for the checks below, keeps the file well under its time budget
 

@@ -1,4 +1,4 @@
-"""bench.sweep / bench.store / bench.report: cells, shared models, crash-safe resume, executors, rendering."""
+"""bench.sweep / bench.sweep.store / bench.report: cells, shared models, crash-safe resume, executors, rendering."""
 from __future__ import annotations
 
 import dataclasses
@@ -15,9 +15,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench.executors import LocalExecutor
+from bench.sweep.executors import LocalExecutor
 from bench.presets import get_preset
-from bench.store import Store, cell_key
+from bench.sweep.store import Store, cell_key
 from bench.sweep import model_status_lines, order_jobs, plan_sweep, restrict, run_sweep
 from bench.tables import Entry, TableSpec, get_table
 
@@ -264,7 +264,7 @@ def test_sweep_user_errors_are_one_line(args, expect, tmp_path):
 
 def test_ray_executor_runs_a_tiny_sweep(data_root, tmp_path):
     pytest.importorskip("ray")
-    from bench.executors import RayExecutor
+    from bench.sweep.executors import RayExecutor
 
     ex = RayExecutor(workers=1)
     try:
@@ -276,7 +276,7 @@ def test_ray_executor_runs_a_tiny_sweep(data_root, tmp_path):
 
 def test_unreachable_ray_address_is_a_clear_error():
     pytest.importorskip("ray")
-    from bench.executors import ExecutorError, RayExecutor
+    from bench.sweep.executors import ExecutorError, RayExecutor
 
     with pytest.raises(ExecutorError, match="cannot start or reach a Ray cluster at 127.0.0.1:1"):
         RayExecutor(address="127.0.0.1:1")
@@ -351,7 +351,7 @@ def test_cell_keys_follow_sampling_settings_but_models_do_not(data_root, monkeyp
 def test_training_further_keeps_the_checkpoint_earlier_cells_came_from(data_root, tmp_path, capsys):
     import shutil
 
-    from bench.cell import TRAINED_MARKER, prepare
+    from bench.evaluation.cell import TRAINED_MARKER, prepare
     from methods.checkpoint import CheckpointError
 
     longer = SMOKE.with_train_steps(2 * SMOKE.train.steps)
@@ -387,9 +387,11 @@ def test_training_further_keeps_the_checkpoint_earlier_cells_came_from(data_root
 def test_table_provenance_names_the_module_not_its_path(monkeypatch):
     from bench import report
 
-    repo = Path(report.__file__).resolve().parents[1]
-    monkeypatch.setattr(sys, "argv", [str(repo / "bench" / "sweep.py"), "table1", "--tasks", "door_open30,door_close"])
-    assert report._invocation() == "python -m bench.sweep table1 --tasks door_open30,door_close"
+    repo = Path(report.__file__).resolve().parents[2]
+    for main in ("sweep/__main__.py", "run.py"):  # python -m on a package (its __main__) and on a module
+        monkeypatch.setattr(sys, "argv", [str(repo / "bench" / main), "table1", "--tasks", "door_open30,door_close"])
+        name = "bench.sweep" if main.startswith("sweep") else "bench.run"
+        assert report._invocation() == f"python -m {name} table1 --tasks door_open30,door_close"
     monkeypatch.setattr(sys, "argv", ["/usr/bin/somewhere-else", "x y"])
     assert report._invocation() == "/usr/bin/somewhere-else 'x y'"
 
@@ -399,7 +401,7 @@ def test_evaluating_a_trained_model_reads_only_its_data_summary(data_root, tmp_p
 
     import torch
 
-    from bench.cell import prepare
+    from bench.evaluation.cell import prepare
     from bench.data import DatasetSummary, state_scale
     from methods.base import EpisodeBatch
 

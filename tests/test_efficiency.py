@@ -1,4 +1,4 @@
-"""bench.efficiency and the compiled-denoiser fast path (same plans as eager; checkpoints untouched)."""
+"""bench.perf.efficiency and the compiled-denoiser fast path (same plans as eager; checkpoints untouched)."""
 from __future__ import annotations
 
 import os
@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from bench.efficiency import build_timing_planner, control_frequency
+from bench.perf.efficiency import build_timing_planner, control_frequency
 from bench.presets import get_preset
 from bench.tasks import get_task
 
@@ -26,7 +26,7 @@ def _plan(planner, task_obs_goal, sampler="ddpm", steps=5):
 def test_compiled_denoiser_plans_like_eager_and_leaves_the_state_dict():
     task = get_task("door_open30")
     planner = build_timing_planner("dexhanddiff", task, get_preset("smoke"), "cpu")
-    from bench.profile_methods import reset_state
+    from bench.perf.profile_methods import reset_state
 
     o, g = reset_state(task)
     og = (torch.as_tensor(o[None], dtype=torch.float32), torch.as_tensor(g[None], dtype=torch.float32))
@@ -55,7 +55,7 @@ def test_control_frequency_record():
 
 
 def test_control_repeats_interleave_and_keep_every_episode():
-    from bench.efficiency import format_table, measure_control
+    from bench.perf.efficiency import format_table, measure_control
 
     seen = []
     recs = measure_control(["dexhanddiff"], ["door_open90"], [("dpmsolver++", 2), ("ddpm", 2)], episode_steps=8,
@@ -76,7 +76,7 @@ def test_control_repeats_interleave_and_keep_every_episode():
 def test_paper_horizon_rows_only_where_the_paper_differs():
     """--horizons both: the door and the block also run at the paper's efficiency-section horizons (door executes
     32 per plan, block plans 8); the pen plans 32 / executes 8 in both, so it gets one row."""
-    from bench.efficiency import format_table, measure_control
+    from bench.perf.efficiency import format_table, measure_control
 
     recs = measure_control(["dexhanddiff"], ["door_open90", "block_full", "pen_full"], [("dpmsolver++", 2)],
                            episode_steps=32, device="cpu", backends=("jit",), door_horizon=None, horizons="both",
@@ -92,7 +92,7 @@ def test_paper_horizon_rows_only_where_the_paper_differs():
                                          (["--tasks", "door_nope"], "unknown task"),
                                          (["--repeats", "0"], "--repeats must be >= 1")])
 def test_efficiency_user_errors(args, expect):
-    p = subprocess.run([sys.executable, "-m", "bench.efficiency", *args], capture_output=True, text=True,
+    p = subprocess.run([sys.executable, "-m", "bench.perf.efficiency", *args], capture_output=True, text=True,
                        timeout=120, cwd=REPO)
     assert p.returncode == 2 and expect in p.stderr and "Traceback" not in p.stderr
 
@@ -102,7 +102,7 @@ def test_physics_share_times_the_simulator_and_puts_mj_step_back(monkeypatch):
 
     import mujoco
 
-    from bench.efficiency import measure_physics_share
+    from bench.perf.efficiency import measure_physics_share
 
     dapg = os.environ.get("HAND_DAPG_DIR", str(REPO.parent / "shared" / "data" / "hand_dapg"))
     monkeypatch.setenv("HAND_DAPG_DIR", dapg)
@@ -115,7 +115,7 @@ def test_physics_share_times_the_simulator_and_puts_mj_step_back(monkeypatch):
 
 
 def test_guide_cost_times_the_guided_and_unguided_plan_and_every_term():
-    from bench.guide_cost import measure_guide_cost
+    from bench.perf.guide_cost import measure_guide_cost
 
     (rec,) = measure_guide_cost(["door_open30"], steps=2, plan_reps=1, guide_reps=2, preset="smoke", log=lambda m: None)
     assert set(rec["term_step_ms"]) == {"align", "goal", "object_change", "dynamics"}
@@ -132,9 +132,9 @@ def test_timing_planner_takes_config_overrides():
 
 
 def test_sweep_scaling_on_trained_models_never_trains_and_names_missing_ones(tmp_path):
-    from bench.efficiency import measure_sweep_scaling
-    from bench.executors import LocalExecutor
-    from bench.store import Store
+    from bench.perf.efficiency import measure_sweep_scaling
+    from bench.sweep.executors import LocalExecutor
+    from bench.sweep.store import Store
     from bench.sweep import restrict, run_sweep
     from bench.tables import get_table
     from data_collection import adroit
@@ -162,8 +162,8 @@ def test_training_comparison_is_printed_and_written(tmp_path, monkeypatch, capsy
     """--train: the training records land in the JSON and their table (eager vs each option) is printed."""
     import json
 
-    import bench.train_speed as ts
-    from bench import efficiency
+    import bench.perf.train_speed as ts
+    from bench.perf import efficiency
 
     real = ts.measure
     tiny = dict(methods=["diffuser"], steps=1, warmup=1, chunk=1, variants=["time_major"], data="synthetic",

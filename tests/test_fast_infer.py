@@ -10,9 +10,9 @@ import json
 import pytest
 import torch
 
-from bench.efficiency import build_timing_planner
+from bench.perf.efficiency import build_timing_planner
 from bench.presets import get_preset
-from bench.profile_methods import reset_state
+from bench.perf.profile_methods import reset_state
 from bench.tasks import get_task
 from methods.backbone import gemm_conv
 from methods.backbone.fast_infer import ENV_VAR, TracedDenoiser, default_backend, make_backend
@@ -285,7 +285,7 @@ def test_gemm_plans_match_eager_to_float_rounding(method, task_id, gemm_everywhe
 
 
 def test_conv_gemm_benchmark_writes_the_network_record(tmp_path):
-    from bench import conv_gemm
+    from bench.perf import conv_gemm
 
     out = tmp_path / "conv_gemm.json"
     with pytest.raises(SystemExit):

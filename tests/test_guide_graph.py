@@ -8,9 +8,9 @@ import warnings
 import pytest
 import torch
 
-from bench.efficiency import build_timing_planner
+from bench.perf.efficiency import build_timing_planner
 from bench.presets import get_preset
-from bench.profile_methods import reset_state
+from bench.perf.profile_methods import reset_state
 from bench.tasks import get_task
 from methods.guidance import graph as guide_graph
 from methods.guidance.graph import GuideGraphs, _eval_batch_norm_backward

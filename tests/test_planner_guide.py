@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from bench.presets import get_preset
-from bench.store import Store
+from bench.sweep.store import Store
 from bench.sweep import restrict, run_sweep
 from bench.tables import NOT_IN_PAPER, get_table
 
@@ -91,6 +91,6 @@ def test_sweep_methods_adds_a_row_for_a_method_no_table_lists(data_root, tmp_pat
 
 
 def _local():
-    from bench.executors import LocalExecutor
+    from bench.sweep.executors import LocalExecutor
 
     return LocalExecutor(1)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from bench.store import Store, cell_key
+from bench.sweep.store import Store, cell_key
 
 REPO = Path(__file__).resolve().parent.parent
 DAPG_DIR = Path(os.environ.get("HAND_DAPG_DIR") or (REPO / ".." / "shared" / "data" / "hand_dapg")).resolve()

@@ -65,7 +65,7 @@ GUIDE_HEAD = "import torch\n\ndef guidance_fn(self, normed_obs, normed_actions, 
 @dataclass
 class Case:
     id: str
-    command: str  # bench.run | bench.sweep | data_collection.adroit | data_collection.block | bench.render
+    command: str  # bench.run | bench.sweep | data_collection.adroit | data_collection.block | bench.report.render
     expect: str  # a piece of the one error line
     args: Callable = lambda roots, tmp: []  # -> argv (after the common ones)
 

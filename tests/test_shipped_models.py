@@ -9,7 +9,7 @@ from tests.test_bench_run import data_root  # noqa: F401 - the 4-episode door se
 
 def test_export_then_evaluate_without_training_or_data(data_root, tmp_path, monkeypatch):
     from bench import shipped
-    from bench.cell import prepare
+    from bench.evaluation.cell import prepare
     from bench.data import DatasetSummary
 
     monkeypatch.setattr(shipped, "REPO", tmp_path / "repo")
@@ -44,7 +44,7 @@ def test_export_then_evaluate_without_training_or_data(data_root, tmp_path, monk
     only = prepare("dexhanddiff", "door_open30", "smoke", data_source="dapg", data_root=tmp_path / "no_data",
                    ckpt_dir=tmp_path / "ckpt_e", shipped_only=True)
     assert only.model_key == trained.model_key and only.train_info["shipped"] == str(out)
-    from bench.cell import MethodUnavailable
+    from bench.evaluation.cell import MethodUnavailable
 
     with pytest.raises(MethodUnavailable, match="no shipped diffuser model"):
         prepare("diffuser", "door_open30", "smoke", data_root=data_root, ckpt_dir=tmp_path / "ckpt_f",

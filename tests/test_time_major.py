@@ -1,7 +1,7 @@
 """The time-major training path of TemporalUnet (methods.backbone.time_major): every layer kind against the native
 convolution (values and all gradients), the whole network against its channels-first forward, the one-exponential
 Mish, and the layer benchmark; training with ``unet_layout="time_major"`` against the plain loop is in
-tests/test_training_speed.py. Speed is bench.train_speed's job."""
+tests/test_training_speed.py. Speed is bench.perf.train_speed's job."""
 from __future__ import annotations
 
 import pytest
@@ -133,16 +133,16 @@ def test_speed_option_is_validated_and_resumable():
 
 
 def test_layer_benchmark_writes_every_layer(tmp_path):
-    """bench.time_major_layers on a small batch: one row per distinct convolution, with the path the rule takes."""
+    """bench.perf.time_major_layers on a small batch: one row per distinct convolution, with the path the rule takes."""
     import json
 
-    from bench import time_major_layers
+    from bench.perf import time_major_layers
 
     out = tmp_path / "layers.json"
     assert time_major_layers.main(["--json", str(out), "--batch", "2", "--rounds", "1"]) == 0
     rec = json.loads(out.read_text())
     layers = rec["layers"]
-    from bench.conv_gemm import conv_calls, paper_unet
+    from bench.perf.conv_gemm import conv_calls, paper_unet
 
     assert sum(r["calls"] for r in layers) == len(conv_calls(paper_unet(), 32, 1)) == 47  # every conv call
     assert {r["path"] for r in layers} == {"linear", "native", "product"}

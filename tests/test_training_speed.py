@@ -1,5 +1,5 @@
 """Speed options of the training loop (methods.fast_train): same losses and weights as the plain eager loop, resume
-with them, option validation, checkpoint keys untouched. Speed itself is measured by bench.train_speed, not here."""
+with them, option validation, checkpoint keys untouched. Speed itself is measured by bench.perf.train_speed, not here."""
 from __future__ import annotations
 
 import dataclasses
@@ -10,7 +10,7 @@ import torch
 from torch import nn
 
 from bench.presets import PRESETS
-from bench.train_speed import check_variants, normalised_away
+from bench.perf.train_speed import check_variants, normalised_away
 from methods import fast_train
 from methods.checkpoint import CheckpointMeta, latest_checkpoint, load_checkpoint
 from methods.dexhanddiff import DexHandDiff, DexHandDiffConfig
@@ -60,7 +60,7 @@ def _run(toy_data, run_dir, steps=20, seed=0, **options):
 
 def _weight_rel_diff(a: nn.Module, b: nn.Module, init: dict) -> float:
     """||w_a - w_b|| / ||w_b - w_init|| over the parameters that matter: 0 for bit-identical training. Biases
-    right before a GroupNorm/BatchNorm are left out (``bench.train_speed.normalised_away``): the normalisation cancels
+    right before a GroupNorm/BatchNorm are left out (``bench.perf.train_speed.normalised_away``): the normalisation cancels
     them, so their gradient is round-off that Adam turns into +-lr steps, a random walk any other rounding changes."""
     skip = normalised_away(a)
     assert skip  # the tiny DexHandDiff has both kinds
@@ -274,8 +274,8 @@ def test_sampler_index_stream_unchanged_by_non_blocking():
 
 
 def test_benchmark_measure_smoke():
-    """bench.train_speed.measure on a tiny model: one record per variant (+ best), equal losses, named options."""
-    from bench.train_speed import measure
+    """bench.perf.train_speed.measure on a tiny model: one record per variant (+ best), equal losses, named options."""
+    from bench.perf.train_speed import measure
 
     with pytest.raises(ValueError, match="unknown variant.*fast; valid: eager"):
         check_variants(["eager", "fast"])

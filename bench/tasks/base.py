@@ -14,17 +14,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from bench.tasks.rules import SuccessRule, episode_step_infos, episode_step_observations
-
-# Goal draws use their own stream: gymnasium seeds the env's np_random with SeedSequence(seed), the same stream as
-# np.random.default_rng(seed), so drawing goals from default_rng(seed) would repeat the env's own reset draws
-# (relocate: the target would equal the ball position draws). The salt decorrelates the two.
-GOAL_SEED_SALT = 0x60A1
-
-
-def goal_rng(seed: int) -> np.random.Generator:
-    """The generator test goals are drawn from for the episode seed `seed`."""
-    return np.random.default_rng(np.random.SeedSequence([int(seed), GOAL_SEED_SALT]))
-
+from bench.tasks.wrapper import GOAL_SEED_SALT, TaskEnv, goal_rng  # noqa: F401 (goal_rng, the salt: part of this API)
 
 Goal = dict  # small dict of floats / numpy arrays; what planners see (also put in info['goal'])
 
@@ -248,8 +238,6 @@ class TaskSpec:
     # ---- env ----
     def make_env(self, seed_goal: bool = True, rule: str | None = None, **kwargs):
         """The env with the model edits applied, wrapped to sample/apply goals and score episodes."""
-        from bench.tasks.wrapper import TaskEnv
-
         return TaskEnv(self, seed_goal=seed_goal, rule=rule, **kwargs)
 
     # ---- docs ----

@@ -2,22 +2,29 @@
 from __future__ import annotations
 
 import copy
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import gymnasium as gym
 import gymnasium_robotics  # noqa: F401  (registers the Adroit and Shadow Hand ids)
 import numpy as np
 
-from bench.tasks.base import goal_rng
 from bench.tasks.rules import stack_observations
 
-if TYPE_CHECKING:
-    from bench.tasks.base import TaskSpec
+# Goal draws use their own stream: gymnasium seeds the env's np_random with SeedSequence(seed), the same stream as
+# np.random.default_rng(seed), so drawing goals from default_rng(seed) would repeat the env's own reset draws
+# (relocate: the target would equal the ball position draws). The salt decorrelates the two.
+GOAL_SEED_SALT = 0x60A1
+
+
+def goal_rng(seed: int) -> np.random.Generator:
+    """The generator test goals are drawn from for the episode seed `seed`."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), GOAL_SEED_SALT]))
+
 
 gym.register_envs(gymnasium_robotics)
 
 
-def make_base_env(task: "TaskSpec", **kwargs) -> gym.Env:
+def make_base_env(task: "bench.tasks.base.TaskSpec", **kwargs) -> gym.Env:
     """`gym.make` of the task's env with its episode length and model edits (no goal handling)."""
     kw = dict(task.env_kwargs)
     kw.update(kwargs)
@@ -40,7 +47,8 @@ class TaskEnv(gym.Wrapper):
     `reset(options={"goal": g})` uses goal `g` instead of drawing one (e.g. to sweep door angles).
     """
 
-    def __init__(self, task: "TaskSpec", seed_goal: bool = True, rule: str | None = None, **kwargs: Any):
+    def __init__(self, task: "bench.tasks.base.TaskSpec", seed_goal: bool = True, rule: str | None = None,
+                 **kwargs: Any):
         super().__init__(make_base_env(task, **kwargs))
         self.task = task
         self.rule = task.get_rule(rule)

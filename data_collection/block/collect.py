@@ -23,8 +23,8 @@ from data_collection import minari_io
 from data_collection.block import env as benv
 from data_collection.minari_io import DatasetError
 from data_collection.rollout import chunk_name, prepare_partial_dir, remove_partial_dir
+from methods.provenance import REPO
 
-REPO = Path(__file__).resolve().parents[2]
 DEFAULT_POLICY = REPO / "results" / "block_expert" / "actor.safetensors"
 RANDOM = "random"
 RANDOM_DATASET_ID = "dexbench/block-rotate-z/random-v0"

@@ -46,8 +46,8 @@ import numpy as np
 
 from data_collection.block import env as benv
 from data_collection.block.config import BlockTrainConfig, get_config
-from data_collection.block.train import (TrainError, _atomic_text, _rng_state, _set_rng_state, base_vec_env,
-                                         latest_checkpoint, load_checkpoint, make_vec_env)
+from data_collection.block.runs import (TrainError, _atomic_text, _rng_state, _set_rng_state, base_vec_env,
+                                        latest_checkpoint, load_checkpoint, make_vec_env)
 from bench.tasks.block import MAX_STEPS
 
 FORMAT = "dexbench-block-learner-v1"

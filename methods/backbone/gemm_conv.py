@@ -3,7 +3,7 @@
 Why: at batch 1 PyTorch's CPU convolution (``slow_conv2d``: im2col, then ``weight @ columns``) multiplies a wide
 weight by a matrix with only ``horizon`` columns. With MKL on the AMD EPYC machines this harness runs on, that
 product moves the weight at about 2-3 GB/s, while the transposed product ``columns^T @ weight^T`` (the thin operand
-on the left) is 3-5x faster on the same numbers (``bench/conv_gemm.py`` measures both, layer by layer). So a
+on the left) is 3-5x faster on the same numbers (``bench/perf/conv_gemm.py`` measures both, layer by layer). So a
 convolution here unfolds its input time-major, ``(batch * L_out, C_in * k)``, and multiplies it by the weight stored
 once, pre-transposed, as ``(C_in * k, C_out)``. A transposed convolution is the adjoint: one product to
 ``(batch * L_in, C_out * k)``, then ``fold`` adds the overlapping taps (col2im).
@@ -36,7 +36,7 @@ from torch import nn
 MIN_WEIGHT = 32768  # weight entries the product reads (taps that only see padding left out): 128 x 256 x 1 and up
 MIN_WEIGHT_ONE_ROW = 65536  # one row is a matrix-vector product, which the native path does well too: the product
 # only pays there when it skips padding-only taps of a wide layer (256 x 256 x 5 at length 1 reads 1 tap of 5)
-MAX_ROWS = 8  # at batch 1, past 8 rows the layers measured run as fast natively (bench/conv_gemm.py)
+MAX_ROWS = 8  # at batch 1, past 8 rows the layers measured run as fast natively (bench/perf/conv_gemm.py)
 MAX_ROWS_BATCHED = 128  # batch > 1 runs natively through oneDNN, whose fixed cost is larger: the product wins
 # for every layer measured up to 80 rows, and loses for the narrow ones from 160
 

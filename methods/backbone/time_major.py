@@ -12,7 +12,7 @@ nothing from that and stay with the native convolution, on the channels-last vie
 what GroupNorm's channels-last kernel reads; so no layer copies the activations into another layout.
 
 Which layers take the product is a fixed rule on shapes (``uses_product``), set from the layer timings of
-``python -m bench.time_major_layers``, so it is the same on every run. Enabled by the training speed option
+``python -m bench.perf.time_major_layers``, so it is the same on every run. Enabled by the training speed option
 ``unet_layout="time_major"`` (``methods.fast_train``): only while the loss runs, only on the training module;
 inference (``methods.backbone.fast_infer``) is untouched.
 """
@@ -263,11 +263,21 @@ def enabled(module: nn.Module, layout: str = "time_major") -> Iterator[None]:
     if layout not in LAYOUTS:
         raise ValueError(f"unet layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
     nets = [m for m in module.modules() if isinstance(m, TemporalUnet)]
-    before = [n.layout for n in nets]
+    # The U-Net does not know this layer: its instance's forward is replaced for the block (an instance attribute
+    # shadows the class method for nn.Module.__call__) and `layout` records which one runs.
+    before = [(n.layout, n.__dict__.get("forward")) for n in nets]
     for n in nets:
         n.layout = layout
+        if layout == "time_major":
+            n.__dict__["forward"] = functools.partial(forward, n)
+        else:
+            n.__dict__.pop("forward", None)
     try:
         yield
     finally:
-        for n, old in zip(nets, before):
-            n.layout = old
+        for n, (old_layout, old_forward) in zip(nets, before):
+            n.layout = old_layout
+            if old_forward is None:
+                n.__dict__.pop("forward", None)
+            else:
+                n.__dict__["forward"] = old_forward

@@ -112,9 +112,9 @@ class TemporalUnet(nn.Module):
     ``forward(x, timesteps, cond=None, cond_mask=None)``; ``timesteps`` is an int, a 0-d tensor or a ``(batch,)``
     tensor of diffusion step indices.
 
-    ``layout`` (runtime state, not saved): ``"channels_first"`` runs the code below; ``"time_major"`` runs the same
-    function through ``methods.backbone.time_major`` (faster CPU training; set only inside
-    ``time_major.enabled``).
+    ``layout`` (runtime state, not saved) says which forward runs: ``"channels_first"``, the code below, or
+    ``"time_major"``, the same function computed by ``methods.backbone.time_major`` (faster CPU training), whose
+    ``enabled`` block replaces this instance's forward and sets ``layout``. This class does not import it.
     """
 
     layout = "channels_first"
@@ -236,10 +236,6 @@ class TemporalUnet(nn.Module):
             raise ValueError(
                 f"expected x of shape (batch, horizon, {self.transition_dim}), got {tuple(x.shape)}"
             )
-        if self.layout == "time_major":
-            from . import time_major
-
-            return time_major.forward(self, x, timesteps, cond, cond_mask)
         b, horizon, _ = x.shape
         self.check_horizon(horizon)
         emb = self.embed(timesteps, b, x.device, cond, cond_mask)

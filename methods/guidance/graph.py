@@ -4,7 +4,7 @@ Why: one DexHandDiff guide step is a few hundred small ops forward and backward 
 on a CPU, the autograd engine and Python dispatch cost more than the arithmetic: 2.3-4 ms a step, of which the
 dynamics model's matrix products are about 0.6 ms. Here ``torch.func.grad_and_value`` of the reward is traced by
 ``make_fx`` into one graph of ATen ops (forward and backward), which ``torch.jit.trace`` + ``freeze`` then runs
-without Python: 2-3x faster per guide step on this CPU (``bench.guide_cost``).
+without Python: 2-3x faster per guide step on this CPU (``bench.perf.guide_cost``).
 
 Bitwise on the CPU: the graph holds the ATen kernels autograd would call, in the same order. Two details keep it so:
 

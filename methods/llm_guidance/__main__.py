@@ -17,7 +17,8 @@ import os
 import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[2]
+from methods.provenance import REPO
+
 GUIDE_DIR = REPO / "results" / "llm_guides"
 
 

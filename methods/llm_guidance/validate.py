@@ -22,11 +22,10 @@ import tempfile
 import threading
 import time
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 from methods.guidance.user import check_guidance_source
+from methods.provenance import REPO
 
-REPO = Path(__file__).resolve().parents[2]
 SHAPES = ((3, 8), (2, 5))
 CALLS = 2
 STARTUP_LIMIT_S = 180.0

@@ -16,9 +16,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
 
 import torch  # noqa: E402
 
-from bench.efficiency import build_timing_planner, control_frequency  # noqa: E402
+from bench.perf.efficiency import build_timing_planner, control_frequency  # noqa: E402
 from bench.presets import get_preset  # noqa: E402
-from bench.profile_methods import git_info  # noqa: E402
+from bench.perf.profile_methods import git_info  # noqa: E402
 from bench.tasks import get_task  # noqa: E402
 from methods.backbone.fast_infer import TracedDenoiser  # noqa: E402
 from methods.backbone.gemm_conv import gemm_copy  # noqa: E402

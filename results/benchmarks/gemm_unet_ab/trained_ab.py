@@ -15,9 +15,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
 
 import torch  # noqa: E402
 
-from bench.cell import prepare  # noqa: E402
-from bench.efficiency import control_frequency  # noqa: E402
-from bench.profile_methods import git_info  # noqa: E402
+from bench.evaluation.cell import prepare  # noqa: E402
+from bench.perf.efficiency import control_frequency  # noqa: E402
+from bench.perf.profile_methods import git_info  # noqa: E402
 from methods.backbone.fast_infer import TracedDenoiser  # noqa: E402
 from methods.backbone.gemm_conv import gemm_copy  # noqa: E402
 

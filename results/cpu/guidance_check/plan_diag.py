@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
-from bench.cell import prepare  # noqa: E402
+from bench.evaluation.cell import prepare  # noqa: E402
 from bench.run import git_commit, parse_overrides  # noqa: E402
 from bench.tasks.door import OBS_HINGE  # noqa: E402
 

@@ -138,7 +138,7 @@ def run_batch(planner, task, seeds: list[int], cfg: EvalConfig, *, scale: np.nda
               generator: torch.Generator | None = None, meta: dict | None = None, on_step=None) -> BatchResult:
     """Run one episode per seed in lock-step, one batched plan call per replanning step; per-episode records.
 
-    `on_step` (optional, e.g. `bench.render` filming an episode) is called with keywords `step` (lock-steps
+    `on_step` (optional, e.g. `bench.report.render` filming an episode) is called with keywords `step` (lock-steps
     executed so far), `k` (actions of the current plan executed so far: 0 right after the plan call, then 1, 2,
     ...), `envs`, `plan`, `states` (the (B, S) current states) and `done` (B flags); it must not change them.
     """

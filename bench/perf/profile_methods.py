@@ -1,6 +1,6 @@
 """Per-method cost at a preset's model size: parameter counts, training throughput, batch-1 planning latency.
 
-    python -m bench.profile_methods --json results/benchmarks/methods_cpu.json [--methods M ...] [--tasks T ...]
+    python -m bench.perf.profile_methods --json results/benchmarks/methods_cpu.json [--methods M ...] [--tasks T ...]
         [--train-steps N] [--plan-reps N] [--preset paper] [--threads 2] [--device cpu]
 
 Default cells: every registered method on door_open30, plus dexhanddiff on pen_half, hammer_half, relocate_half,
@@ -15,7 +15,7 @@ Each cell builds the planner the way ``bench.run`` does (``registry.build_planne
   loop's ``BatchSampler`` at the preset's batch size; one step = sample + ``planner.loss`` + backward + Adam step
   (as ``methods.training.train``; EMA, logging and checkpointing excluded); warm-up steps untimed, median of N;
 * planning: ``planner.plan(obs, goal, history=obs[:, None], sampler, steps, horizon)`` at batch 1 on the env's
-  reset observation and goal, with the task's plan horizon (``bench.evaluate.horizons_for``, capped at the
+  reset observation and goal, with the task's plan horizon (``bench.evaluation.horizons_for``, capped at the
   training horizon); DDPM at 20 steps for every method, DPM-Solver++ at 10 steps for dexhanddiff; warm-up 1 call,
   median of N. ``plan_hz = 1000 / plan_ms``; ``control_hz_8 = 8 * 1000 / plan_ms`` is the control frequency if
   8 actions execute per plan, planning only: env stepping is EXCLUDED.
@@ -37,16 +37,15 @@ import time
 import traceback
 from pathlib import Path
 
-from methods.provenance import load1
+from methods.provenance import REPO, load1
 
-REPO = Path(__file__).resolve().parent.parent
 DEFAULT_DOOR_TASK = "door_open30"
 DEXHANDDIFF_EXTRA_TASKS = ("pen_half", "hammer_half", "relocate_half", "block_half")
 EXEC_ACTIONS = 8  # actions executed per plan for the "control frequency" column
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m bench.profile_methods", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m bench.perf.profile_methods", description=__doc__.split("\n\n")[0])
     p.add_argument("--json", default="results/benchmarks/methods_cpu.json", help="output JSON path")
     p.add_argument("--methods", nargs="+", default=None, help="method ids (default: every registered method)")
     p.add_argument("--tasks", nargs="+", default=None,
@@ -242,7 +241,7 @@ def _err(e: BaseException) -> dict:
 def profile_cell(method_id: str, task_id: str, preset, a, device) -> dict:
     import torch
 
-    from bench.evaluate import horizons_for
+    from bench.evaluation import horizons_for
     from bench.problem import planning_problem
     from bench.tasks import get_task
     from methods import registry
@@ -340,13 +339,13 @@ def _record(a, argv_list, preset, device, load_before, procs_before, results, t0
             final: bool) -> dict:
     import torch
 
-    from bench.run import versions
+    from methods.provenance import versions
 
     return {
-        "kind": "dexbench.profile_methods",
+        "kind": "dexbench.perf.profile_methods",
         "format_version": 1,
         "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "command_line": " ".join(["python", "-m", "bench.profile_methods", *argv_list]),
+        "command_line": " ".join(["python", "-m", "bench.perf.profile_methods", *argv_list]),
         "complete": final and len(results) == cells,
         "cells_planned": cells,
         "git": git_info(),
@@ -372,7 +371,7 @@ def _record(a, argv_list, preset, device, load_before, procs_before, results, t0
             "excluded), on windows from planner.training_data of a synthetic EpisodeBatch after fit_normalizers; "
             "median over timed steps after warm-up.",
             "plan: planner.plan at batch 1 on the env's reset observation and goal (seed 0), the task's plan "
-            "horizon from bench.evaluate.horizons_for capped at the training horizon; median after warm-up.",
+            "horizon from bench.evaluation.horizons_for capped at the training horizon; median after warm-up.",
             f"control_hz_{EXEC_ACTIONS} = {EXEC_ACTIONS} * 1000 / plan_ms: the control frequency if "
             f"{EXEC_ACTIONS} actions execute per plan, planning only -- env stepping is EXCLUDED.",
             "The machine may be shared: see load (1-minute load average before and after, busy processes); "
@@ -442,6 +441,22 @@ def main(argv: list[str] | None = None) -> int:
     print(f"load avg 1 min: before {_fmt(load_before, '.2f')}, after {_fmt(record['load']['loadavg_1min_after'], '.2f')}"
           f"; torch threads {torch.get_num_threads()}; {record['wall_s']:.0f} s; json: {out}")
     return 1 if any(r.get("error") for r in results) else 0
+
+
+def build_timing_planner(method: str, task, preset, device: str, **overrides):
+    """The preset's planner (config ``overrides`` on top) with untrained weights and normalisers fitted on
+    synthetic episodes."""
+    import torch
+
+    from bench.problem import planning_problem
+    from methods import registry
+
+    problem = planning_problem(task)
+    torch.manual_seed(preset.train.seed)
+    planner = registry.build_planner(method, problem, **{**dict(preset.planner), **overrides})
+    obs, _ = reset_state(task)
+    planner.fit_normalizers(synthetic_episodes(task, problem, obs, 4, 40, 0))
+    return planner.to(device).eval()
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """One (method, task, preset) made ready to evaluate: data, planner, trained-or-reused model, eval config.
 
-Shared by `bench.run` (one cell from the command line), `bench.sweep` (many cells) and `bench.render` (films).
+Shared by `bench.run` (one cell from the command line), `bench.sweep` (many cells) and `bench.report.render` (films).
 Training is serialised per model folder with an exclusive `flock`, so two processes that need the same model
 (a resumed sweep beside a straggler, two sweeps sharing a checkpoint dir) never write one checkpoint together: the
 second waits, then reuses what the first trained.
@@ -16,14 +16,11 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from methods.provenance import dexbench_home
 from typing import Any
 
 TRAINED_MARKER = "TRAINED.json"
-
-
-def dexbench_home() -> Path:
-    env = os.environ.get("DEXBENCH_HOME")
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "dexbench"
 
 
 def default_ckpt_dir(ckpt_dir=None) -> Path:
@@ -125,7 +122,7 @@ def eval_config_for(task, preset, planner_config, *, tries=None, seeds=None, sam
                     plan_horizon=None, replan_every=None, max_episode_steps=None, split="test", device="cpu",
                     timing_episodes=None, progress=True):
     """The preset's protocol with explicit overrides; horizons per task, capped at the model's train horizon."""
-    from bench.evaluate import EvalConfig, horizons_for
+    from bench.evaluation import EvalConfig, horizons_for
 
     proto = preset.protocol
     hz = horizons_for(task, train_horizon=getattr(planner_config, "horizon", None), plan_horizon=plan_horizon,

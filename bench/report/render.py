@@ -1,11 +1,11 @@
 """The "ghost state" film of one evaluation episode: what the simulator did beside what the planner said it would.
 
-    python -m bench.render --method M --task T [--preset smoke|quick|paper] [--data-root DIR] [--ckpt-dir DIR]
+    python -m bench.report.render --method M --task T [--preset smoke|quick|paper] [--data-root DIR] [--ckpt-dir DIR]
         [--try 0] [--seed-index 0] [--plan-index K|all] [--out DIR] [--format gif|mp4] [--fps 20]
         [--width 320 --height 240] [--max-steps N] [--camera NAME] [--device cpu|cuda]
 
 It trains (or reuses, same checkpoint key as `bench.run`) the planner, then runs the evaluation batch of try
-`--try` exactly as `bench.evaluate.evaluate` does (all `seeds` episodes of the preset in lock-step, same episode
+`--try` exactly as `bench.evaluation.evaluate` does (all `seeds` episodes of the preset in lock-step, same episode
 seeds, same torch generator seed), and films episode `--seed-index` of it through a hook of `run_batch`. So the
 filmed episode and its ghost L2 are the ones of the result tables. Each frame is two panels:
 
@@ -16,23 +16,23 @@ filmed episode and its ghost L2 are the ones of the result tables. Each frame is
   palm) the plan's states are physically impossible.
 
 Frames: with `--plan-index all` (default) frame 0 is the initial state (ghost: the first plan's state 0, not
-scored by `bench.evaluate`) and frame t the state after t actions (ghost: the plan made at the last replanning
+scored by `bench.evaluation`) and frame t the state after t actions (ghost: the plan made at the last replanning
 step t0 <= t - 1, k = t - t0); with `--plan-index K` only plan K's segment (its k = 0 .. executed actions), and the
 episode is cut right after it (so its `ghost_l2_episode` covers plans 0..K). A plan of H states has no state
 for its H-th executed action (a smoke model plans 8 and executes 8): that frame's ghost panel is the real one dimmed,
-its L2 null, as `bench.evaluate` skips it too. Ghost L2 per frame is `|| (plan.states[b, k] - s_t) / scale ||_2`
-with `scale = bench.data.state_scale(data)`, the quantity `bench.evaluate` averages (over a plan's executed
+its L2 null, as `bench.evaluation` skips it too. Ghost L2 per frame is `|| (plan.states[b, k] - s_t) / scale ||_2`
+with `scale = bench.data.state_scale(data)`, the quantity `bench.evaluation` averages (over a plan's executed
 k >= 1, then over the episode's plans).
 
 Outputs in `--out` (default `$DEXBENCH_HOME/renders`): `<stem>.gif|.mp4`, `<stem>_strip.png` (a filmstrip: real
-row over ghost row, step and ghost L2 per frame; these two written by `bench.film`) and `<stem>.json` (method, task,
+row over ghost row, step and ghost L2 per frame; these two written by `bench.report.film`) and `<stem>.json` (method, task,
 seed, steps, per-frame ghost L2, checkpoint key, command line). MP4 needs an ffmpeg executable (on PATH or from
 imageio-ffmpeg).
 Rendering is offscreen (`mujoco.Renderer`): $MUJOCO_GL if set, else egl, else osmesa, each checked in a child
 process first (`import bench` has already imported mujoco with its default GL, so the chosen backend's context
 class is put into `mujoco.gl_context`).
 
-Observation -> qpos of the ghost: `bench.ghost` (which joints each family's observation copies, fits or keeps).
+Observation -> qpos of the ghost: `bench.report.ghost` (which joints each family's observation copies, fits or keeps).
 
 User errors print one line (`error: ...`) and exit 2.
 """
@@ -52,8 +52,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.film import Film, FilmWriteError, Frame, compose, ffmpeg_exe, write_filmstrip, write_gif, write_mp4
-from bench.ghost import BLOCK_TARGET_OFFSET_X, _mj, ghost_map, ghost_qpos
+from bench.report.film import Film, FilmWriteError, Frame, compose, ffmpeg_exe, write_filmstrip, write_gif, write_mp4
+from bench.report.ghost import BLOCK_TARGET_OFFSET_X, _mj, ghost_map, ghost_qpos
 
 FORMATS = ("gif", "mp4")
 DEVICES = ("cpu", "cuda")
@@ -95,7 +95,7 @@ def _probe_gl(backend: str) -> str | None:
 
 def _use_backend_in_process(backend: str) -> None:
     """Point an already imported mujoco at `backend`'s GL context class (mujoco picks one from $MUJOCO_GL when it
-    is first imported, and `import bench` imports it before `bench.render` runs)."""
+    is first imported, and `import bench` imports it before `bench.report.render` runs)."""
     import importlib
 
     import mujoco
@@ -257,7 +257,7 @@ class _Recorder:
             diff = pred - np.asarray(state, dtype=np.float64)
             if self.scale is not None:
                 diff = diff / self.scale
-            l2 = float(np.linalg.norm(diff[None], axis=-1)[0])  # the row norm bench.evaluate takes
+            l2 = float(np.linalg.norm(diff[None], axis=-1)[0])  # the row norm bench.evaluation takes
             ghost, _ = self.panels.ghost(env, pred)
         self.frames.append(Frame(step, self.plan_no, k, l2, k >= 1 and l2 is not None, real, ghost))
         self.render_s += time.perf_counter() - t0
@@ -266,11 +266,11 @@ class _Recorder:
 def film_episode(planner, task, cfg, *, try_idx: int = 0, seed_index: int = 0, plan_index: int | None = None,
                  scale=None, width: int = 320, height: int = 240, camera: str | None = None,
                  meta: dict | None = None) -> Film:
-    """Run try `try_idx` of the evaluation (all `cfg.seeds` episodes, as `bench.evaluate.evaluate`) and film
+    """Run try `try_idx` of the evaluation (all `cfg.seeds` episodes, as `bench.evaluation.evaluate`) and film
     episode `seed_index`. `plan_index` None: every step; K: plan K's segment only."""
     import torch
 
-    from bench.evaluate import episode_seed, generator_seed, run_batch
+    from bench.evaluation import episode_seed, generator_seed, run_batch
 
     if not 0 <= seed_index < cfg.seeds:
         raise ValueError(f"seed index {seed_index} is outside the batch of {cfg.seeds} seeds")
@@ -295,7 +295,7 @@ def film_episode(planner, task, cfg, *, try_idx: int = 0, seed_index: int = 0, p
 # Command line
 # ================================================================================================================
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="python -m bench.render", description=__doc__.split("\n\n")[0])
+    p = _Parser(prog="python -m bench.report.render", description=__doc__.split("\n\n")[0])
     p.add_argument("--method", required=True)
     p.add_argument("--task", required=True)
     p.add_argument("--preset", default="smoke")
@@ -348,7 +348,7 @@ def _validate_args(a) -> None:
 
 
 def _validate_names(a) -> None:
-    from bench.evaluate import SEEDS_PER_TRY
+    from bench.evaluation import SEEDS_PER_TRY
     from bench.presets import UnknownPresetError, get_preset
     from bench.tasks import UnknownTaskError, get_task
     from methods import registry
@@ -373,7 +373,7 @@ def _validate_names(a) -> None:
     if not getattr(cls, "predicts_states", True):
         raise UserError(f"method {a.method} predicts actions only (no states): it has no ghost to film")
     if a.plan is not None:
-        from bench.evaluate import horizons_for
+        from bench.evaluation import horizons_for
 
         try:
             config = registry.method_config(a.method, planning_problem(a.task_spec), defaults=preset.planner)
@@ -420,7 +420,7 @@ def _log(msg: str) -> None:
 
 
 def render(a) -> dict:
-    from bench.cell import MethodUnavailable, dexbench_home, prepare
+    from bench.evaluation.cell import MethodUnavailable, dexbench_home, prepare
     from bench.data import DataError, state_scale
 
     task = a.task_spec
@@ -471,7 +471,7 @@ def render(a) -> dict:
         "kind": "dexbench.render",
         "format_version": 1,
         "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "command_line": " ".join(["python", "-m", "bench.render", *map(shlex.quote, a.argv)]),
+        "command_line": " ".join(["python", "-m", "bench.report.render", *map(shlex.quote, a.argv)]),
         "method": a.method,
         "task": task.id,
         "preset": prep.preset.name,
@@ -485,11 +485,11 @@ def render(a) -> dict:
         "plans": film.plans,
         "success": film.record["success"],
         "return": film.record["return"],
-        "ghost_l2_episode": film.record["ghost_l2"],  # bench.evaluate's episode value
+        "ghost_l2_episode": film.record["ghost_l2"],  # bench.evaluation's episode value
         "frames": [{"frame": i, "step": f.step, "plan": f.plan, "k": f.k, "ghost_l2": f.ghost_l2,
                     "scored": f.scored} for i, f in enumerate(film.frames)],
         "ghost_l2_per_frame": [f.ghost_l2 for f in film.frames],
-        "ghost_l2_units": "|| (predicted - reached) / state_scale(data) ||_2 (bench.evaluate)",
+        "ghost_l2_units": "|| (predicted - reached) / state_scale(data) ||_2 (bench.evaluation)",
         "ghost_mapping": {"qpos_from_prediction": list(gm.set_qpos), "obs_shown": list(gm.set_obs)},
         "checkpoint": {"key": prep.model_key, "run_dir": str(prep.run_dir),
                        "trained": bool(train_info.get("trained"))},

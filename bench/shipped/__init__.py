@@ -10,22 +10,21 @@ the committed result tables need are therefore committed, one folder per model k
                                      id and hash, episode count, the ghost-L2 state scale)
     provenance.json                  training steps and compute, machine, commit, the command that exported it
 
-`bench.cell.train_or_load` loads a shipped model when the local checkpoint folder has no finished model of that
-key; `bench.cell.prepare` also finds one when the training dataset is not on this machine at all (by method,
+`bench.evaluation.cell.train_or_load` loads a shipped model when the local checkpoint folder has no finished model of that
+key; `bench.evaluation.cell.prepare` also finds one when the training dataset is not on this machine at all (by method,
 method config, preset and dataset id), and then evaluates with the shipped summary. Export one with
 ``python -m bench.shipped --method dexhanddiff --task door_open90 --preset cpu --data-source dapg`` after training.
 Each file is written once (a later export of the same key is refused unless ``--force``).
 """
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parent.parent
+from methods.provenance import REPO
+
 MAX_FILE_BYTES = 20 * 2**20  # issue 10: at most 20 MB a model
 SUMMARY_FILE, PROVENANCE_FILE = "summary.json", "provenance.json"
 
@@ -91,12 +90,12 @@ def load_into(planner, folder: Path, meta) -> int:
 
 
 def export(prep, *, command: str | None = None, force: bool = False, compute_note: str | None = None) -> Path:
-    """Write the trained model of `prep` (a `bench.cell.Prepared`, trained to its preset's steps) as a shipped
+    """Write the trained model of `prep` (a `bench.evaluation.cell.Prepared`, trained to its preset's steps) as a shipped
     folder; returns it. `compute_note`: how it was trained (threads, what shared the machine), for the record."""
     import dataclasses
 
     from bench.data import summarize
-    from bench.run import git_commit, machine
+    from methods.provenance import git_commit, machine
     from methods.checkpoint import checkpoint_at, load_checkpoint, save_checkpoint
 
     steps = prep.preset.train.steps
@@ -125,33 +124,3 @@ def export(prep, *, command: str | None = None, force: bool = False, compute_not
     if big:
         raise ValueError(f"{out}: files over {MAX_FILE_BYTES / 2**20:.0f} MiB: {', '.join(big)}")
     return out
-
-
-def main(argv=None) -> int:
-    from bench.cell import prepare
-
-    p = argparse.ArgumentParser(prog="python -m bench.shipped", description="export a trained model for the repo")
-    p.add_argument("--method", required=True)
-    p.add_argument("--task", required=True, help="any task of the model's training data (e.g. door_open90)")
-    p.add_argument("--preset", default="cpu")
-    p.add_argument("--data-source", default="auto")
-    p.add_argument("--data-root", default=None)
-    p.add_argument("--ckpt-dir", default=None)
-    p.add_argument("--force", action="store_true")
-    p.add_argument("--note", default=None, help="how the model was trained (threads, what shared the machine)")
-    a = p.parse_args(argv)
-    prep = prepare(a.method, a.task, a.preset, data_source=a.data_source, data_root=a.data_root,
-                   ckpt_dir=a.ckpt_dir, train=False, lazy_data=True)
-    from bench.cell import is_trained
-
-    if not is_trained(prep.run_dir, prep.preset.train.steps):
-        print(f"error: model {prep.model_key} is not trained in {prep.run_dir}", file=sys.stderr)
-        return 2
-    out = export(prep, command="python -m bench.shipped " + " ".join(argv or sys.argv[1:]), force=a.force,
-                 compute_note=a.note)
-    print(f"wrote {out} ({sum(f.stat().st_size for f in out.iterdir()) / 2**20:.1f} MiB)")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

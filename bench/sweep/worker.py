@@ -2,7 +2,7 @@
 
 Jobs are plain dicts (picklable for process pools and Ray). An eval job writes each finished cell to the store as
 soon as it is done (atomically), so a killed sweep keeps every cell finished before the kill. A cell runs exactly
-what `bench.evaluate.evaluate` runs for that try (same seeds, same generator seed), so a sweep's numbers equal
+what `bench.evaluation.evaluate` runs for that try (same seeds, same generator seed), so a sweep's numbers equal
 `bench.run`'s for the same method, task and preset.
 """
 from __future__ import annotations
@@ -30,7 +30,7 @@ def init_worker(threads: int = 1) -> None:
 
 
 def _prepare(job: dict, train: bool = True, lazy_data: bool = False):
-    from bench.cell import prepare
+    from bench.evaluation.cell import prepare
 
     return prepare(job["method"], job["task"], job["preset"], data_source=job.get("data_source", "auto"),
                    data_root=job.get("data_root"), ckpt_dir=job.get("ckpt_dir"), device=job.get("device", "cpu"),
@@ -51,7 +51,7 @@ def run_try(planner, task, cfg, try_idx: int, *, scale=None, method_id: str = ""
     import numpy as np
     import torch
 
-    from bench.evaluate import episode_seed, generator_seed, run_batch
+    from bench.evaluation import episode_seed, generator_seed, run_batch
 
     seeds = [episode_seed(try_idx, i, cfg.split) for i in range(cfg.seeds)]
     gseed = generator_seed(try_idx, cfg.seeds, cfg.split)
@@ -72,12 +72,12 @@ def run_try(planner, task, cfg, try_idx: int, *, scale=None, method_id: str = ""
 
 def eval_job(job: dict) -> list[str]:
     """Evaluate `job["cells"]` (dicts with key, try, spec); skips cells already in the store; returns keys written."""
-    from bench.cell import eval_config_for
+    from bench.evaluation.cell import eval_config_for
     from bench.data import state_scale
-    from bench.evaluate import measure_control_frequency
-    from bench.run import git_commit, machine, versions
-    from bench.store import FORMAT_VERSION, Store
-    from bench.sweep import denoiser_spec, sampling_settings
+    from bench.evaluation import measure_control_frequency
+    from methods.provenance import git_commit, machine, versions
+    from bench.sweep.store import FORMAT_VERSION, Store
+    from bench.sweep.plan import denoiser_spec, sampling_settings
     from methods.checkpoint import to_jsonable
 
     store = Store(job["store"])

@@ -1,6 +1,6 @@
 """Speed, measured side by side: control frequency per task, peers' planning latency, training throughput, data.
 
-    python -m bench.efficiency --json FILE [--methods dexhanddiff ...] [--tasks door_open90 ...]
+    python -m bench.perf.efficiency --json FILE [--methods dexhanddiff ...] [--tasks door_open90 ...]
         [--variants ddpm:20 dpmsolver++:10 ...] [--backends eager jit gemm] [--compile] [--episode-steps 64]
         [--repeats N] [--horizons protocol|paper|both] [--guide-backends graph eager]
         [--threads N] [--device cpu|cuda]
@@ -9,22 +9,22 @@
 
 Control frequency (the paper's efficiency table): the paper-size model (`paper` preset architecture, K = 20) with
 UNTRAINED weights (timing does not depend on training; normalisers are fitted on short synthetic episodes around
-the env's reset state, as `bench.profile_methods` does), one environment (batch 1), full guidance (DexHandDiff:
+the env's reset state, as `bench.perf.profile_methods` does), one environment (batch 1), full guidance (DexHandDiff:
 composed guide with the dynamics model). Horizons (`--horizons`): `protocol` plans 32 and executes 8 on every task,
-as the result tables do (`bench.evaluate.TASK_HORIZONS`; `--door-horizon N` sets the door's plan = execute
+as the result tables do (`bench.evaluation.TASK_HORIZONS`; `--door-horizon N` sets the door's plan = execute
 horizon); `paper` uses the paper's efficiency-section setting (`PAPER_EFFICIENCY_HORIZONS`: the door executes 32
 per plan, the block plans 8), the one its Hz figures were measured at; `both` adds those rows where they differ.
-One untimed warm-up plan, then an episode of `--episode-steps` env steps through `bench.evaluate.run_batch`:
+One untimed warm-up plan, then an episode of `--episode-steps` env steps through `bench.evaluation.run_batch`:
 `control_hz` = executed actions / wall seconds (planning and env stepping included), `plan_ms` = median plan call.
 Each variant runs once per denoiser backend (`--backends`, `methods.backbone.fast_infer`; `--repeats N`: N
 episodes each, in rounds that visit every backend and variant once, the record giving the median and every
 episode, since a shared machine's speed drifts from minute to minute): `eager` is the plain module (the
 reference), `jit` the default traced graph (bitwise the same plans), `gemm` the named option that runs the U-Net
-time-major, convolutions as matrix products (plans equal to float rounding; `bench.conv_gemm`); `--compile` adds
+time-major, convolutions as matrix products (plans equal to float rounding; `bench.perf.conv_gemm`); `--compile` adds
 `inductor` (torch.compile; compile time reported separately as `warmup_s`).
 
-Peers (`--peers`, `bench.peers`), training throughput (`--train`, `bench.train_speed`), the guidance's share of a
-plan and each term's cost (`--guide-cost`, `bench.guide_cost`), expert-data generation
+Peers (`--peers`, `bench.perf.peers`), training throughput (`--train`, `bench.perf.train_speed`), the guidance's share of a
+plan and each term's cost (`--guide-cost`, `bench.perf.guide_cost`), expert-data generation
 (`--data-episodes N`: N door episodes from the DAPG policy on all cores, and the share of a step spent in MuJoCo
 itself: the floor no change outside the simulator can beat) and sweep scaling (`--sweep-scaling`: an
 evaluation-only sweep with 1 worker vs all cores, of smoke models trained first, or with `--sweep-preset cpu` of
@@ -44,6 +44,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from bench.perf.profile_methods import build_timing_planner  # noqa: F401 (part of this module's API)
 
 from methods.provenance import load1
 
@@ -72,23 +74,6 @@ def _variants(specs) -> list[tuple[str, int]]:
     return out
 
 
-def build_timing_planner(method: str, task, preset, device: str, **overrides):
-    """The preset's planner (config ``overrides`` on top) with untrained weights and normalisers fitted on
-    synthetic episodes."""
-    import torch
-
-    from bench.problem import planning_problem
-    from bench.profile_methods import reset_state, synthetic_episodes
-    from methods import registry
-
-    problem = planning_problem(task)
-    torch.manual_seed(preset.train.seed)
-    planner = registry.build_planner(method, problem, **{**dict(preset.planner), **overrides})
-    obs, _ = reset_state(task)
-    planner.fit_normalizers(synthetic_episodes(task, problem, obs, 4, 40, 0))
-    return planner.to(device).eval()
-
-
 def control_frequency(planner, task, *, sampler: str, steps: int, episode_steps: int, device: str,
                       door_horizon: int | None = None, seed: int = 0, setting: str = "protocol") -> dict:
     """One timed batch-1 episode. ``setting``: ``"protocol"`` plans and executes as the result tables do (the
@@ -97,7 +82,7 @@ def control_frequency(planner, task, *, sampler: str, steps: int, episode_steps:
     import numpy as np
     import torch
 
-    from bench.evaluate import EvalConfig, _call_plan, _state, horizons_for, run_batch
+    from bench.evaluation import EvalConfig, _call_plan, _state, horizons_for, run_batch
     from bench.problem import env_family
 
     fam = env_family(task)
@@ -277,9 +262,9 @@ def measure_sweep_scaling(data_root, workers: int, *, tries: int = 3, seeds: int
     cells are real ones: the preset's models must already be trained in ``ckpt_dir`` (an error names the missing
     ones, so the benchmark never starts an hour of training), and ``episode_steps`` None keeps each task's own
     episode length, as a real sweep evaluates it."""
-    from bench.executors import LocalExecutor
+    from bench.sweep.executors import LocalExecutor
     from bench.presets import get_preset
-    from bench.store import Store
+    from bench.sweep.store import Store
     from bench.sweep import plan_sweep, restrict, run_sweep
     from bench.tables import get_table
 
@@ -292,7 +277,7 @@ def measure_sweep_scaling(data_root, workers: int, *, tries: int = 3, seeds: int
     tmp = Path(tempfile.mkdtemp(prefix="dexbench_eff_sweep_"))
     ck = tmp / "ckpt" if train_models else ckpt_dir
     if not train_models:
-        from bench.cell import default_ckpt_dir, is_trained
+        from bench.evaluation.cell import default_ckpt_dir, is_trained
 
         plan = plan_sweep([table], preset_obj, data_source=data_source, data_root=data_root, device="cpu")
         missing = [k for k in plan.model_of if not is_trained(default_ckpt_dir(ck) / k, preset_obj.train.steps)]
@@ -350,7 +335,7 @@ def main(argv=None) -> int:
     from methods.backbone.fast_infer import BACKENDS
     from methods.guidance.graph import BACKENDS as GUIDE_BACKENDS
 
-    p = argparse.ArgumentParser(prog="python -m bench.efficiency", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m bench.perf.efficiency", description=__doc__.split("\n\n")[0])
     p.add_argument("--json", default=None, help="write the records here")
     p.add_argument("--methods", nargs="+", default=["dexhanddiff"])
     p.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS))
@@ -379,7 +364,7 @@ def main(argv=None) -> int:
     p.add_argument("--skip-control", action="store_true",
                    help="leave out the control-frequency section (time only the optional sections asked for)")
     p.add_argument("--guide-cost", action="store_true",
-                   help="DexHandDiff's guidance share of a plan and each guidance term's cost (bench.guide_cost)")
+                   help="DexHandDiff's guidance share of a plan and each guidance term's cost (bench.perf.guide_cost)")
     p.add_argument("--sweep-scaling", default=None, metavar="DATA_ROOT",
                    help="time an evaluation-only sweep with 1 vs all workers on the Adroit sets under DATA_ROOT")
     p.add_argument("--sweep-preset", default="smoke",
@@ -392,7 +377,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     import torch
 
-    from bench.run import git_commit, machine, versions
+    from methods.provenance import git_commit, machine, versions
     from bench.tasks import UnknownTaskError, get_task
 
     try:
@@ -411,8 +396,8 @@ def main(argv=None) -> int:
         torch.set_num_threads(a.threads)
     log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
     t0, load0 = time.perf_counter(), load1()
-    record = {"kind": "dexbench.efficiency", "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(
-        timespec="seconds"), "command_line": " ".join(["python", "-m", "bench.efficiency", *(argv or sys.argv[1:])]),
+    record = {"kind": "dexbench.perf.efficiency", "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(
+        timespec="seconds"), "command_line": " ".join(["python", "-m", "bench.perf.efficiency", *(argv or sys.argv[1:])]),
         "machine": machine(a.device), "versions": versions(), "git": git_commit(), "load1_before": load0,
         "paper_hz": PAPER_HZ, "episode_steps": a.episode_steps}
     backends = list(dict.fromkeys(a.backends + (["inductor"] if a.compile else [])))
@@ -421,15 +406,15 @@ def main(argv=None) -> int:
         door_horizon=a.door_horizon, repeats=a.repeats, horizons=a.horizons,
         guide_backends=list(dict.fromkeys(a.guide_backends)), log=log)
     if a.peers:
-        from bench.peers import measure_peers
+        from bench.perf.peers import measure_peers
 
         record["peers"] = measure_peers(threads=torch.get_num_threads(), device=a.device)
     if a.train:
-        from bench.train_speed import measure
+        from bench.perf.train_speed import measure
 
         record["training"] = measure(threads=torch.get_num_threads(), device=a.device)
     if a.guide_cost:
-        from bench.guide_cost import measure_guide_cost
+        from bench.perf.guide_cost import measure_guide_cost
 
         steps = next((k for name, k in variants if name == "ddpm"), 20)
         record["guide_cost"] = measure_guide_cost(a.tasks, steps=steps, device=a.device, log=log)
@@ -453,11 +438,11 @@ def main(argv=None) -> int:
     if record["control"]:
         print(format_table(record["control"]))
     if record.get("peers"):
-        from bench.peers import format_table as peers_table
+        from bench.perf.peers import format_table as peers_table
 
         print(peers_table(record["peers"]))
     if record.get("training"):
-        from bench.train_speed import format_table as training_table
+        from bench.perf.train_speed import format_table as training_table
 
         print(training_table(record["training"]))
     if "data" in record:

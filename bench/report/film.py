@@ -1,6 +1,6 @@
 """A film of one episode, real beside ghost, and the files it is written to: side-by-side frames with labels and a
 progress bar (``compose``), GIF (Pillow), MP4 (an ffmpeg executable) and a filmstrip PNG (matplotlib).
-``bench.render`` records the frames."""
+``bench.report.render`` records the frames."""
 from __future__ import annotations
 
 import shutil
@@ -26,7 +26,7 @@ class Frame:
     plan: int  # index of the plan whose state the ghost shows
     k: int  # actions of that plan executed (the ghost is plan.states[b, k])
     ghost_l2: float | None  # normalised; None when the plan has no state k
-    scored: bool  # counted by bench.evaluate (k >= 1)
+    scored: bool  # counted by bench.evaluation (k >= 1)
     real: np.ndarray = field(repr=False)
     ghost: np.ndarray = field(repr=False)
 

@@ -1,17 +1,17 @@
 """Planning latency of our planner next to its peers, in one run: same horizon, transition size and step count.
 
-    python -m bench.peers --json results/benchmarks/peers_cpu.json [--horizon 8] [--steps 20] [--repeats 20]
+    python -m bench.perf.peers --json results/benchmarks/peers_cpu.json [--horizon 8] [--steps 20] [--repeats 20]
         [--threads 1] [--device cpu] [--lerobot-venv DIR | --no-lerobot]
 
 Rows (batch 1, untrained random-init weights: costs, not quality; DDPM with ``steps`` denoising steps everywhere):
 
 * ``ours/dexhanddiff``: ``registry.build_planner("dexhanddiff", planning_problem(door_open90), dim=32,
   dim_mults=(1, 2, 4, 8), horizon=32, n_diffusion_steps=20)`` (the paper size) -> ``planner.plan(obs, goal,
-  history, sampler="ddpm", steps=K, horizon=H)`` as ``bench.evaluate._call_plan`` calls it, with the full
+  history, sampler="ddpm", steps=K, horizon=H)`` as ``bench.evaluation._call_plan`` calls it, with the full
   dual-phase guidance and the dynamics-model term. ``ours/dexhanddiff_unguided``: the same model (same 67-dim
   joint transition, same weights) with ``guide="none", dynamics_guide=False``: the apples-to-apples row for an
   unguided peer. ``ours/noguide``: the registered No-guide ablation (state-only 39-dim diffusion + inverse
-  dynamics). Normalisers are fitted on synthetic episodes (``bench.profile_methods.synthetic_episodes``); obs and
+  dynamics). Normalisers are fitted on synthetic episodes (``bench.perf.profile_methods.synthetic_episodes``); obs and
   goal are the env's reset state (seed 0).
 * ``diffusers/ValueGuidedRLPipeline``: diffusers' value-guided RL pipeline with its ``UNet1DModel`` denoiser and
   value function in the configuration of the diffusers hopper checkpoint (``bglick13/hopper-medium-v2-value-
@@ -24,7 +24,7 @@ Rows (batch 1, untrained random-init weights: costs, not quality; DDPM with ``st
   unguided row is the same pipeline with ``n_guide_steps=0``. A tiny fake env (``PeerEnv``) provides the
   observation/action spaces and a ``get_dataset()`` dict of the same synthetic episodes, so no D4RL is needed.
 * ``lerobot/DiffusionPolicy``: lerobot's ``DiffusionPolicy`` in a separate venv (``scripts/lerobot_venv.sh``),
-  timed by ``bench/peers_lerobot.py`` run as a script in that venv (``--lerobot-child``), one plan per request so its plans
+  timed by ``bench/perf/peers_lerobot.py`` run as a script in that venv (``--lerobot-child``), one plan per request so its plans
   interleave with the others; see ``LerobotSession`` for its config and ``_torchvision_import_shim`` for why it
   needs a shim. Absent venv: ``{"peer": "lerobot", "status": "not installed", "why": ...}``.
 
@@ -44,7 +44,7 @@ time / wall time of its timed calls) is ~threads when the cores were ours and le
 """
 from __future__ import annotations
 
-# Only the standard library (and bench.peers_lerobot, likewise) at module level: importing this is cheap.
+# Only the standard library (and bench.perf.peers_lerobot, likewise) at module level: importing this is cheap.
 import argparse
 import json
 import os
@@ -53,10 +53,10 @@ import sys
 import time
 from pathlib import Path
 
-from bench.peers_lerobot import DEFAULT_LEROBOT_VENV, LerobotSession, _count, _lerobot_stats, _load1, _Timer
-from bench.peers_lerobot import lerobot_row  # noqa: F401  (the lerobot rows alone; tests use it)
+from bench.perf.peers_lerobot import DEFAULT_LEROBOT_VENV, LerobotSession, _count, _lerobot_stats, _load1, _Timer
+from bench.perf.peers_lerobot import lerobot_row  # noqa: F401  (the lerobot rows alone; tests use it)
+from methods.provenance import REPO
 
-REPO = Path(__file__).resolve().parent.parent
 DEFAULT_TASK = "door_open90"
 TARGET_RATIO = 0.5  # the issue: our plan at most half of each peer's
 
@@ -226,7 +226,7 @@ def _ours_rows(problem, task, data, obs, goal, *, horizon, steps, batch, model, 
                        "guidance_scale": float(problem.guidance_scale if getattr(cfg, "guidance_scale", None) is None
                                                else cfg.guidance_scale)},
             "notes": [desc, "planner.plan(obs, goal, history=obs[:, None], sampler='ddpm', steps=K, horizon=H) as "
-                      "bench.evaluate._call_plan; planner.reset() before each call; untrained weights"],
+                      "bench.evaluation._call_plan; planner.reset() before each call; untrained weights"],
         })
     return rows
 
@@ -263,7 +263,7 @@ def _diffusers_rows(data, obs, *, horizon, steps, batch, channels, device, seed)
                 ("pipeline defaults n_guide_steps=2, scale=0.1: per denoising step 2 value-function forward + "
                  "backward passes, then 1 denoiser forward" if n_guide else
                  "n_guide_steps=0: denoiser forward only (the pipeline skips value guidance; random sample pick)"),
-                "bench.peers.ValueGuidedPlanner: the pipeline with __call__ fixed for batch 1 / n_guide_steps=0 "
+                "bench.perf.peers.ValueGuidedPlanner: the pipeline with __call__ fixed for batch 1 / n_guide_steps=0 "
                 "(run_diffusion unchanged); random init; PeerEnv fake env with the synthetic episodes as dataset",
                 "the value-function branch is counted in params of both rows (the unguided row never calls it)",
             ],
@@ -346,7 +346,7 @@ def measure_peers(horizon: int = 8, transition_dim: int = 67, steps: int = 20, b
     import torch
 
     from bench.problem import planning_problem
-    from bench.profile_methods import reset_state, synthetic_episodes
+    from bench.perf.profile_methods import reset_state, synthetic_episodes
     from bench.tasks import get_task
 
     if min(horizon, steps, batch, repeats, threads) <= 0 or warmup < 0:
@@ -434,7 +434,7 @@ def format_table(records: list[dict]) -> str:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m bench.peers", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m bench.perf.peers", description=__doc__.split("\n\n")[0])
     p.add_argument("--json", default="results/benchmarks/peers_cpu.json", help="output JSON path")
     p.add_argument("--horizon", type=int, default=8)
     p.add_argument("--transition-dim", type=int, default=67)
@@ -454,7 +454,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv_list = list(sys.argv[1:] if argv is None else argv)
     a = _parser().parse_args(argv_list)
-    from bench.profile_methods import git_info, other_processes
+    from bench.perf.profile_methods import git_info, other_processes
 
     t0 = time.perf_counter()
     load_before, procs_before = _load1(), other_processes()
@@ -464,10 +464,10 @@ def main(argv: list[str] | None = None) -> int:
                             lerobot_venv=None if a.no_lerobot else a.lerobot_venv, comparisons=comps)
     table = format_table(records)
     record = {
-        "kind": "dexbench.peers", "format_version": 1,
+        "kind": "dexbench.perf.peers", "format_version": 1,
         "created_utc": __import__("datetime").datetime.now(__import__("datetime").timezone.utc)
         .isoformat(timespec="seconds"),
-        "command_line": " ".join(["python", "-m", "bench.peers", *argv_list]),
+        "command_line": " ".join(["python", "-m", "bench.perf.peers", *argv_list]),
         "git": git_info(),
         "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                     "nproc": os.cpu_count(), "device": a.device},

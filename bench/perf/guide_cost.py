@@ -1,6 +1,6 @@
-"""What DexHandDiff's guidance costs inside one plan, term by term (the `--guide-cost` section of bench.efficiency).
+"""What DexHandDiff's guidance costs inside one plan, term by term (the `--guide-cost` section of bench.perf.efficiency).
 
-For each task: the median plan call (`bench.profile_methods.profile_planning`) of the paper-size model (untrained
+For each task: the median plan call (`bench.perf.profile_methods.profile_planning`) of the paper-size model (untrained
 weights, batch 1, K steps, the task's plan horizon) with the full composed guide and with guidance off
 (``guide="none"``, no dynamics term), so ``guide_share = 1 - unguided / guided`` is the part of a plan that guidance
 takes; then one guide evaluation as the sampler does it (the composed reward and its autograd gradient w.r.t. the
@@ -45,10 +45,10 @@ def measure_guide_cost(task_ids, *, steps: int = 20, plan_reps: int = 10, guide_
                        device: str = "cpu", preset: str = "paper", log=print) -> list[dict]:
     import torch
 
-    from bench.efficiency import build_timing_planner
-    from bench.evaluate import horizons_for
+    from bench.perf.profile_methods import build_timing_planner
+    from bench.evaluation import horizons_for
     from bench.presets import get_preset
-    from bench.profile_methods import profile_planning, reset_state
+    from bench.perf.profile_methods import profile_planning, reset_state
     from bench.tasks import get_task
 
     preset, dev = get_preset(preset), torch.device(device)

@@ -2,7 +2,7 @@
 
 Drawn with matplotlib's object API on an Agg canvas (no pyplot, no screen, the global backend untouched), saved
 as PNG at ~120 dpi atomically (temporary file in the target folder, then ``os.replace``), so a reader never sees a
-half-written figure. ``bar_chart`` takes fractions (``bench.stats.cell_ci``'s output) or values already in the
+half-written figure. ``bar_chart`` takes fractions (``bench.report.stats.cell_ci``'s output) or values already in the
 plotted units; see its ``scale``. ``goal_curve`` computes fractions from episodes and draws them times ``scale``.
 """
 from __future__ import annotations
@@ -19,7 +19,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
-from bench.stats import per_try_means
+from bench.report.stats import per_try_means
 
 __all__ = ["bar_chart", "goal_curve"]
 
@@ -79,7 +79,7 @@ def bar_chart(summary: pd.DataFrame, path, title: str, ylabel: str = "success (%
               rows=None, cols=None, scale: float | None = None, paper_scale: float | None = None) -> Path:
     """Grouped bars: x = columns, one bar per row, error bars = ``std``; the paper's values as hollow markers.
 
-    ``summary`` is indexed by (row, col) with ``mean`` and ``std`` (``bench.stats.cell_ci``). ``paper``, if given,
+    ``summary`` is indexed by (row, col) with ``mean`` and ``std`` (``bench.report.stats.cell_ci``). ``paper``, if given,
     has the same index and a ``mean`` column. Drawn values are ``mean * scale`` (std likewise) and paper
     ``mean * paper_scale``; each left None is chosen per frame: 100 when ``ylabel`` has a "%" and every finite value
     of that frame is within [0, 1] (fractions), else 1 (already in the plotted units, e.g. percent, ghost L2, Hz).
@@ -174,7 +174,7 @@ def goal_curve(frame: pd.DataFrame, path, title: str, x: str = "angle_deg", valu
 
     ``frame`` is an episodes frame; the goal is column ``x`` or, if absent, the number after '@' in ``task``
     (``door_open@30`` -> 30). Each point: the per-try means over the episodes at that goal, then their mean and
-    population std (as ``bench.stats.cell_ci``). ``paper``, if given, is a frame with columns ``by``, ``x`` and
+    population std (as ``bench.report.stats.cell_ci``). ``paper``, if given, is a frame with columns ``by``, ``x`` and
     ``mean`` drawn as hollow markers in each line's colour. Returns the path.
     """
     paper_scale = scale if paper_scale is None else paper_scale

@@ -1,4 +1,4 @@
-"""The lerobot row of ``bench.peers``: lerobot's ``DiffusionPolicy`` timed in its own venv, by this file run there as
+"""The lerobot row of ``bench.perf.peers``: lerobot's ``DiffusionPolicy`` timed in its own venv, by this file run there as
 a script (``--lerobot-child``), driven one plan at a time from the main process (``LerobotSession``).
 
 lerobot cannot install beside our pins (``LEROBOT_INSTALL_NOTES``); ``scripts/lerobot_venv.sh`` builds the separate
@@ -33,11 +33,11 @@ LEROBOT_INSTALL_NOTES = (
     "_meta_registrations registers a fake kernel for torchvision::nms without checking that the extension loaded, "
     "so `import torchvision` (which lerobot does unconditionally) raises 'operator torchvision::nms does not exist'."
     " Run scripts/lerobot_venv.sh to create the venv; the timing child works around the torchvision import (see "
-    "bench.peers_lerobot._torchvision_import_shim).")
+    "bench.perf.peers_lerobot._torchvision_import_shim).")
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# timing helpers (shared with bench.peers)
+# timing helpers (shared with bench.perf.peers)
 # ---------------------------------------------------------------------------------------------------------------
 def _median_iqr(xs: list[float]) -> tuple[float | None, float | None]:
     if not xs:
@@ -328,7 +328,7 @@ class LerobotSession:
             ]
             if self.ready.get("torchvision_shim"):
                 notes.append("torchvision 0.28.0+cu130 cannot load its C ops on the CPU torch wheel; imported with "
-                             "bench.peers_lerobot._torchvision_import_shim (skips the unguarded fake registration of "
+                             "bench.perf.peers_lerobot._torchvision_import_shim (skips the unguarded fake registration of "
                              "torchvision::nms); a state-only DiffusionPolicy uses no torchvision op")
             out.append({**self.base, "id": f"lerobot/DiffusionPolicy[{name}]", "status": "ok",
                         "model": f"lerobot DiffusionPolicy (ConditionalUnet1D, down_dims {dd})",
@@ -372,7 +372,7 @@ def _lerobot_stats(data, goal) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="bench/peers_lerobot.py", description="the lerobot timing child")
+    p = argparse.ArgumentParser(prog="bench/perf/peers_lerobot.py", description="the lerobot timing child")
     p.add_argument("--lerobot-child", action="store_true", required=True)
     p.parse_args(argv)
     here = Path(__file__).resolve().parent  # run as a script: bench/ itself must not shadow other modules

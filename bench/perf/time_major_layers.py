@@ -4,10 +4,10 @@ U-Net at the training batch, forward + backward, natively (on the channels-last 
 Mish, native against the one-exponential version. ``uses_product`` (``MAX_PRODUCT_LENGTH``,
 ``MIN_PRODUCT_WEIGHT``) was set from these numbers.
 
-    python -m bench.time_major_layers --json results/benchmarks/time_major_layers_cpu.json [--batch 256]
+    python -m bench.perf.time_major_layers --json results/benchmarks/time_major_layers_cpu.json [--batch 256]
         [--horizon 32] [--rounds 10] [--threads 1]
 
-Whole training steps (with the optimiser, per planner, losses compared) are ``bench.train_speed``'s job.
+Whole training steps (with the optimiser, per planner, losses compared) are ``bench.perf.train_speed``'s job.
 """
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ import statistics
 import sys
 import time
 
-from bench.conv_gemm import _alternate, conv_calls, paper_unet, write_record
+from bench.perf.conv_gemm import _alternate, conv_calls, paper_unet, write_record
 from methods.provenance import load1
 
 
@@ -88,7 +88,7 @@ def measure_mish(batch: int, rounds: int) -> dict:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m bench.time_major_layers", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m bench.perf.time_major_layers", description=__doc__.split("\n\n")[0])
     p.add_argument("--json", default="results/benchmarks/time_major_layers_cpu.json")
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--horizon", type=int, default=32)

@@ -30,7 +30,7 @@ def _describe(job: dict) -> str:
 
 
 def _call(kind: str, job: dict, threads: int):
-    from bench.sweep_worker import init_worker, run_job
+    from bench.sweep.worker import init_worker, run_job
 
     init_worker(threads)
     return run_job(kind, job)
@@ -53,7 +53,7 @@ class LocalExecutor:
         if self.workers == 1:
             import torch
 
-            from bench.sweep_worker import run_job
+            from bench.sweep.worker import run_job
 
             before = torch.get_num_threads()
             torch.set_num_threads(self.threads)

@@ -75,7 +75,7 @@ def collect(table, store, plan) -> tuple[pd.DataFrame, pd.DataFrame]:
 
 def summarise(table, episodes: pd.DataFrame, cells: pd.DataFrame, n_boot: int = 2000) -> pd.DataFrame:
     """One row per entry: status, mean, std, ci_low, ci_high (metric units as printed), counts, paper numbers."""
-    from bench.stats import cell_ci
+    from bench.report.stats import cell_ci
 
     k = SCALE[table.metric]
     out = cells.set_index(["row", "col"]).copy()
@@ -156,7 +156,7 @@ def markdown(frame: pd.DataFrame) -> str:
 
 
 def _significance(table, episodes: pd.DataFrame) -> pd.DataFrame | None:
-    from bench.stats import comparison_table
+    from bench.report.stats import comparison_table
 
     if table.ours_row is None or table.metric != "success" or episodes.empty:
         return None
@@ -229,7 +229,8 @@ def _invocation() -> str | None:
         return None
     prog = Path(sys.argv[0]).resolve()
     try:
-        module = ".".join(prog.relative_to(Path(__file__).resolve().parents[1]).with_suffix("").parts)
+        parts = prog.relative_to(Path(__file__).resolve().parents[2]).with_suffix("").parts
+        module = ".".join(parts[:-1] if parts[-1] in ("__main__", "__init__") else parts)
     except ValueError:
         return " ".join(map(shlex.quote, sys.argv))
     return " ".join(["python", "-m", module, *map(shlex.quote, sys.argv[1:])])
@@ -238,7 +239,7 @@ def _invocation() -> str | None:
 def _provenance(table, preset, store, summary, plan) -> dict:
     import datetime as _dt
 
-    from bench.run import git_commit, machine, versions
+    from methods.provenance import git_commit, machine, versions
 
     pairs = [(e, r) for e in table.entries for r in (store.get(k) for k in plan.entry_cells.get(
         (table.name, e.row, e.col)) or ()) if r is not None]
@@ -258,7 +259,7 @@ def _provenance(table, preset, store, summary, plan) -> dict:
 
 
 def render_table(table, preset, store, out: Path, plan, n_boot: int = 2000) -> list[Path]:
-    from bench.figures import bar_chart, goal_curve
+    from bench.report.figures import bar_chart, goal_curve
     from bench.tables import METRICS
 
     out = Path(out)
@@ -335,7 +336,7 @@ def render_table(table, preset, store, out: Path, plan, n_boot: int = 2000) -> l
 
 def render_tables(tables, preset, store, out, *, data_source="auto", data_root=None, device="cpu", plan=None,
                   n_boot: int = 2000) -> list[Path]:
-    from bench.sweep import plan_sweep
+    from bench.sweep.plan import plan_sweep
 
     if plan is None:
         plan = plan_sweep(tables, preset, data_source=data_source, data_root=data_root, device=device)
@@ -346,9 +347,9 @@ def render_tables(tables, preset, store, out, *, data_source="auto", data_root=N
 
 
 def main(argv=None) -> int:
-    from bench.cell import dexbench_home
+    from methods.provenance import dexbench_home
     from bench.presets import UnknownPresetError, get_preset
-    from bench.store import Store
+    from bench.sweep.store import Store
     from bench.tables import UnknownTableError, get_table
 
     p = argparse.ArgumentParser(prog="python -m bench.report", description="render tables from the store")
@@ -359,15 +360,21 @@ def main(argv=None) -> int:
     p.add_argument("--data-root", default=None)
     p.add_argument("--data-source", default="auto")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--methods", default=None, help="comma-separated method ids: only these entries (as bench.sweep)")
+    p.add_argument("--tasks", default=None, help="comma-separated task ids: only these entries")
     a = p.parse_args(argv)
     try:
-        tables = [get_table(t) for t in a.tables]
+        from bench.sweep.plan import restrict
+
+        methods = list(dict.fromkeys(a.methods.split(","))) if a.methods else None
+        tasks = set(a.tasks.split(",")) if a.tasks else None
+        tables = [restrict(get_table(t), methods, tasks) for t in a.tables]
         preset = get_preset(a.preset)
     except (UnknownTableError, UnknownPresetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     store = Store(a.store or dexbench_home() / "store")
-    out = Path(a.out) if a.out else Path(__file__).resolve().parent.parent / "results" / preset.name
+    out = Path(a.out) if a.out else Path(__file__).resolve().parents[2] / "results" / preset.name
     for path in render_tables(tables, preset, store, out, data_source=a.data_source, data_root=a.data_root,
                               device=a.device):
         print(f"wrote {path}")

@@ -1,7 +1,7 @@
 """Training throughput of the paper-size planners: the plain eager step against each speed option of
 ``methods.training.TrainConfig`` (``methods.fast_train``) and the best combination, with a loss-equality check.
 
-    python -m bench.train_speed --json results/benchmarks/train_speed_cpu.json [--methods M ...] [--steps N]
+    python -m bench.perf.train_speed --json results/benchmarks/train_speed_cpu.json [--methods M ...] [--steps N]
         [--threads N] [--device cpu|cuda] [--variants V ...] [--warmup N] [--chunk N] [--profile]
 
 What one measured step is: ``methods.training.TrainStep`` -- the object ``train()`` itself runs per step: batch
@@ -32,7 +32,7 @@ Protocol, per method (``registry.build_planner(method, planning_problem(task), *
   losses, merged
   (the faster of conflicting values), measured again in a second interleaved phase against eager (``phase`` 2).
 
-``measure(methods, steps, threads, device)`` returns the records (``bench.efficiency`` imports it); the CLI writes
+``measure(methods, steps, threads, device)`` returns the records (``bench.perf.efficiency`` imports it); the CLI writes
 them with machine, load and settings to ``--json`` (rewritten after every method). ``--profile`` adds a per-phase
 breakdown of the eager step (sample / loss forward / NaN-check sync / backward / Adam / EMA / log accumulation; the
 EMA is timed at every step there and reported amortised over ``ema_update_every``).
@@ -139,7 +139,7 @@ def training_set(task_id: str = DEFAULT_TASK, data: str = "auto", seed: int = 0)
             if data == "dapg":
                 raise
             _log(f"DAPG data unavailable ({type(e).__name__}: {e}); using synthetic episodes")
-    from bench.profile_methods import synthetic_episodes
+    from bench.perf.profile_methods import synthetic_episodes
 
     base = np.zeros(problem.obs_dim, np.float32)
     eps = synthetic_episodes(task, problem, base, 20, 200, seed)
@@ -470,7 +470,7 @@ def format_table(records: list[dict]) -> str:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m bench.train_speed", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m bench.perf.train_speed", description=__doc__.split("\n\n")[0])
     p.add_argument("--json", required=True, help="output JSON path")
     p.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS))
     p.add_argument("--steps", type=int, default=10, help="timed steps per variant")
@@ -499,15 +499,15 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     import torch
 
-    from bench.profile_methods import git_info, other_processes
-    from bench.run import versions
+    from bench.perf.profile_methods import git_info, other_processes
+    from methods.provenance import versions
 
     out = Path(a.json)
     t0 = time.perf_counter()
     header = {
-        "kind": "dexbench.train_speed", "format_version": 1,
+        "kind": "dexbench.perf.train_speed", "format_version": 1,
         "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "command_line": " ".join(["python", "-m", "bench.train_speed", *argv_list]),
+        "command_line": " ".join(["python", "-m", "bench.perf.train_speed", *argv_list]),
         "git": git_info(),
         "machine": {"platform": platform.platform(), "cpu": cpu_name(), "nproc": os.cpu_count(),
                     "device": a.device},
@@ -519,7 +519,7 @@ def main(argv: list[str] | None = None) -> int:
                      "best": not a.no_best, "loss_rtol": LOSS_RTOL, "variant_options": VARIANTS},
         "notes": [
             "one step = methods.training.TrainStep (batch draw, loss, NaN guard, zero_grad, backward, Adam, EMA) "
-            "+ log accumulation; checkpoints and metrics rows excluded; see bench/train_speed.py's docstring",
+            "+ log accumulation; checkpoints and metrics rows excluded; see bench/perf/train_speed.py's docstring",
             "variants interleaved in rounds of --chunk steps so machine load hits all alike; wall-clock numbers "
             "on a shared machine still move: see cpu_per_wall, loadavg_1min_start/end and the process CPU time "
             "columns (cpu_s_per_step, speedup_cpu_time)",

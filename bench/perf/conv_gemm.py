@@ -1,7 +1,7 @@
 """The ``gemm`` denoiser backend, measured: each convolution of the paper-size U-Net natively and as a time-major
 matrix product, and the whole denoiser forward under eager, jit and gemm.
 
-    python -m bench.conv_gemm --json results/benchmarks/conv_gemm_cpu.json [--horizons 8 32] [--batch 1]
+    python -m bench.perf.conv_gemm --json results/benchmarks/conv_gemm_cpu.json [--horizons 8 32] [--batch 1]
         [--rounds 200] [--net-rounds 60] [--threads 1]
 
 Layers: every ``Conv1d`` / ``ConvTranspose1d`` call of a paper-size ``TemporalUnet`` (transition 67, dim 32,
@@ -54,7 +54,7 @@ def write_record(path, name: str, argv_list: list[str], threads: int, t0: float,
     """The JSON of benchmark ``bench.<name>``: kind, time, command line, commit, machine, wall time, ``fields``."""
     import torch
 
-    from bench.profile_methods import git_info
+    from bench.perf.profile_methods import git_info
 
     machine = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                "nproc": os.cpu_count(), "threads": threads, "torch": torch.__version__}
@@ -156,7 +156,7 @@ def measure_network(net, horizon: int, batch: int, rounds: int) -> dict:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m bench.conv_gemm", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m bench.perf.conv_gemm", description=__doc__.split("\n\n")[0])
     p.add_argument("--json", default="results/benchmarks/conv_gemm_cpu.json")
     p.add_argument("--horizons", type=int, nargs="+", default=[8, 32])
     p.add_argument("--batch", type=int, default=1)

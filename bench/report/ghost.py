@@ -1,4 +1,4 @@
-"""The ghost of a planned state: observation -> MuJoCo qpos, for `bench.render`.
+"""The ghost of a planned state: observation -> MuJoCo qpos, for `bench.report.render`.
 
 `ghost_qpos(task, obs, template_qpos, model)` (per family in `GHOST_MAPS`): entries the
 observation gives are COPIED; entries that follow from observed positions only through kinematics are FITTED

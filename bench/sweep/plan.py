@@ -1,0 +1,166 @@
+"""The plan of a sweep: which cells a set of tables needs and the key of each (`bench.sweep.store.cell_key`).
+
+A cell's key covers everything that decides its numbers: the method and task, the try, the preset's training
+settings and protocol (`cell_preset_spec`), the trained model's key (`model_identity`: method config, dataset
+identity, preset), the planner's sampling-time settings (`sampling_settings`), the evaluation config, the guide
+file's sha256, the device and, where it changes results, the denoiser backend (`denoiser_spec`).
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+@dataclass
+class PlannedCell:
+    key: str
+    spec: dict
+    method: str
+    task: str
+    try_idx: int
+    model_key: str
+    guide: str | None
+    eval: dict
+
+
+@dataclass
+class SweepPlan:
+    cells: list[PlannedCell] = field(default_factory=list)
+    skipped: dict = field(default_factory=dict)  # (method, task, guide) -> reason
+    model_of: dict = field(default_factory=dict)  # model key -> (method, task) that trains it
+    entry_cells: dict = field(default_factory=dict)  # (table, row, col) -> [cell keys]
+
+
+def _repo_path(p: str) -> Path:
+    from bench.tables import REPO
+
+    path = Path(p)
+    return path if path.is_absolute() else REPO / path
+
+
+def model_identity(method: str, task, preset, data_source: str, data_root, cache: dict) -> tuple[str, object]:
+    """(model key, planner config) of `method` on `task` under `preset`, without loading episodes or weights."""
+    from bench.data import dataset_identity
+    from bench.problem import planning_problem
+    from methods import registry
+    from methods.planner import checkpoint_meta
+
+    dkey = (task.train_data, task.split.name if task.split else None, data_source, str(data_root))
+    if dkey not in cache:
+        cache[dkey] = dataset_identity(task, data_source, data_root)
+    dataset_id, dataset_hash = cache[dkey]
+    problem = planning_problem(task, max_episode_steps=preset.protocol.max_episode_steps)
+    entry = registry.get_method(method).resolve(problem)
+    config = entry.make_config(defaults=preset.planner)
+    meta = checkpoint_meta(entry.planner_class(), config, dataset_id, dataset_hash, preset.key())
+    return meta.key(), config
+
+
+def cell_preset_spec(preset) -> dict:
+    """What of a preset decides a cell's numbers: the model identity's training config plus the step count, the
+    planner overrides and the protocol (not logging, progress or speed options, which change nothing)."""
+    import dataclasses
+
+    key = preset.key()
+    return {"name": key["name"], "train": {**key["train"], "steps": preset.train.steps},
+            "planner": dict(preset.planner), "protocol": dataclasses.asdict(preset.protocol)}
+
+
+def sampling_settings(config) -> dict:
+    """The planner's sampling-time settings (guidance scale, term weights, caps, ...): they decide a cell's numbers
+    but not its model, so they are part of the cell key and not of the model key."""
+    import dataclasses
+    import json
+
+    from methods.checkpoint import to_jsonable
+
+    cls = type(config)
+    # fields added after cells were stored: left out of the key while at the value that reproduces the behaviour
+    # from before the field existed (not the current default, which may have changed since), so adding one keeps
+    # the finished cells and a changed default makes new keys
+    omit = {f for f, legacy in getattr(cls, "KEY_OMIT_AT", {}).items() if getattr(config, f) == legacy}
+    d = to_jsonable(config.to_dict())
+    return json.loads(json.dumps({f: d[f] for f in getattr(cls, "SAMPLING_FIELDS", ()) if f in d and f not in omit}))
+
+
+def denoiser_spec(backend: str | None = None) -> dict:
+    """The denoiser backend's part of a cell key: nothing for eager and jit (bitwise the same records, so existing
+    keys stay valid), the name for the others (gemm, inductor: float-rounding equal, so their cells are kept apart).
+    ``backend`` None: this process's default (``$DEXBENCH_DENOISER``)."""
+    from methods.backbone.fast_infer import BITWISE_BACKENDS, default_backend
+
+    name = default_backend() if backend is None else backend
+    return {} if name in BITWISE_BACKENDS else {"denoiser": name}
+
+
+def plan_sweep(tables, preset, *, data_source="auto", data_root=None, device="cpu") -> SweepPlan:
+    import dataclasses
+
+    from bench.evaluation.cell import eval_config_for
+    from bench.data import DataError
+    from bench.sweep.store import cell_key
+    from bench.tasks import get_task
+
+    plan = SweepPlan()
+    seen: dict = {}
+    cache: dict = {}
+    preset_spec = cell_preset_spec(preset)
+    for table in tables:
+        for e in table.entries:
+            ident = (e.method, e.task, e.guide, e.eval)
+            if ident in plan.skipped:
+                continue
+            if ident not in seen:
+                task = get_task(e.task)
+                guide_sha = None
+                if e.guide is not None:
+                    gp = _repo_path(e.guide)
+                    if not gp.is_file():
+                        plan.skipped[ident] = f"no guide file {e.guide}"
+                        continue
+                    guide_sha = hashlib.sha256(gp.read_bytes()).hexdigest()
+                try:
+                    mkey, config = model_identity(e.method, task, preset, data_source, data_root, cache)
+                except DataError as err:
+                    plan.skipped[ident] = str(err).splitlines()[0]
+                    continue
+                except (ValueError, ImportError, TypeError) as err:
+                    plan.skipped[ident] = f"method {e.method} is not available on {e.task}: {err}"
+                    continue
+                cfg = eval_config_for(task, preset, config, device=device, progress=False, **e.eval_overrides)
+                eval_spec = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("progress", "tries")}
+                sampling = sampling_settings(config)
+                keys = []
+                for t in range(cfg.tries):
+                    spec = {"method": e.method, "task": task.id, "try": t, "preset": preset_spec, "model_key": mkey,
+                            "sampling": sampling, "eval": eval_spec, "guide_sha256": guide_sha, "device": device,
+                            **denoiser_spec()}
+                    c = PlannedCell(cell_key(spec), spec, e.method, task.id, t, mkey,
+                                    str(_repo_path(e.guide)) if e.guide else None, dict(e.eval_overrides))
+                    plan.cells.append(c)
+                    keys.append(c.key)
+                plan.model_of.setdefault(mkey, (e.method, task.id))
+                seen[ident] = keys
+            plan.entry_cells[(table.name, e.row, e.col)] = seen[ident]
+    return plan
+
+
+def restrict(table, methods=None, tasks=None):
+    """The table with only the entries of the given method and task ids (None: all); a registered method the table
+    does not list gets a row of its own (`bench.tables.with_methods`)."""
+    import dataclasses
+
+    from bench.tables import with_methods
+
+    if not methods and not tasks:
+        return table
+    from methods.registry import METHODS
+
+    table = with_methods(table, [m for m in methods or () if m in METHODS])  # unknown ids are the CLI's to refuse
+    entries = tuple(e for e in table.entries if (not methods or e.method in methods) and (not tasks or e.task in tasks))
+    rows = tuple(r for r in table.rows if any(e.row == r for e in entries))
+    cols = tuple(c for c in table.cols if any(e.col == c for e in entries))
+    return dataclasses.replace(table, entries=entries, rows=rows, cols=cols)
+
+
