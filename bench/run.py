@@ -234,7 +234,7 @@ def run(a) -> dict:
             cls = registry.get_method(a.method).resolve(planning_problem(get_task(a.task))).planner_class()
         except (ImportError, ValueError, TypeError) as e:
             raise UserError(f"method {a.method} is not available: {e}") from None
-        if not hasattr(cls, "set_guide"):
+        if not cls.accepts_guide_file:
             raise UserError(f"method {a.method} takes no guide file (--guide is for the DexHandDiff family)")
         _prevalidate_guide(a.guide, planning_problem(get_task(a.task)))  # before any data is read or model trained
     try:

@@ -187,6 +187,7 @@ class DexHandDiffConfig(DiffusionPlannerConfig):
 
 class DexHandDiff(DiffusionPlanner):
     method_id = "dexhanddiff"
+    accepts_guide_file = True
     Config = DexHandDiffConfig
     predicts_states = True
 

@@ -109,6 +109,14 @@ class Planner(nn.Module):
     def reset(self) -> None:
         """Forget per-episode state; the evaluation calls it before every episode. Stateless planners keep this."""
 
+    # A guide file (`--guide FILE`, methods.guidance.user) replaces a planner's own reward guidance at sampling time.
+    accepts_guide_file: ClassVar[bool] = False
+
+    def set_guide(self, guide) -> None:
+        """Sample with the guide file `guide` (None: the planner's own guidance). Only planners that set
+        `accepts_guide_file` take one."""
+        raise ValueError(f"{type(self).__name__} takes no guide file (--guide is for the DexHandDiff family)")
+
     @property
     def inference_backend(self) -> str | None:
         """How plans run the denoiser (`methods.backbone.fast_infer`); None: this planner has none."""

@@ -56,6 +56,8 @@ def test_bc_is_a_planner_without_a_denoiser(data_root):
     with pytest.raises(ValueError, match="no denoiser"):
         planner.set_inference_backend("gemm")
     planner.reset()
+    with pytest.raises(ValueError, match="takes no guide file"):
+        planner.set_guide("guide.py")
 
 
 def _meta(planner, data):
