@@ -13,7 +13,7 @@ ifeq ($(PRESET),smoke)
 DATA_ARGS ?= --data-root $(SMOKE_DATA)
 TABLE_DEPS = data-smoke
 endif
-SWEEP = $(PY) -m bench.sweep --preset $(PRESET) --executor $(EXECUTOR) --workers $(WORKERS) $(DATA_ARGS)
+SWEEP = $(PY) -m bench.sweep --preset $(PRESET) --executor $(EXECUTOR) --workers $(WORKERS) $(DATA_ARGS) $(SPEED)
 
 .PHONY: install test test-fast tasks data-door data-smoke quick quick-train clean table1 table2 table3 table4 ablation \
 	efficiency efficiency-table door-curve tables data-door-full door-cpu
@@ -79,9 +79,11 @@ DOOR_TASKS = door_open30,door_open50,door_open70,door_open90,door_open110,door_c
 data-door-full:
 	$(PY) -m data_collection.adroit --task door --source dapg --episodes 5000
 
+# SPEED: speed options for the sweep's jobs, e.g. SPEED="--unet-layout time_major" (same keys, ~1.5x faster training).
+SPEED ?=
 door-cpu: data-door-full
 	$(PY) -m bench.sweep table1 ablation table3 --tasks $(DOOR_TASKS) --preset cpu --workers 1 --threads 2 \
-	  --data-source dapg --store results/cpu/store --out results/cpu
+	  --data-source dapg --store results/cpu/store --out results/cpu $(SPEED)
 
 clean:
 	rm -rf .pytest_cache build *.egg-info

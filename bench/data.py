@@ -47,7 +47,7 @@ BLOCK_DATASET_HINT = ("the block expert set is built by the TQC+HER collector (d
 DIGEST_CACHE = ".dexbench_digest.json"
 # The task whose goal space describes what the recorded episodes pursued (see the module docstring).
 DATA_TASKS = {"door": "door_open90", "hammer": "hammer_full"}
-CACHE_SIZE = 2  # EpisodeBatches kept per process (0 disables; env DEXBENCH_DATA_CACHE overrides)
+CACHE_SIZE = 2  # EpisodeBatches kept per process (0 disables)
 _CACHE: OrderedDict = OrderedDict()
 
 
@@ -287,7 +287,7 @@ def training_episodes(task, source: str = "auto", root=None, max_episodes: int |
         dataset_id=dataset_id + selection,
         dataset_hash=dataset_digest(data_dir, selection),
     )
-    size = int(os.environ.get("DEXBENCH_DATA_CACHE", CACHE_SIZE))
+    size = CACHE_SIZE
     if cache_key is not None and size > 0:
         _CACHE[cache_key] = EpisodeBatch(observations=list(observations), actions=list(actions), goals=list(goals),
                                          dataset_id=batch.dataset_id, dataset_hash=batch.dataset_hash)

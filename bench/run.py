@@ -72,12 +72,12 @@ def _parser() -> argparse.ArgumentParser:
                         "equal, compiles per shape)")
     p.add_argument("--compile", action="store_true", help="same as --denoiser inductor")
     p.add_argument("--guide-backend", default=None, choices=["graph", "eager"],
-                   help="how DexHandDiff plans evaluate its composed guide (default $DEXBENCH_GUIDE or graph: its "
+                   help="how DexHandDiff plans evaluate its composed guide (default graph: its "
                         "reward and gradient as one captured graph, bitwise the same plans as eager autograd on the "
                         "CPU and 2-3x faster per guide step; methods/guidance/graph.py)")
     p.add_argument("--unet-layout", default=None, choices=["channels_first", "time_major"],
                    help="how training runs the U-Net (a speed option: same model key). Default "
-                        "$DEXBENCH_UNET_LAYOUT or channels_first; time_major: the deep convolutions as matrix "
+                        "channels_first; time_major: the deep convolutions as matrix "
                         "products, 1.45-1.9x the training steps/s on a 2-core CPU, losses equal to float round-off")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="a sampling-time planner setting, e.g. guidance_scale=2000 (JSON values; repeatable). Only "

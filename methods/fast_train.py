@@ -23,8 +23,7 @@ is trained (beyond float round-off). Measured by ``python -m bench.perf.train_sp
   float round-off (not bit for bit). Meant for CPUs (on CUDA it launches many small kernels instead of one
   convolution). It compiles as one graph, and with ``compile`` on top the three baselines ran 1.70-2.06x eager
   (inductor fuses GroupNorm, FiLM and Mish along the contiguous channels); DexHandDiff gained nothing more.
-  ``$DEXBENCH_UNET_LAYOUT`` sets the default for every ``TrainConfig`` made in the process (sweep workers inherit
-  it); ``bench.run --unet-layout`` sets it per run.
+  ``bench.run --unet-layout`` and ``bench.sweep --unet-layout`` choose it (a sweep passes it to its workers).
 * ``sync_every`` (default 1): how often the loop reads a value back from the device. 1: every step, as always -- the
   loss is checked for NaN/inf *before* the optimiser step. N > 1: the check is accumulated on the device and read
   every N steps (and before every log row and checkpoint), and batch indices travel to a CUDA device through pinned
@@ -46,7 +45,6 @@ the 1-D ones; ``unet_layout`` takes the layout and replaces the slow convolution
 from __future__ import annotations
 
 import dataclasses
-import os
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -73,16 +71,9 @@ SPEED_OPTIONS = ("adam_impl", "compile", "compile_backend", "compile_mode", "syn
 ADAM_IMPLS = ("default", "foreach", "fused")
 COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 UNET_LAYOUTS = time_major.LAYOUTS
-UNET_LAYOUT_ENV = "DEXBENCH_UNET_LAYOUT"  # the default of TrainConfig.unet_layout in this process (and its workers)
-
-
 def default_unet_layout() -> str:
-    """``$DEXBENCH_UNET_LAYOUT`` or ``"channels_first"``; an unknown value raises ``ValueError`` naming the valid
-    ones."""
-    name = os.environ.get(UNET_LAYOUT_ENV, "").strip() or "channels_first"
-    if name not in UNET_LAYOUTS:
-        raise ValueError(f"{UNET_LAYOUT_ENV}={name!r} is not a U-Net layout; valid: {', '.join(UNET_LAYOUTS)}")
-    return name
+    """``"channels_first"``: the plain layout. ``bench.run``/``bench.sweep --unet-layout time_major`` choose the other."""
+    return "channels_first"
 
 
 def check_speed_options(config: Any) -> None:

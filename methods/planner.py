@@ -131,7 +131,7 @@ class Planner(nn.Module):
     def guide_backend(self) -> str:
         """How plans evaluate the planner's own reward guidance: ``"graph"`` (default: reward and gradient as one
         captured graph, bitwise the same as autograd on the CPU; ``methods.guidance.graph``) or ``"eager"``
-        (autograd, the reference). ``$DEXBENCH_GUIDE`` sets the default. User guidance files always run eagerly;
+        (autograd, the reference; ``--guide-backend eager``). User guidance files always run eagerly;
         planners without reward guidance ignore it."""
         from methods.guidance import graph as guide_graph
 

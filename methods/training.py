@@ -94,8 +94,7 @@ class TrainConfig:
     compile_backend: str = "inductor"
     compile_mode: str | None = None
     sync_every: int = 1  # read the NaN check back from the device every N steps (1: before every update)
-    # "time_major": the faster CPU path of methods.backbone.time_major (default: $DEXBENCH_UNET_LAYOUT or
-    # "channels_first")
+    # "time_major": the faster CPU path of methods.backbone.time_major (bench.run / bench.sweep --unet-layout)
     unet_layout: str = field(default_factory=fast_train.default_unet_layout)
 
     def __post_init__(self):

@@ -112,13 +112,13 @@ def test_dry_run_status_names_what_each_model_still_needs(data_root, tmp_path):
     assert "broken checkpoint" in line and "step_00000020" in line
 
 
-def test_cell_keys_separate_denoiser_backends_that_change_results(data_root, monkeypatch):
-    from methods.backbone.fast_infer import ENV_VAR
-
+def test_cell_keys_separate_denoiser_backends_that_change_results(data_root):
     keys = {}
     for backend in ("jit", "eager", "gemm", "inductor"):
-        monkeypatch.setenv(ENV_VAR, backend)
-        keys[backend] = [c.key for c in plan_sweep([_table(methods=("diffuser",))], SMOKE, data_root=data_root).cells]
+        keys[backend] = [c.key for c in plan_sweep([_table(methods=("diffuser",))], SMOKE, data_root=data_root,
+                                                   denoiser=backend).cells]
+    assert keys["jit"] == [c.key for c in plan_sweep([_table(methods=("diffuser",))], SMOKE,
+                                                     data_root=data_root).cells], "jit is the default"
     assert keys["jit"] == keys["eager"], "bitwise-equal backends share cells (and committed stores stay valid)"
     assert not set(keys["gemm"]) & set(keys["jit"]) and not set(keys["inductor"]) & set(keys["gemm"])
 
@@ -435,18 +435,20 @@ def test_several_workers_get_one_job_a_cell_timing_tries_first(data_root, tmp_pa
     assert sorted(c["key"] for _, j in two for c in j["cells"]) == sorted(c["key"] for _, j in one for c in j["cells"])
 
 
-def test_unet_layout_from_the_environment_reaches_sweep_workers(data_root, tmp_path):
-    """DEXBENCH_UNET_LAYOUT=time_major: spawned workers train with it (their checkpoints say so), and the cells and
-    models keep the keys of a default run (a speed option)."""
+def test_speed_flags_reach_sweep_workers(data_root, tmp_path):
+    """--unet-layout time_major --guide-backend eager: spawned workers train and plan with them (their checkpoints
+    and cell records say so), and the cells and models keep the keys of a default run (speed options)."""
     cmd = [sys.executable, "-m", "bench.sweep", "table1", "--preset", "smoke", "--methods", "diffuser", "--tasks",
            "door_open30,door_open90", "--workers", "2", "--store", str(tmp_path / "store"), "--ckpt-dir",
            str(tmp_path / "ckpt"), "--data-root", str(data_root), "--out", str(tmp_path / "out"), "--quiet",
-           "--no-render"]
-    env = {**os.environ, "DEXBENCH_UNET_LAYOUT": "time_major", "OMP_NUM_THREADS": "1"}
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=REPO, env=env)
+           "--no-render", "--unet-layout", "time_major", "--guide-backend", "eager"]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=REPO,
+                       env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert p.returncode == 0, p.stderr
     saved = [f.read_text() for f in (tmp_path / "ckpt").rglob("*.json")]
     assert any('"unet_layout": "time_major"' in text for text in saved)
     plan = plan_sweep([_table(("diffuser",), ("door_open30", "door_open90"))], SMOKE, data_root=data_root)
-    assert SMOKE.train.unet_layout == "channels_first"  # this process has no DEXBENCH_UNET_LAYOUT
-    assert {c.key for c in plan.cells} <= set(Store(tmp_path / "store").keys())
+    assert SMOKE.train.unet_layout == "channels_first"
+    store = Store(tmp_path / "store")
+    assert {c.key for c in plan.cells} <= set(store.keys())
+    assert {store.get(k)["guide_backend"] for k in store.keys()} == {"eager"}

@@ -15,7 +15,7 @@ from bench.presets import get_preset
 from bench.perf.profile_methods import reset_state
 from bench.tasks import get_task
 from methods.backbone import gemm_conv
-from methods.backbone.fast_infer import ENV_VAR, TracedDenoiser, default_backend, make_backend
+from methods.backbone.fast_infer import TracedDenoiser, default_backend, make_backend
 from methods.backbone.unet import TemporalUnet
 
 
@@ -102,14 +102,10 @@ def test_planners_plan_bit_for_bit_like_eager(method, task_id):
     assert planner.diffusion._denoiser() is planner.diffusion.model
 
 
-def test_backend_names_are_checked(monkeypatch):
-    monkeypatch.delenv(ENV_VAR, raising=False)
+def test_backend_names_are_checked():
     assert default_backend() == "jit"
-    monkeypatch.setenv(ENV_VAR, "eager")
-    assert default_backend() == "eager"
-    monkeypatch.setenv(ENV_VAR, "turbo")
     with pytest.raises(ValueError, match="valid: eager, jit, gemm, inductor"):
-        default_backend()
+        make_backend("turbo", None)
     with pytest.raises(ValueError, match="unknown denoiser backend 'fast'"):
         _ = build_timing_planner("diffuser", get_task("door_open30"), get_preset("smoke"), "cpu") \
             .diffusion.set_inference_backend("fast")

@@ -159,11 +159,7 @@ def test_eval_batch_norm_backward_matches_the_cpu_kernel_bitwise(rows):
         _eval_batch_norm_backward(g, x, w, mean, var, None, None, True, 1e-5, [True, False, False])
 
 
-def test_backend_names_are_checked(monkeypatch):
+def test_backend_names_are_checked():
     with pytest.raises(ValueError, match="valid: graph, eager"):
         guide_graph.check_backend("fast")
-    monkeypatch.setenv(guide_graph.ENV_VAR, "eager")
-    assert guide_graph.default_backend() == "eager"
-    monkeypatch.setenv(guide_graph.ENV_VAR, "nope")
-    with pytest.raises(ValueError, match="DEXBENCH_GUIDE='nope'"):
-        guide_graph.default_backend()
+    assert guide_graph.default_backend() == guide_graph.check_backend(None) == "graph"

@@ -344,7 +344,7 @@ def main(argv=None) -> int:
                    help="denoiser inference backends to time (methods.backbone.fast_infer)")
     p.add_argument("--compile", action="store_true", help="also time the torch.compile'd denoiser (= backend inductor)")
     p.add_argument("--guide-backends", nargs="+", default=[None], choices=list(GUIDE_BACKENDS),
-                   help="how DexHandDiff evaluates its guide (methods.guidance.graph; default: $DEXBENCH_GUIDE or "
+                   help="how DexHandDiff evaluates its guide (methods.guidance.graph; default: "
                         "graph)")
     p.add_argument("--episode-steps", type=int, default=64)
     p.add_argument("--repeats", type=int, default=1,

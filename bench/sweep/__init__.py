@@ -31,12 +31,16 @@ class SweepError(Exception):
     """A user-facing sweep problem: printed as one line."""
 
 
-def make_jobs(plan: SweepPlan, store, preset, *, ckpt_dir, data_source, data_root, device, workers) -> tuple:
+SPEED_FLAGS = ("denoiser", "guide_backend", "unet_layout")  # how jobs run, never what they compute (keys: plan.py)
+
+
+def make_jobs(plan: SweepPlan, store, preset, *, ckpt_dir, data_source, data_root, device, workers,
+              speed=None) -> tuple:
     from bench.evaluation.cell import default_ckpt_dir, is_trained
 
     base = {"preset": preset.name, "data_source": data_source, "data_root": data_root,
             "ckpt_dir": str(default_ckpt_dir(ckpt_dir)), "device": device, "store": str(store.root),
-            "workers": workers}
+            "workers": workers, **{k: v for k, v in (speed or {}).items() if v is not None}}
     todo = [c for c in plan.cells if not store.has(c.key)]
     needed = {c.model_key for c in todo}
     train = []
@@ -126,20 +130,28 @@ def store_lock(store):
 
 
 def run_sweep(tables, preset, *, store, executor, ckpt_dir=None, data_source="auto", data_root=None, device="cpu",
-              workers=1, progress=True, log=None) -> dict:
+              workers=1, progress=True, log=None, speed=None) -> dict:
+    """Train what is missing and evaluate every cell of `tables` not in `store`. `speed`: {"denoiser",
+    "guide_backend", "unet_layout"} for the jobs (None: the defaults); the denoiser is part of a cell's key where
+    it changes results (`plan.denoiser_spec`)."""
     from tqdm.auto import tqdm
 
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     t0 = time.perf_counter()
     with store_lock(store):
         store.clean_temporaries()
-        plan = plan_sweep(tables, preset, data_source=data_source, data_root=data_root, device=device)
+        speed = {k: v for k, v in (speed or {}).items() if v is not None}
+        unknown = sorted(set(speed) - set(SPEED_FLAGS))
+        if unknown:
+            raise SweepError(f"unknown speed option(s) {', '.join(unknown)}; valid: {', '.join(SPEED_FLAGS)}")
+        plan = plan_sweep(tables, preset, data_source=data_source, data_root=data_root, device=device,
+                          denoiser=speed.get("denoiser"))
         for (method, task, guide, _), why in plan.skipped.items():
             log(f"skip {method} on {task}{' with ' + guide if guide else ''}: {why}")
         keys = {c.key for c in plan.cells}
         done0 = sum(store.has(k) for k in keys)
         train, evals = make_jobs(plan, store, preset, ckpt_dir=ckpt_dir, data_source=data_source,
-                                 data_root=data_root, device=device, workers=workers)
+                                 data_root=data_root, device=device, workers=workers, speed=speed)
         log(f"{len(plan.cells)} cells ({done0} already done), {len(plan.model_of)} models "
             f"({len(train)} to train), {len(evals)} eval jobs on {executor.name} x{workers}")
         bar = tqdm(total=len(keys), initial=done0, desc="cells", unit="cell", disable=not progress, dynamic_ncols=True)
@@ -196,6 +208,13 @@ def _parser():
     p.add_argument("--data-root", default=None)
     p.add_argument("--data-source", default="auto")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--denoiser", default=None, choices=["eager", "jit", "gemm", "inductor"],
+                   help="how planning runs the denoiser (default jit; gemm and inductor cells get keys of their own)")
+    p.add_argument("--guide-backend", default=None, choices=["graph", "eager"],
+                   help="how reward guidance is evaluated (default graph: bitwise the eager result on the CPU)")
+    p.add_argument("--unet-layout", default=None, choices=["channels_first", "time_major"],
+                   help="training speed option: time_major trains the same model key ~1.5x faster on a CPU "
+                        "(float-rounding equal, not bit for bit)")
     p.add_argument("--out", default=None, help="where tables go (default results/<preset>/)")
     p.add_argument("--dry-run", action="store_true", help="print the plan (cells, models, skips) and stop")
     p.add_argument("--no-render", action="store_true")
@@ -251,7 +270,8 @@ def main(argv=None) -> int:
         store = Store(a.store or dexbench_home() / "store")
         out = Path(a.out) if a.out else Path(__file__).resolve().parents[2] / "results" / preset.name
         if a.dry_run:
-            plan = plan_sweep(tables, preset, data_source=a.data_source, data_root=a.data_root, device=a.device)
+            plan = plan_sweep(tables, preset, data_source=a.data_source, data_root=a.data_root, device=a.device,
+                              denoiser=a.denoiser)
             done = sum(store.has(c.key) for c in plan.cells)
             print(f"{len(plan.cells)} cells ({done} done), {len(plan.model_of)} models, {len(plan.skipped)} skipped")
             for line in model_status_lines(plan, store, preset, a.ckpt_dir):
@@ -267,7 +287,9 @@ def main(argv=None) -> int:
         try:
             res = run_sweep(tables, preset, store=store, executor=ex, ckpt_dir=a.ckpt_dir,
                             data_source=a.data_source, data_root=a.data_root, device=a.device, workers=workers,
-                            progress=not a.quiet)
+                            progress=not a.quiet,
+                            speed={"denoiser": a.denoiser, "guide_backend": a.guide_backend,
+                                   "unet_layout": a.unet_layout})
         finally:
             ex.close()
         print(f"{res['done']}/{res['cells']} cells done ({res['done'] - res['done_before']} this run, "
@@ -276,8 +298,11 @@ def main(argv=None) -> int:
         if not a.no_render:
             from bench.report import render_tables
 
+            plan = res["plan"] if not methods else plan_sweep(render, preset, data_source=a.data_source,
+                                                              data_root=a.data_root, device=a.device,
+                                                              denoiser=a.denoiser)
             for path in render_tables(render, preset, store, out, data_source=a.data_source, data_root=a.data_root,
-                                      device=a.device, plan=None if methods else res["plan"]):
+                                      device=a.device, plan=plan):
                 print(f"wrote {path}")
         return 1 if res["errors"] else 0
     except SweepError as e:

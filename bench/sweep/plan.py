@@ -87,14 +87,15 @@ def sampling_settings(config) -> dict:
 def denoiser_spec(backend: str | None = None) -> dict:
     """The denoiser backend's part of a cell key: nothing for eager and jit (bitwise the same records, so existing
     keys stay valid), the name for the others (gemm, inductor: float-rounding equal, so their cells are kept apart).
-    ``backend`` None: this process's default (``$DEXBENCH_DENOISER``)."""
+    ``backend`` None: the default (``jit``)."""
     from methods.backbone.fast_infer import BITWISE_BACKENDS, default_backend
 
     name = default_backend() if backend is None else backend
     return {} if name in BITWISE_BACKENDS else {"denoiser": name}
 
 
-def plan_sweep(tables, preset, *, data_source="auto", data_root=None, device="cpu") -> SweepPlan:
+def plan_sweep(tables, preset, *, data_source="auto", data_root=None, device="cpu", denoiser=None) -> SweepPlan:
+    """The cells of `tables` under `preset` and their keys; `denoiser`: the backend the cells are evaluated with."""
     import dataclasses
 
     from bench.evaluation.cell import eval_config_for
@@ -135,7 +136,7 @@ def plan_sweep(tables, preset, *, data_source="auto", data_root=None, device="cp
                 for t in range(cfg.tries):
                     spec = {"method": e.method, "task": task.id, "try": t, "preset": preset_spec, "model_key": mkey,
                             "sampling": sampling, "eval": eval_spec, "guide_sha256": guide_sha, "device": device,
-                            **denoiser_spec()}
+                            **denoiser_spec(denoiser)}
                     c = PlannedCell(cell_key(spec), spec, e.method, task.id, t, mkey,
                                     str(_repo_path(e.guide)) if e.guide else None, dict(e.eval_overrides))
                     plan.cells.append(c)

@@ -30,11 +30,20 @@ def init_worker(threads: int = 1) -> None:
 
 
 def _prepare(job: dict, train: bool = True, lazy_data: bool = False):
+    """The job's planner, with the sweep's speed options: the U-Net layout it trains with, the denoiser and guide
+    backends it plans with (none of them changes the model key)."""
     from bench.evaluation.cell import prepare
+    from bench.presets import get_preset
 
-    return prepare(job["method"], job["task"], job["preset"], data_source=job.get("data_source", "auto"),
+    preset = get_preset(job["preset"])
+    if job.get("unet_layout"):
+        preset = preset.with_speed_options(unet_layout=job["unet_layout"])
+    prep = prepare(job["method"], job["task"], preset, data_source=job.get("data_source", "auto"),
                    data_root=job.get("data_root"), ckpt_dir=job.get("ckpt_dir"), device=job.get("device", "cpu"),
                    train=train, lazy_data=lazy_data)
+    prep.planner.set_inference_backend(job.get("denoiser"))
+    prep.planner.set_guide_backend(job.get("guide_backend"))
+    return prep
 
 
 def train_job(job: dict) -> dict:
@@ -95,11 +104,11 @@ def eval_job(job: dict) -> list[str]:
             raise RuntimeError(f"sampling settings mismatch for {job['method']} on {job['task']}: planned "
                                f"{cell['spec'].get('sampling')}, built {built}")
     denoiser = denoiser_spec(prep.planner.inference_backend)
-    for cell in todo:  # likewise the denoiser backend, where it changes results (the sweep's and workers' env)
+    for cell in todo:  # likewise the denoiser backend, where it changes results (the sweep's --denoiser)
         if cell["spec"].get("denoiser") != denoiser.get("denoiser"):
             raise RuntimeError(f"denoiser backend mismatch for {job['method']} on {job['task']}: planned "
                                f"{cell['spec'].get('denoiser', 'jit')}, built "
-                               f"{prep.planner.inference_backend} (set DEXBENCH_DENOISER alike)")
+                               f"{prep.planner.inference_backend}")
     train_info = prep.ensure_trained(job.get("device", "cpu"))
     guide = None
     if job.get("guide"):

@@ -191,7 +191,7 @@ class GaussianDiffusion(nn.Module):
         """How sampling runs the denoiser (``methods.backbone.fast_infer``): ``"jit"`` (default; bitwise equal to
         eager on the CPU), ``"eager"``, ``"gemm"`` (jit with wide convolutions as time-major matrix products;
         float-rounding equal), or ``"inductor"`` (torch.compile with freezing; minutes of compilation per
-        input shape, float-tolerance equal). None: the default (``$DEXBENCH_DENOISER`` or ``"jit"``). Used only in
+        input shape, float-tolerance equal). None: the default, ``"jit"``. Used only in
         eval mode with gradients off; training and checkpoints are untouched."""
         name = default_backend() if name is None else name
         fast = make_backend(name, self.model)

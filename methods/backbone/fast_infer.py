@@ -26,7 +26,6 @@ graph); nothing here enters the state dict.
 from __future__ import annotations
 
 import contextlib
-import os
 import warnings
 from collections.abc import Iterator
 
@@ -35,14 +34,11 @@ from torch import nn
 
 BACKENDS = ("eager", "jit", "gemm", "inductor")
 BITWISE_BACKENDS = ("eager", "jit")  # the backends whose plans are bitwise the eager module's
-ENV_VAR = "DEXBENCH_DENOISER"  # overrides the default backend ("jit") for every planner built in this process
+DEFAULT_BACKEND = "jit"  # what a planner plans with unless `set_inference_backend` (bench.run/sweep --denoiser) says
 
 
 def default_backend() -> str:
-    name = os.environ.get(ENV_VAR, "jit").strip() or "jit"
-    if name not in BACKENDS:
-        raise ValueError(f"{ENV_VAR}={name!r} is not a denoiser backend; valid: {', '.join(BACKENDS)}")
-    return name
+    return DEFAULT_BACKEND
 
 
 class GraphCache(dict):
@@ -181,5 +177,5 @@ def make_backend(name: str, model: nn.Module):
     return torch.compile(model, dynamic=False, options={"freezing": True})
 
 
-__all__ = ["BACKENDS", "BITWISE_BACKENDS", "ENV_VAR", "GraphCache", "TracedDenoiser", "default_backend",
+__all__ = ["BACKENDS", "BITWISE_BACKENDS", "DEFAULT_BACKEND", "GraphCache", "TracedDenoiser", "default_backend",
            "make_backend", "tensor_meta", "tensors_key"]

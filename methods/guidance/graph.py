@@ -28,7 +28,6 @@ CUDA tensors always take the eager path: the bitwise check is made for the CPU k
 """
 from __future__ import annotations
 
-import os
 import warnings
 from collections.abc import Callable, Iterable
 
@@ -37,14 +36,11 @@ import torch
 from methods.backbone.fast_infer import GraphCache, tensor_meta, tensors_key
 
 BACKENDS = ("graph", "eager")
-ENV_VAR = "DEXBENCH_GUIDE"  # overrides the default guide backend ("graph") for every planner built in this process
+DEFAULT_BACKEND = "graph"  # unless `Planner.set_guide_backend` (bench.run/sweep --guide-backend) says otherwise
 
 
 def default_backend() -> str:
-    name = os.environ.get(ENV_VAR, "graph").strip() or "graph"
-    if name not in BACKENDS:
-        raise ValueError(f"{ENV_VAR}={name!r} is not a guide backend; valid: {', '.join(BACKENDS)}")
-    return name
+    return DEFAULT_BACKEND
 
 
 def check_backend(name: str | None) -> str:
@@ -145,5 +141,5 @@ class GuideGraphs:
         return self._graphs.add(key, graph)
 
 
-__all__ = ["BACKENDS", "ENV_VAR", "GuideGraphs", "capture", "check_backend", "default_backend",
+__all__ = ["BACKENDS", "DEFAULT_BACKEND", "GuideGraphs", "capture", "check_backend", "default_backend",
            "eager_value_and_grad", "module_tensors", "tensors_key"]
