@@ -7,16 +7,15 @@
 | cpu | 32, (1, 2, 4, 8) | 32 | 20 | 3 000 | 256 | 3 x 10 | full length |
 | paper | 32, (1, 2, 4, 8) | 32 | 20 | 500 000 | 256 | 3 x 10 | full length |
 
-`smoke` checks the mechanics only (well under a minute per method on a door task, 2 CPU cores); `quick` is a
-run of minutes on this CPU: the paper's architecture, only fewer steps at a smaller batch; it is far from trained
-and its success rates mean little. It keeps the paper's width on purpose: the U-Net's first level maps the
-transition (28-67 dims here) onto `dim` channels, and a dim-16 net could not even learn to copy its input (an
-identity fit on 28-dim windows reached mean error 0.19 against 0.22 for predicting the mean; dim 64: 0.08);
-`cpu` keeps everything of `paper` but the step count, for reproducing the door tables on a 2-core machine: 3000
-steps, the same for every method, sized so the heaviest model (the joint DexHandDiff model, 0.71 it/s with 2 threads
-on an AVX2-only EPYC; diffuser 0.86, diffusion policy 1.05) trains in about 70 minutes, so that one session trains
-a model and evaluates its cells (it was 8000 steps, sized on an AVX-512 Xeon where the same step is ~2.5x faster);
-`paper` is the appendix (Adam 2e-4, batch 256, 5e5 steps, K = 20, train horizon 32, 3 tries x 10 seeds).
+The presets:
+- `smoke` checks the mechanics only: tiny models, seconds per method.
+- `quick` is a run of minutes on a CPU: the paper's architecture at fewer steps and a smaller batch. It is far from
+  trained. It keeps the paper's width on purpose: the U-Net's first level maps the 28-67-dim transition onto `dim`
+  channels, and a narrower net cannot even learn to copy its input (docs/protocol.md, section 7).
+- `cpu` keeps everything of `paper` but the step count, for reproducing the tables on a 2-core machine. Its 3000
+  steps, the same for every method, let one session train the heaviest model (the joint DexHandDiff model, about an
+  hour on 1-2 cores) and evaluate its cells. The timings are in `results/cpu/README.md`.
+- `paper` is the appendix: Adam 2e-4, batch 256, 5e5 steps, K = 20, train horizon 32, 3 tries x 10 seeds.
 The planning horizon and replanning period are per task (`bench.evaluation.TASK_HORIZONS`), capped at the preset's
 training horizon (a smoke model trained on 8-step windows plans 8 steps).
 """

@@ -37,12 +37,11 @@ class Horizons:
     replan_every: int  # actions executed before replanning (receding horizon)
 
 
-# Per-env inference horizons (docs/protocol.md, "Horizons"). The paper: training T = 32; inference T = 8 for
-# door/block, 32 for hammer/pen; receding horizon 8 for all tasks except door (32). Every task plans at the training
-# horizon (32) and executes 8: measured on held-out door goals (40 and 80 deg, tune seeds), an 8-step plan from the
-# 32-trained U-Net never reaches the handle (ghost L2 ~9, success 0), while 32-step plans executed 8 at a time do
-# (ghost L2 ~2.4). The U-Net halves the horizon three times, so at 8 its deepest level has one position, a length
-# it never saw in training. The efficiency table's door setting is `--plan-horizon 32 --replan-every 32`.
+# Per-env inference horizons (docs/protocol.md, "Horizons", has the paper's values and why these differ). Every
+# task plans at the training horizon (32) and executes 8. The U-Net halves the horizon three times, so an 8-step
+# plan reaches its deepest level at one position, a length it never saw in training (measured on held-out door
+# goals: results/cpu/README.md, "The inference horizon"). The efficiency table's door setting is
+# `--plan-horizon 32 --replan-every 32`.
 TASK_HORIZONS: dict[str, Horizons] = {
     "door": Horizons(32, 8),
     "block": Horizons(32, 8),
