@@ -38,7 +38,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from methods.backbone import DiffusionConfig, GaussianDiffusion, Normalizer, TemporalUnet, make_loss_weights
+from methods.backbone import Normalizer, make_loss_weights
 from methods.base import EpisodeBatch, Plan, PlanningProblem
 from methods.dynamics import InverseDynamics
 from methods.planner import DiffusionPlanner, DiffusionPlannerConfig
@@ -287,14 +287,9 @@ class StateDiffusionPlanner(DiffusionPlanner):
         s_dim, a_dim = problem.obs_dim, problem.action_dim
         self.state_normalizer = Normalizer(s_dim, config.normalizer)
         self.action_normalizer = Normalizer(a_dim, config.normalizer)
-        unet = TemporalUnet(s_dim, dim=config.dim, dim_mults=config.dim_mults, cond_dim=cond_dim)
-        unet.check_horizon(config.horizon)
-        self.diffusion = GaussianDiffusion(
-            unet,
-            DiffusionConfig(num_train_timesteps=config.n_diffusion_steps, beta_schedule=config.beta_schedule,
-                            prediction_type=config.prediction_type, cond_drop_prob=cond_drop_prob),
-            loss_weights=make_loss_weights(config.horizon, s_dim, discount=config.loss_discount),
-        )
+        self.diffusion = self.build_diffusion(s_dim, make_loss_weights(config.horizon, s_dim,
+                                                                       discount=config.loss_discount),
+                                              cond_dim=cond_dim, cond_drop_prob=cond_drop_prob)
         self.inv_dyn = InverseDynamics(s_dim, a_dim, config.inv_dyn_hidden)
 
     # ---- training -------------------------------------------------------------------------------------------

@@ -70,7 +70,7 @@ from typing import Any, Callable, ClassVar
 
 import torch
 
-from methods.backbone import DiffusionConfig, GaussianDiffusion, Guidance, GuideContext, Normalizer, TemporalUnet
+from methods.backbone import Guidance, GuideContext, Normalizer
 from methods.backbone.hooks import GUIDE_TARGETS
 from methods.backbone import make_loss_weights
 from methods.base import EpisodeBatch, Plan, PlanningProblem
@@ -199,16 +199,10 @@ class DexHandDiff(DiffusionPlanner):
         self.state_slice = slice(a_dim, a_dim + s_dim) if config.joint else slice(0, s_dim)
         self.state_normalizer = Normalizer(s_dim, config.normalizer)
         self.action_normalizer = Normalizer(a_dim, config.normalizer)
-        unet = TemporalUnet(self.transition_dim, dim=config.dim, dim_mults=config.dim_mults)
-        unet.check_horizon(config.horizon)
-        self.diffusion = GaussianDiffusion(
-            unet,
-            DiffusionConfig(num_train_timesteps=config.n_diffusion_steps, beta_schedule=config.beta_schedule,
-                            prediction_type=config.prediction_type),
-            loss_weights=make_loss_weights(config.horizon, self.transition_dim,
-                                           action_dim=a_dim if config.joint else 0,
-                                           action_weight=config.action_weight, discount=config.loss_discount),
-        )
+        self.diffusion = self.build_diffusion(
+            self.transition_dim,
+            make_loss_weights(config.horizon, self.transition_dim, action_dim=a_dim if config.joint else 0,
+                              action_weight=config.action_weight, discount=config.loss_discount))
         self.dynamics = DynamicsModel(s_dim, a_dim, config.dynamics_hidden)
         self.inv_dyn = None if config.joint else InverseDynamics(s_dim, a_dim, config.inv_dyn_hidden)
         self._last_pred_x0: torch.Tensor | None = None

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from methods.backbone import DiffusionConfig, GaussianDiffusion, Normalizer, TemporalUnet, make_loss_weights
+from methods.backbone import Normalizer, make_loss_weights
 from methods.base import EpisodeBatch, Plan, PlanningProblem
 from methods.common import (
     NamedWindows,
@@ -76,14 +76,8 @@ class DiffusionPolicy(DiffusionPlanner):
         self.action_normalizer = Normalizer(a_dim, config.normalizer)
         self.cond_normalizer = Normalizer(c_dim, config.normalizer)
         self.global_cond_dim = config.n_obs_steps * s_dim + c_dim
-        unet = TemporalUnet(a_dim, dim=config.dim, dim_mults=config.dim_mults, cond_dim=self.global_cond_dim)
-        unet.check_horizon(config.horizon)
-        self.diffusion = GaussianDiffusion(
-            unet,
-            DiffusionConfig(num_train_timesteps=config.n_diffusion_steps, beta_schedule=config.beta_schedule,
-                            prediction_type=config.prediction_type, cond_drop_prob=config.cond_drop_prob),
-            loss_weights=make_loss_weights(config.horizon, a_dim),
-        )
+        self.diffusion = self.build_diffusion(a_dim, make_loss_weights(config.horizon, a_dim),
+                                              cond_dim=self.global_cond_dim, cond_drop_prob=config.cond_drop_prob)
 
     # ---- training -------------------------------------------------------------------------------------------
     def fit_normalizers(self, data: EpisodeBatch) -> None:

@@ -183,6 +183,19 @@ class DiffusionPlanner(Planner):
 
     Config: ClassVar[type[PlannerConfig]] = DiffusionPlannerConfig
 
+    def build_diffusion(self, transition_dim: int, loss_weights: torch.Tensor, *, cond_dim: int | None = None,
+                        cond_drop_prob: float = 0.0):
+        """The shared backbone: a temporal U-Net over ``transition_dim`` channels (FiLM-conditioned on a
+        ``cond_dim`` vector, if any) trained and sampled with the config's diffusers scheduler."""
+        from methods.backbone import DiffusionConfig, GaussianDiffusion, TemporalUnet
+
+        c = self.config
+        unet = TemporalUnet(transition_dim, dim=c.dim, dim_mults=c.dim_mults, cond_dim=cond_dim)
+        unet.check_horizon(c.horizon)
+        schedule = DiffusionConfig(num_train_timesteps=c.n_diffusion_steps, beta_schedule=c.beta_schedule,
+                                   prediction_type=c.prediction_type, cond_drop_prob=cond_drop_prob)
+        return GaussianDiffusion(unet, schedule, loss_weights=loss_weights)
+
     @property
     def inference_backend(self) -> str | None:
         return self.diffusion.inference_backend
