@@ -19,7 +19,10 @@ Stable API (other planner modules import these; extend, do not change signatures
   ``2 ** (len(dim_mults) - 1)``).
 * ``batch_inputs(obs, goal, problem, device)``: ``(B, S)`` and ``(B, G)`` float32 tensors on ``device`` (accepts
   numpy, unbatched ``(S,)``/``(G,)`` inputs, and a single goal broadcast over the batch).
-* ``normalize_inpaint_values(normalizer, dims, values)``: physical values of state dims -> normalised values.
+* ``normalize_inpaint_values(normalizer, dims, values)``: physical values of state dims -> normalised values;
+  ``goal_inpaint_entry(...)``: goal inpainting at a plan step, for the sampler and for writing back exactly.
+* ``physical_plan(...)`` and ``plan_info(...)``: a sampled plan in physical units (actions clipped, inpainted
+  entries exact) and the info every diffusion planner reports.
 * ``inverse_dynamics_loss(inv_dyn, states, actions, valid)`` and ``actions_from_states(inv_dyn, states)``:
   Decision Diffuser's ``a_t = f(s_t, s_{t+1})`` on whole windows / planned trajectories (normalised space).
 * ``StateDiffusionConfig`` / ``StateDiffusionPlanner``: the shared half of Diffuser and Decision Diffuser (state
@@ -54,9 +57,12 @@ __all__ = [
     "episode_rows",
     "fit_normalizer",
     "goal_condition_rows",
+    "goal_inpaint_entry",
     "inverse_dynamics_loss",
     "model_device",
     "normalize_inpaint_values",
+    "physical_plan",
+    "plan_info",
     "problem_env",
     "resolve_horizon",
 ]
@@ -212,6 +218,39 @@ def normalize_inpaint_values(normalizer: Normalizer, dims: Sequence[int], values
     return (values - offset) / scale
 
 
+def goal_inpaint_entry(problem: PlanningProblem, normalizer: Normalizer, goal: torch.Tensor, like: torch.Tensor,
+                       t: int, offset: int = 0):
+    """Goal inpainting at plan step ``t``: ``(dims + offset, normalised values)`` for the sampler's ``inpaint`` and
+    ``(t, dims, physical values)`` for `physical_plan` to write back exactly. ``offset``: where the state starts in
+    the diffused transition (after the actions in a joint one)."""
+    dims, values = problem.goal_inpaint(goal)
+    dims = [int(d) for d in dims]
+    values = values.to(like.device, like.dtype).reshape(like.shape[0], len(dims))
+    return ([offset + d for d in dims], normalize_inpaint_values(normalizer, dims, values)), (t, dims, values)
+
+
+def physical_plan(state_normalizer: Normalizer, action_normalizer: Normalizer, states: torch.Tensor,
+                  actions: torch.Tensor, exact: Sequence[tuple[int, Sequence[int], torch.Tensor]] = (),
+                  clip: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """Normalised planned ``(states, actions)`` -> physical ``(actions, states)``. ``clip``: actions clamped to the
+    data range first (limits normalisers only). Each ``exact`` ``(t, dims, physical values)`` (the current state,
+    an inpainted goal) is written back in physical units, so it holds bit for bit despite normalisation round-off."""
+    if clip and action_normalizer.mode_name == "limits":
+        actions = actions.clamp(-1.0, 1.0)
+    out_actions = action_normalizer.unnormalize(actions)
+    out_states = state_normalizer.unnormalize(states).clone()
+    for t, dims, values in exact:
+        out_states[:, t, list(dims)] = values.to(out_states.dtype)
+    return out_actions, out_states
+
+
+def plan_info(planner, *, sampler: str, steps: int | None, horizon: int, n_valid_actions: int, **extra) -> dict:
+    """The `Plan.info` fields every diffusion planner reports, then ``extra``."""
+    return {"method_id": planner.method_id, "sampler": sampler,
+            "steps": planner.config.n_diffusion_steps if steps is None else int(steps), "horizon": horizon,
+            "n_action_steps": None, "n_valid_actions": n_valid_actions, **extra}
+
+
 def inverse_dynamics_loss(
     inv_dyn: nn.Module, states: torch.Tensor, actions: torch.Tensor, valid: torch.Tensor,
 ) -> torch.Tensor:
@@ -351,19 +390,11 @@ class StateDiffusionPlanner(DiffusionPlanner):
         The current state (and any ``exact`` ``(time, dims, physical values)`` inpainted in normalised space) is
         written back in physical units, so ``states[:, 0] == obs`` bit for bit despite normalisation round-off."""
         a = actions_from_states(self.inv_dyn, traj)
-        if self.config.clip_actions and self.action_normalizer.mode_name == "limits":
-            a = a.clamp(-1.0, 1.0)
-        actions = self.action_normalizer.unnormalize(a)
-        states = self.state_normalizer.unnormalize(traj).clone()
-        states[:, 0] = obs
-        for t, dims, values in exact:
-            states[:, t, list(dims)] = values.to(states.dtype)
-        reward = self.problem.goal_energy(states, goal)
-        info = {
-            "method_id": self.method_id, "sampler": sampler,
-            "steps": self.config.n_diffusion_steps if steps is None else int(steps),
-            "horizon": traj.shape[1], "n_action_steps": None, "n_valid_actions": traj.shape[1] - 1,
-            "goal_reward": reward.detach(), **info,
-        }
+        exact = [(0, range(obs.shape[1]), obs), *exact]
+        actions, states = physical_plan(self.state_normalizer, self.action_normalizer, traj, a, exact,
+                                        clip=self.config.clip_actions)
+        info = plan_info(self, sampler=sampler, steps=steps, horizon=traj.shape[1],
+                         n_valid_actions=traj.shape[1] - 1,
+                         goal_reward=self.problem.goal_energy(states, goal).detach(), **info)
         dev = out_device if out_device is not None else obs.device
         return Plan(actions=actions.to(dev), states=states.to(dev), info=info)

@@ -80,9 +80,12 @@ from methods.common import (
     batch_inputs,
     episode_rows,
     fit_normalizer,
+    goal_inpaint_entry,
     inverse_dynamics_loss,
     model_device,
     normalize_inpaint_values,
+    physical_plan,
+    plan_info,
     resolve_horizon,
 )
 from methods.dynamics import DynamicsModel, InverseDynamics, dynamics_consistent_actions
@@ -445,12 +448,9 @@ class DexHandDiff(DiffusionPlanner):
             inpaint: dict = {0: (self.state_slice, s0)}
             exact = [(0, list(range(self.state_dim)), obs)]
             if c.guide == "inpaint":
-                dims, values = self.problem.goal_inpaint(goal)
-                dims = [int(d) for d in dims]
-                values = values.to(obs)
-                inpaint[h - 1] = ([self.state_slice.start + d for d in dims],
-                                  normalize_inpaint_values(self.state_normalizer, dims, values))
-                exact.append((h - 1, dims, values))
+                inpaint[h - 1], goal_exact = goal_inpaint_entry(self.problem, self.state_normalizer, goal, obs,
+                                                                h - 1, offset=self.state_slice.start)
+                exact.append(goal_exact)
             guidance = None if c.guide == "inpaint" and user is None else self.make_guidance(goal, user)
             out = self.diffusion.sample(b, h, sampler=sampler, num_inference_steps=steps, generator=generator,
                                         inpaint=inpaint, guide=guidance, device=dev)
@@ -462,20 +462,13 @@ class DexHandDiff(DiffusionPlanner):
                 a_n = dynamics_consistent_actions(
                     self.dynamics, s_n, a_n, steps=c.action_projection_steps, lr=c.action_projection_lr,
                     bound=1.0 if c.clip_actions and self.action_normalizer.mode_name == "limits" else None)
-            if c.clip_actions and self.action_normalizer.mode_name == "limits":
-                a_n = a_n.clamp(-1.0, 1.0)
-            actions = self.action_normalizer.unnormalize(a_n)
-            states = self.state_normalizer.unnormalize(s_n).clone()
-            for t, dims, values in exact:  # inpainted entries hold exactly in physical units
-                states[:, t, dims] = values.to(states.dtype)
-            info: dict[str, Any] = {
-                "method_id": self.method_id, "sampler": sampler,
-                "steps": c.n_diffusion_steps if steps is None else int(steps), "horizon": h,
-                "n_action_steps": None, "n_valid_actions": h if c.joint else h - 1,
-                "guide": "file:" + user.filename if user is not None else c.guide,
-                "goal_reward": self.problem.goal_energy(states, goal).detach(),
-                "guide_values": torch.stack(out.guide_values) if out.guide_values else None,
-            }
+            actions, states = physical_plan(self.state_normalizer, self.action_normalizer, s_n, a_n, exact,
+                                            clip=c.clip_actions)
+            info: dict[str, Any] = plan_info(
+                self, sampler=sampler, steps=steps, horizon=h, n_valid_actions=h if c.joint else h - 1,
+                guide="file:" + user.filename if user is not None else c.guide,
+                goal_reward=self.problem.goal_energy(states, goal).detach(),
+                guide_values=torch.stack(out.guide_values) if out.guide_values else None)
             if user is None and self.composed is not None:
                 view = self._view(traj, goal)
                 info["phase_mask"] = self.composed.mask(view)

@@ -34,8 +34,8 @@ from methods.common import (
     StateDiffusionConfig,
     StateDiffusionPlanner,
     batch_inputs,
+    goal_inpaint_entry,
     model_device,
-    normalize_inpaint_values,
     resolve_horizon,
 )
 
@@ -127,11 +127,8 @@ class Diffuser(StateDiffusionPlanner):
             guide = self.guidance(goal, scale) if scale != 0.0 else None
             info["guidance_scale"] = scale
         else:
-            dims, values = self.problem.goal_inpaint(goal)
-            dims = [int(d) for d in dims]
-            values = values.to(obs.device, obs.dtype).reshape(obs.shape[0], len(dims))
-            inpaint[-1] = (dims, normalize_inpaint_values(self.state_normalizer, dims, values))
-            exact.append((-1, dims, values))
+            inpaint[-1], goal_exact = goal_inpaint_entry(self.problem, self.state_normalizer, goal, obs, -1)
+            exact.append(goal_exact)
         traj = self.sample_states(obs, horizon=h, sampler=sampler, steps=steps, generator=generator,
                                   inpaint=inpaint, guide=guide)
         return self.finish_plan(traj, obs, goal, sampler=sampler, steps=steps, exact=exact, out_device=out_device,
