@@ -25,10 +25,12 @@ install:
 	$(PIP) install -q torch==2.13.0
 	$(PIP) install -q -e ".[block,ray,dev]"
 
-# The whole test suite (about 10 minutes on 2 cores at most).
+# The whole test suite (what CI runs): 22.5 minutes measured on 2 cores shared with two training jobs.
 test:
 	$(PY) -m pytest -q
 
+# The inner loop: every test but the 104 that took 2 s or more (tests/slow_tests.txt); 2 min 52 s on the same
+# shared cores.
 test-fast:
 	$(PY) -m pytest -q -m "not slow"
 
