@@ -1,4 +1,4 @@
-"""methods.llm_guidance: prompt (stage 1), the feedback loop against a real loopback chat-completions server
+"""bench.llm_guidance: prompt (stage 1), the feedback loop against a real loopback chat-completions server
 (stage 2), refusal of hostile answers, offline replay, and a generated guide driving a smoke bench.run."""
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ import pytest
 import torch
 
 from methods.guidance.user import check_guidance_source, load_guide_file, load_guide_source
-from methods.llm_guidance import PARTS, OpenAIChat, ReplayBackend, Validator, build_prompt, extract_code, generate
-from methods.llm_guidance.__main__ import main as cli_main
+from bench.llm_guidance import PARTS, OpenAIChat, ReplayBackend, Validator, build_prompt, extract_code, generate
+from bench.llm_guidance.__main__ import main as cli_main
 
 REPO = Path(__file__).resolve().parent.parent
 DAPG_DIR = Path(os.environ.get("HAND_DAPG_DIR") or (REPO / ".." / "shared" / "data" / "hand_dapg")).resolve()

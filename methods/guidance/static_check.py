@@ -18,7 +18,7 @@ The rules
   ``hub``, ``utils``, ``jit``, ``ops``, ``os``, ``sys``, ``subprocess``, ``f_back``, ``gi_frame``, ``format``, ...:
   ``DENIED_ATTRIBUTES``).
 * Constant bombs: ``**`` with an integer exponent above 64 or a power tower, integer literals above 10**9.
-* ``pure=True`` (LLM-written files, ``methods.llm_guidance``) adds the no-in-place rules: no ``.data``, no in-place
+* ``pure=True`` (LLM-written files, ``bench.llm_guidance``) adds the no-in-place rules: no ``.data``, no in-place
   tensor methods (``x.add_()``, ``x.copy_()``...), no ``out=``, no assignment into (or ``+=`` on) a function
   argument or a slice / attribute of one, no assignment to ``self.<attr>`` other than ``self.scaling_factors``.
   Aliases the static check cannot follow (``o = normed_obs.detach(); o[0] = 1``) are caught at run time:

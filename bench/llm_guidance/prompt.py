@@ -15,7 +15,7 @@ import numpy as np
 
 from methods.guidance.user import MAX_RANGE
 
-TEMPLATE = Path(__file__).resolve().parent.parent / "guidance" / "prompt_template.md"
+TEMPLATE = Path(__file__).resolve().parents[2] / "methods" / "guidance" / "prompt_template.md"
 PARTS = ("1. Function purpose", "2. Guidance structure: two phases", "3. Environment description",
          "4. Function prototype", "5. Task instruction", "6. Few-shot hints")
 DEFAULT_TIME_LIMIT = 10.0

@@ -1,4 +1,4 @@
-"""The sandbox process that runs candidate guidance code on dummy batches (``python -m methods.llm_guidance._worker``).
+"""The sandbox process that runs candidate guidance code on dummy batches (``python -m bench.llm_guidance._worker``).
 
 Started by ``validate.Validator``; never run by hand. Protocol: JSON lines. It prints ``{"ready": ...}`` once the
 imports are done (so import time does not count against a candidate's time limit), then answers each job line
@@ -165,7 +165,7 @@ def run_job(job: dict) -> dict:
 def main() -> int:
     import argparse
 
-    p = argparse.ArgumentParser(prog="python -m methods.llm_guidance._worker")
+    p = argparse.ArgumentParser(prog="python -m bench.llm_guidance._worker")
     p.add_argument("--memory-mb", type=int, default=2048)
     a = p.parse_args()
     proto = os.fdopen(os.dup(1), "w", buffering=1)

@@ -20,9 +20,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from methods.llm_guidance.client import BackendError, extract_code
-from methods.llm_guidance.prompt import Prompt, build_prompt
-from methods.llm_guidance.validate import ValidationReport, Validator
+from bench.llm_guidance.client import BackendError, extract_code
+from bench.llm_guidance.prompt import Prompt, build_prompt
+from bench.llm_guidance.validate import ValidationReport, Validator
 
 __all__ = ["GenerationResult", "feedback_message", "generate", "guide_text", "side_paths"]
 
@@ -116,7 +116,7 @@ def guide_text(code: str, prompt: Prompt, model: str, rounds: list[dict], report
     """The guide file: provenance as comments (invisible to the allow-list), then the validated code."""
     history = [f"round {r['round']}: {r['summary']}" for r in rounds]
     head = [
-        "LLM-generated guidance function (python -m methods.llm_guidance). Validated before it was written.",
+        "LLM-generated guidance function (python -m bench.llm_guidance). Validated before it was written.",
         f"task: {prompt.task_id}",
         f"instruction: {prompt.instruction}",
         f"model: {model}",

@@ -1,6 +1,6 @@
-"""python -m methods.llm_guidance: write a validated guidance file for a task from a text instruction.
+"""python -m bench.llm_guidance: write a validated guidance file for a task from a text instruction.
 
-    python -m methods.llm_guidance --task door_open30 --instruction "open the door to 30 degrees" --model M
+    python -m bench.llm_guidance --task door_open30 --instruction "open the door to 30 degrees" --model M
         [--backend openai|replay] [--base-url URL] [--api-key KEY] [--replay FILE_OR_DIR] [--max-rounds 4]
         [--timeout S] [--validate-timeout S] [--temperature T] [--out FILE] [--print-prompt]
 
@@ -32,7 +32,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="python -m methods.llm_guidance", description=__doc__.split("\n\n")[0])
+    p = _Parser(prog="python -m bench.llm_guidance", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True, help="task id (python -m bench.tasks lists them)")
     p.add_argument("--instruction", default=None, help="what the guide should achieve (default: the task's "
                                                        "description)")
@@ -55,7 +55,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _backend(a):
-    from methods.llm_guidance.client import BackendError, OpenAIChat, ReplayBackend
+    from bench.llm_guidance.client import BackendError, OpenAIChat, ReplayBackend
 
     if a.backend == "replay":
         if not a.replay:
@@ -96,7 +96,7 @@ def run(argv: list[str] | None = None) -> int:
     instruction = a.instruction if a.instruction is not None else task.description
     if not instruction.strip():
         raise UserError("--instruction is empty")
-    from methods.llm_guidance.prompt import build_prompt
+    from bench.llm_guidance.prompt import build_prompt
 
     if a.print_prompt:
         print(build_prompt(task, instruction, time_limit=a.validate_timeout).text())
@@ -105,9 +105,9 @@ def run(argv: list[str] | None = None) -> int:
     out = Path(a.out) if a.out else GUIDE_DIR / f"{task.id}.py"
     if out.exists() and out.is_dir():
         raise UserError(f"--out {out} is a directory")
-    from methods.llm_guidance.client import BackendError
-    from methods.llm_guidance.loop import generate, side_paths
-    from methods.llm_guidance.validate import ValidatorError
+    from bench.llm_guidance.client import BackendError
+    from bench.llm_guidance.loop import generate, side_paths
+    from bench.llm_guidance.validate import ValidatorError
 
     _, log_path = side_paths(out)
 

@@ -111,7 +111,7 @@ class Validator:
                "PYTHONPATH": os.pathsep.join([str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])])}
         if self._stderr is None:
             self._stderr = tempfile.TemporaryFile(mode="w+")
-        p = subprocess.Popen([sys.executable, "-m", "methods.llm_guidance._worker", "--memory-mb",
+        p = subprocess.Popen([sys.executable, "-m", "bench.llm_guidance._worker", "--memory-mb",
                               str(self.memory_mb)], cwd=str(REPO), env=env, stdin=subprocess.PIPE,
                              stdout=subprocess.PIPE, stderr=self._stderr, text=True, bufsize=1)
         lines: queue.Queue = queue.Queue()

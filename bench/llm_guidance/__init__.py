@@ -1,6 +1,6 @@
 """LLM-generated guidance functions: the paper's two-stage text-to-guidance pipeline.
 
-    python -m methods.llm_guidance --task door_open30 --instruction "open the door to 30 degrees" \
+    python -m bench.llm_guidance --task door_open30 --instruction "open the door to 30 degrees" \
         [--backend openai|replay] [--base-url URL] [--api-key KEY] [--model NAME] [--replay FILE_OR_DIR]
         [--max-rounds 4] [--timeout S] [--validate-timeout S] [--out FILE] [--print-prompt]
 
@@ -13,10 +13,10 @@ rules, then a sandboxed dummy-batch run under a time limit), feed every failure 
 validated file (default ``results/llm_guides/<task>.py``, what table 4's LLM column runs) records its prompt,
 model, rounds and validation report. See docs/llm_guidance.md.
 """
-from methods.llm_guidance.client import BackendError, ChatReply, OpenAIChat, ReplayBackend, extract_code
-from methods.llm_guidance.loop import GenerationResult, feedback_message, generate, side_paths
-from methods.llm_guidance.prompt import PARTS, Prompt, build_prompt, environment_description
-from methods.llm_guidance.validate import ValidationReport, Validator
+from bench.llm_guidance.client import BackendError, ChatReply, OpenAIChat, ReplayBackend, extract_code
+from bench.llm_guidance.loop import GenerationResult, feedback_message, generate, side_paths
+from bench.llm_guidance.prompt import PARTS, Prompt, build_prompt, environment_description
+from bench.llm_guidance.validate import ValidationReport, Validator
 
 __all__ = [
     "BackendError", "ChatReply", "GenerationResult", "OpenAIChat", "PARTS", "Prompt", "ReplayBackend",
