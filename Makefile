@@ -29,8 +29,8 @@ install:
 test:
 	$(PY) -m pytest -q
 
-# The inner loop: every test but the 104 that took 2 s or more (tests/slow_tests.txt); 2 min 52 s on the same
-# shared cores.
+# The inner loop: every test but the 104 that took 2 s or more (tests/slow_tests.txt): 1 min 27 s on 2 cores beside
+# one training job, 2 min 52 s beside two.
 test-fast:
 	$(PY) -m pytest -q -m "not slow"
 
