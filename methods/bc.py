@@ -21,7 +21,7 @@ from torch import nn
 
 from methods.backbone import Normalizer
 from methods.base import EpisodeBatch, Plan, PlanningProblem
-from methods.common import NamedWindows, batch_inputs, fit_normalizer, goal_condition_rows, model_device
+from methods.common import NamedWindows, batch_inputs, fit_policy_normalizers, goal_condition_rows, model_device
 from methods.planner import Planner, PlannerConfig
 
 __all__ = ["BCConfig", "BehaviourCloning"]
@@ -56,12 +56,7 @@ class BehaviourCloning(Planner):
 
     # ---- training -------------------------------------------------------------------------------------------
     def fit_normalizers(self, data: EpisodeBatch) -> None:
-        mode = self.config.normalizer
-        self.obs_normalizer.load_state_dict(fit_normalizer(data.observations, mode).state_dict())
-        self.action_normalizer.load_state_dict(fit_normalizer(data.actions, mode).state_dict())
-        conds = [goal_condition_rows(self.problem, np.asarray(o)[:-1], g)
-                 for o, g in zip(data.observations, data.goals)]
-        self.cond_normalizer.load_state_dict(fit_normalizer(conds, mode).state_dict())
+        fit_policy_normalizers(self, data)
 
     def _inputs(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         return torch.cat([self.obs_normalizer.normalize(obs), self.cond_normalizer.normalize(cond)], dim=-1)

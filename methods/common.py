@@ -56,6 +56,7 @@ __all__ = [
     "batch_inputs",
     "episode_rows",
     "fit_normalizer",
+    "fit_policy_normalizers",
     "goal_condition_rows",
     "goal_inpaint_entry",
     "inverse_dynamics_loss",
@@ -216,6 +217,16 @@ def normalize_inpaint_values(normalizer: Normalizer, dims: Sequence[int], values
     offset = normalizer.offset[idx].to(values.device, values.dtype)
     scale = normalizer.scale[idx].to(values.device, values.dtype)
     return (values - offset) / scale
+
+
+def fit_policy_normalizers(planner, data: EpisodeBatch) -> None:
+    """Fit ``planner.obs_normalizer``, ``action_normalizer`` and ``cond_normalizer`` (the goal condition at every
+    step that acts) on the training episodes: the normalisers of planners that act from observation + goal."""
+    mode = planner.config.normalizer
+    planner.obs_normalizer.load_state_dict(fit_normalizer(data.observations, mode).state_dict())
+    planner.action_normalizer.load_state_dict(fit_normalizer(data.actions, mode).state_dict())
+    conds = [goal_condition_rows(planner.problem, np.asarray(o)[:-1], g) for o, g in zip(data.observations, data.goals)]
+    planner.cond_normalizer.load_state_dict(fit_normalizer(conds, mode).state_dict())
 
 
 def goal_inpaint_entry(problem: PlanningProblem, normalizer: Normalizer, goal: torch.Tensor, like: torch.Tensor,

@@ -36,7 +36,7 @@ from methods.base import EpisodeBatch, Plan, PlanningProblem
 from methods.common import (
     NamedWindows,
     batch_inputs,
-    fit_normalizer,
+    fit_policy_normalizers,
     goal_condition_rows,
     model_device,
     resolve_horizon,
@@ -81,12 +81,7 @@ class DiffusionPolicy(DiffusionPlanner):
 
     # ---- training -------------------------------------------------------------------------------------------
     def fit_normalizers(self, data: EpisodeBatch) -> None:
-        mode = self.config.normalizer
-        self.obs_normalizer.load_state_dict(fit_normalizer(data.observations, mode).state_dict())
-        self.action_normalizer.load_state_dict(fit_normalizer(data.actions, mode).state_dict())
-        conds = [goal_condition_rows(self.problem, np.asarray(o)[:-1], g)
-                 for o, g in zip(data.observations, data.goals)]
-        self.cond_normalizer.load_state_dict(fit_normalizer(conds, mode).state_dict())
+        fit_policy_normalizers(self, data)
 
     def _global_cond_rows(self, obs: np.ndarray, goal: np.ndarray) -> torch.Tensor:
         """``c_t`` for t = 0 .. T-1 of one episode (T actions): stacked normalised history + normalised goal cond."""
