@@ -61,8 +61,8 @@ class Preset:
         return dataclasses.replace(self, train=dataclasses.replace(self.train, steps=int(steps)))
 
     def with_speed_options(self, **options) -> "Preset":
-        """The same preset (same model key) trained with other speed options (``methods.fast_train``)."""
-        from methods.fast_train import with_speed_options
+        """The same preset (same model key) trained with other speed options (``methods.accel.train``)."""
+        from methods.accel.train import with_speed_options
 
         return dataclasses.replace(self, train=with_speed_options(self.train, **options))
 

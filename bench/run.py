@@ -222,6 +222,7 @@ def run(a) -> dict:
     from bench.evaluation.cell import MethodUnavailable, prepare
     from bench.data import state_scale
     from bench.evaluation import evaluate
+    from methods.accel import accelerate, backends
     from methods.checkpoint import to_jsonable
     from methods.guidance import GuideFileError
     from bench.problem import planning_problem
@@ -267,8 +268,7 @@ def run(a) -> dict:
             raise UserError(" ".join(line.strip() for line in str(e).splitlines())) from None
         guide_info = {"file": str(guide_path), "sha256": hashlib.sha256(guide_path.read_bytes()).hexdigest()}
 
-    planner.set_inference_backend("inductor" if a.compile else a.denoiser)
-    planner.set_guide_backend(a.guide_backend)
+    accelerate(planner, denoiser="inductor" if a.compile else a.denoiser, guide=a.guide_backend)
     cfg = prep.eval_config(tries=a.tries, seeds=a.seeds, sampler=a.sampler, steps=a.steps,
                            plan_horizon=a.plan_horizon, replan_every=a.replan_every,
                            max_episode_steps=a.max_episode_steps, split=a.split, device=a.device)
@@ -298,8 +298,7 @@ def run(a) -> dict:
         "summary": res.summary,
         "per_try": res.per_try,
         "timing": res.timing,
-        "denoiser_backend": planner.inference_backend,
-        "guide_backend": planner.guide_backend,
+        **{f"{k}_backend": v for k, v in backends(planner).items()},
         "episodes": res.records,
         "git": git_commit(),
         "machine": machine(a.device),

@@ -70,7 +70,7 @@ from typing import Any, Callable, ClassVar
 
 import torch
 
-from methods.backbone import Guidance, GuideContext, Normalizer
+from methods.backbone import Guidance, GuideContext, Normalizer, PureReward
 from methods.backbone.hooks import GUIDE_TARGETS
 from methods.backbone import make_loss_weights
 from methods.base import EpisodeBatch, Plan, PlanningProblem
@@ -90,7 +90,6 @@ from methods.common import (
 )
 from methods.dynamics import DynamicsModel, InverseDynamics, dynamics_consistent_actions
 from methods.guidance import ComposedGuide, TrajectoryView, UserGuide, goal_spec, interaction_spec, load_guide_file
-from methods.guidance import graph as guide_graph
 from methods.planner import DiffusionPlanner, DiffusionPlannerConfig
 
 __all__ = ["DexHandDiff", "DexHandDiffConfig", "GUIDES", "VARIANTS"]
@@ -360,16 +359,18 @@ class DexHandDiff(DiffusionPlanner):
 
         return fn
 
-    def _captured_guide(self, goal: torch.Tensor) -> Callable:
-        """``Guidance.value_and_grad`` of the composed guide: the captured graph once this episode's scaling factors
-        are all measured (until then, and where capture fails, None: the sampler runs it eagerly)."""
+    def _pure_guide(self, goal: torch.Tensor) -> Callable:
+        """``Guidance.pure`` of the composed guide: once this episode's scaling factors are all measured, the guide
+        is a pure function of the plan, the goal and those factors (until then None: ``_guide_fn`` runs, measuring)."""
         composed = self.composed
-        # what the graphs hold as constants (the modules' weights, the guide's settings), keyed once per plan: a plan
-        # changes neither, and the key reads every tensor's version and storage
-        state = (id(composed), repr(composed.spec), guide_graph.tensors_key(guide_graph.module_tensors(
-            (self.dynamics, self.inv_dyn, self.state_normalizer, self.action_normalizer))))
+        modules = (self.dynamics, self.inv_dyn, self.state_normalizer, self.action_normalizer)
+        term_names = tuple(t.name for t in composed.spec.terms)
 
-        def value_and_grad(x: torch.Tensor, ctx: GuideContext):
+        def keep(aux: tuple) -> None:  # what `composed(view)` keeps for the plan's info
+            composed.last_terms = dict(zip(term_names, aux[:-1]))
+            composed.last_mask = aux[-1]
+
+        def pure(x: torch.Tensor, ctx: GuideContext) -> PureReward | None:
             fixed = composed.fixed_factors(x.shape[0])
             if fixed is None:
                 return None
@@ -379,25 +380,20 @@ class DexHandDiff(DiffusionPlanner):
                 total, terms, m = composed.evaluate(self._view(x, goal), dict(zip(names, factors)))
                 return (total, *terms.values(), m)
 
-            out = self.guide_graphs(evaluate, x, (goal, *fixed.values()), (*state, names))
-            if out is None:
-                return None
-            composed.last_terms = dict(zip((t.name for t in composed.spec.terms), out[1:-2]))
-            composed.last_mask = out[-2]
-            return out[0], out[-1]
+            return PureReward(evaluate, (goal, *fixed.values()), key=(id(composed), repr(composed.spec), names),
+                              modules=modules, on_aux=keep)
 
-        return value_and_grad
+        return pure
 
     def make_guidance(self, goal: torch.Tensor, user: UserGuide | None = None) -> Guidance | None:
-        """The backbone ``Guidance`` for a batch of goals (None when this configuration does not guide). Made for one
-        plan: its captured graph is keyed on the weights and guide settings as they are now."""
+        """The backbone ``Guidance`` for a batch of goals (None when this configuration does not guide), for one
+        plan."""
         if user is None and self.composed is None:
             return None
         c = self.config
         alpha = float(self.problem.guidance_scale if c.guidance_scale is None else c.guidance_scale)
-        fast = self._captured_guide(goal) if user is None and self.guide_backend == "graph" else None
         return Guidance(
-            fn=self._guide_fn(goal, user), value_and_grad=fast, scale=alpha, target=c.guide_target,
+            fn=self._guide_fn(goal, user), pure=self._pure_guide(goal) if user is None else None, scale=alpha, target=c.guide_target,
             n_steps=c.n_guide_steps,
             scale_by_variance=c.scale_by_variance,
             clip_grad_value=None if c.guide_max_step is None else c.guide_max_step / alpha,

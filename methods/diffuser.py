@@ -26,10 +26,9 @@ from dataclasses import dataclass
 
 import torch
 
-from methods.backbone import Guidance, GuideContext
+from methods.backbone import Guidance, PureReward
 from methods.backbone.hooks import GUIDE_TARGETS
 from methods.base import Plan, PlanningProblem
-from methods.guidance import graph as guide_graph
 from methods.common import (
     StateDiffusionConfig,
     StateDiffusionPlanner,
@@ -89,23 +88,16 @@ class Diffuser(StateDiffusionPlanner):
         return float(self.problem.guidance_scale if c.guidance_scale is None else c.guidance_scale)
 
     def guidance(self, goal: torch.Tensor, scale: float | None = None) -> Guidance:
-        """``J(tau) = problem.goal_energy(unnormalize(tau), goal)`` as a backbone ``Guidance``, made for one plan: its
-        captured graph is keyed on the normaliser as it is now."""
+        """``J(tau) = problem.goal_energy(unnormalize(tau), goal)`` as a backbone ``Guidance``, for one plan."""
         problem, norm = self.problem, self.state_normalizer
 
-        def reward(x: torch.Tensor, ctx: GuideContext) -> torch.Tensor:
-            return problem.goal_energy(norm.unnormalize(x), goal)
+        def goal_reward(x: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor]:
+            return (problem.goal_energy(norm.unnormalize(x), goal),)
 
-        state = ("goal_energy", guide_graph.tensors_key(guide_graph.module_tensors((norm,))))  # once per plan
-
-        def value_and_grad(x: torch.Tensor, ctx: GuideContext):  # the same reward as a captured graph
-            out = self.guide_graphs(lambda x, goal: (problem.goal_energy(norm.unnormalize(x), goal),), x, (goal,),
-                                    state)
-            return None if out is None else (out[0], out[-1])
-
+        reward = PureReward(goal_reward, (goal,), key="goal_energy", modules=(norm,))
         c = self.config
         return Guidance(
-            fn=reward, value_and_grad=value_and_grad if self.guide_backend == "graph" else None,
+            pure=lambda x, ctx: reward,
             scale=self.alpha if scale is None else float(scale), target=c.guide_target,
             n_steps=c.n_guide_steps, scale_by_variance=c.scale_by_variance, clip_grad_norm=c.guide_clip_grad_norm,
             stop_grad_timestep=c.stop_grad_timestep,

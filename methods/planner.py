@@ -117,41 +117,6 @@ class Planner(nn.Module):
         `accepts_guide_file` take one."""
         raise ValueError(f"{type(self).__name__} takes no guide file (--guide is for the DexHandDiff family)")
 
-    @property
-    def inference_backend(self) -> str | None:
-        """How plans run the denoiser (`methods.backbone.fast_infer`); None: this planner has none."""
-        return None
-
-    def set_inference_backend(self, name: str | None) -> None:
-        """Choose the denoiser backend (None: the default). A planner without a denoiser accepts only None."""
-        if name is not None:
-            raise ValueError(f"{type(self).__name__} has no denoiser, so no denoiser backend ({name!r}) applies")
-
-    @property
-    def guide_backend(self) -> str:
-        """How plans evaluate the planner's own reward guidance: ``"graph"`` (default: reward and gradient as one
-        captured graph, bitwise the same as autograd on the CPU; ``methods.guidance.graph``) or ``"eager"``
-        (autograd, the reference; ``--guide-backend eager``). User guidance files always run eagerly;
-        planners without reward guidance ignore it."""
-        from methods.guidance import graph as guide_graph
-
-        return self.__dict__.get("_guide_backend_name") or guide_graph.default_backend()
-
-    def set_guide_backend(self, name: str | None) -> None:
-        from methods.guidance import graph as guide_graph
-
-        self.__dict__["_guide_backend_name"] = guide_graph.check_backend(name)
-
-    @property
-    def guide_graphs(self):
-        """This planner's captured guide graphs (a plain attribute: not in the state dict, not copied)."""
-        graphs = self.__dict__.get("_guide_graphs")
-        if graphs is None:
-            from methods.guidance.graph import GuideGraphs
-
-            graphs = self.__dict__["_guide_graphs"] = GuideGraphs(name=self.method_id)
-        return graphs
-
     def plan(
         self,
         obs: torch.Tensor,
@@ -195,10 +160,3 @@ class DiffusionPlanner(Planner):
         schedule = DiffusionConfig(num_train_timesteps=c.n_diffusion_steps, beta_schedule=c.beta_schedule,
                                    prediction_type=c.prediction_type, cond_drop_prob=cond_drop_prob)
         return GaussianDiffusion(unet, schedule, loss_weights=loss_weights)
-
-    @property
-    def inference_backend(self) -> str | None:
-        return self.diffusion.inference_backend
-
-    def set_inference_backend(self, name: str | None) -> None:
-        self.diffusion.set_inference_backend(name)

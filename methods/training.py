@@ -21,7 +21,7 @@
   it, so the last checkpoint on disk is the last good one (named in the error). (With ``sync_every > 1`` the check
   is read every N steps instead: the error still names the first bad step and nothing is saved after it.)
 * speed options (``adam_impl``, ``compile``, ``compile_backend``, ``compile_mode``, ``sync_every``,
-  ``unet_layout``; see ``methods.fast_train``): defaults reproduce the plain eager loop; they change speed, not the
+  ``unet_layout``; see ``methods.accel.train``): defaults reproduce the plain eager loop; they change speed, not the
   result (beyond float round-off), so they are resumable changes and stay out of the checkpoint key.
 
 A fresh run seeds the global RNG (``torch.manual_seed(config.seed)``) before the first step; the module's own
@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from methods import fast_train
+from methods.accel import train as fast_train
 from methods.backbone.ema import EMA
 from methods.checkpoint import (
     CheckpointError,
@@ -88,13 +88,13 @@ class TrainConfig:
     keep_checkpoints: int = 2
     seed: int = 0
     progress: bool = True
-    # ---- speed options (methods.fast_train): the defaults are the plain eager loop
+    # ---- speed options (methods.accel.train): the defaults are the plain eager loop
     adam_impl: str = "default"  # "default" | "foreach" | "fused"
     compile: bool = False  # torch.compile the module's loss (and its backward)
     compile_backend: str = "inductor"
     compile_mode: str | None = None
     sync_every: int = 1  # read the NaN check back from the device every N steps (1: before every update)
-    # "time_major": the faster CPU path of methods.backbone.time_major (bench.run / bench.sweep --unet-layout)
+    # "time_major": the faster CPU path of methods.accel.time_major (bench.run / bench.sweep --unet-layout)
     unet_layout: str = field(default_factory=fast_train.default_unet_layout)
 
     def __post_init__(self):

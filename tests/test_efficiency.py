@@ -12,6 +12,7 @@ import torch
 from bench.perf.efficiency import build_timing_planner, control_frequency
 from bench.presets import get_preset
 from bench.tasks import get_task
+from methods.accel import accelerate
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -32,7 +33,7 @@ def test_compiled_denoiser_plans_like_eager_and_leaves_the_state_dict():
     og = (torch.as_tensor(o[None], dtype=torch.float32), torch.as_tensor(g[None], dtype=torch.float32))
     keys = sorted(planner.state_dict())
     ref = _plan(planner, og)
-    planner.diffusion.compile_for_inference()
+    accelerate(planner, denoiser="inductor")
     fast = _plan(planner, og)
     assert sorted(planner.state_dict()) == keys, "the compiled module must not enter the checkpoint"
     # inductor's kernels reorder reductions by ISA: 20 guided denoising steps differ by up to 1.3e-4 on an AVX2
@@ -41,7 +42,7 @@ def test_compiled_denoiser_plans_like_eager_and_leaves_the_state_dict():
     torch.testing.assert_close(fast.states, ref.states, atol=5e-4, rtol=1e-3)
     planner.train()  # training mode never uses the compiled path
     assert planner.diffusion._denoiser() is planner.diffusion.model
-    planner.diffusion.compile_for_inference(False)
+    accelerate(planner)
     planner.eval()
     torch.testing.assert_close(_plan(planner, og).actions, ref.actions)
 

@@ -14,8 +14,8 @@ from bench.perf.efficiency import build_timing_planner
 from bench.presets import get_preset
 from bench.perf.profile_methods import reset_state
 from bench.tasks import get_task
-from methods.backbone import gemm_conv
-from methods.backbone.fast_infer import TracedDenoiser, default_backend, make_backend
+from methods.accel import accelerate, backends, gemm_conv
+from methods.accel.denoiser import TracedDenoiser, default_backend, make_backend
 from methods.backbone.unet import TemporalUnet
 
 
@@ -89,9 +89,9 @@ def test_planners_plan_bit_for_bit_like_eager(method, task_id):
           torch.as_tensor(g[None], dtype=torch.float32).repeat(2, 1))
     keys = sorted(planner.state_dict())
     for sampler, steps in [("ddpm", 5), ("dpmsolver++", 3)]:
-        planner.diffusion.set_inference_backend("eager")
+        accelerate(planner, denoiser="eager")
         ref = _plan(planner, og, sampler, steps)
-        planner.diffusion.set_inference_backend("jit")
+        accelerate(planner, denoiser="jit")
         fast = _plan(planner, og, sampler, steps)
         assert torch.equal(fast.actions, ref.actions), (sampler, steps)
         assert (fast.states is None and ref.states is None) or torch.equal(fast.states, ref.states)
@@ -107,8 +107,8 @@ def test_backend_names_are_checked():
     with pytest.raises(ValueError, match="valid: eager, jit, gemm, inductor"):
         make_backend("turbo", None)
     with pytest.raises(ValueError, match="unknown denoiser backend 'fast'"):
-        _ = build_timing_planner("diffuser", get_task("door_open30"), get_preset("smoke"), "cpu") \
-            .diffusion.set_inference_backend("fast")
+        accelerate(build_timing_planner("diffuser", get_task("door_open30"), get_preset("smoke"), "cpu"),
+                   denoiser="fast")
 
 
 @pytest.fixture
@@ -243,8 +243,8 @@ def test_a_sampling_loop_checks_the_weights_once(monkeypatch):
 
     net = _unet()
     diffusion = GaussianDiffusion(net, DiffusionConfig(num_train_timesteps=20)).eval()
-    diffusion.set_inference_backend("jit")
-    fast = diffusion._fast_model
+    fast = make_backend("jit", net)
+    diffusion.set_accelerators(fast)
     calls = []
     weights = TracedDenoiser._weights
     monkeypatch.setattr(TracedDenoiser, "_weights", lambda self: calls.append(1) or weights(self))
@@ -252,7 +252,7 @@ def test_a_sampling_loop_checks_the_weights_once(monkeypatch):
     assert len(calls) == 1, "one check on entering the loop, none per step"
     net.load_state_dict(_unet(seed=1).state_dict())  # between loops: the next loop sees the new weights
     second = diffusion.sample(2, 8, num_inference_steps=5, generator=torch.Generator().manual_seed(0)).trajectory
-    diffusion.set_inference_backend("eager")
+    diffusion.set_accelerators(None)
     eager = diffusion.sample(2, 8, num_inference_steps=5, generator=torch.Generator().manual_seed(0)).trajectory
     assert torch.equal(second, eager) and not torch.equal(first, second)
     assert fast._fixed == 0
@@ -268,16 +268,16 @@ def test_gemm_plans_match_eager_to_float_rounding(method, task_id, gemm_everywhe
     og = (torch.as_tensor(o[None], dtype=torch.float32).repeat(2, 1),
           torch.as_tensor(g[None], dtype=torch.float32).repeat(2, 1))
     for sampler, steps in [("ddpm", 5), ("dpmsolver++", 3)]:
-        planner.diffusion.set_inference_backend("eager")
+        accelerate(planner, denoiser="eager")
         ref = _plan(planner, og, sampler, steps)
-        planner.diffusion.set_inference_backend("gemm")
+        accelerate(planner, denoiser="gemm")
         fast = _plan(planner, og, sampler, steps)
         # rounding differences pass through the guidance's gradient steps: 2.4e-4 was the largest state
         # difference seen here (door, physical units), so the tolerance is 1e-3
         torch.testing.assert_close(fast.actions, ref.actions, rtol=1e-3, atol=1e-3)
         if ref.states is not None:
             torch.testing.assert_close(fast.states, ref.states, rtol=1e-3, atol=1e-3)
-    assert planner.diffusion.inference_backend == "gemm"
+    assert backends(planner) == {"denoiser": "gemm", "guide": "graph"}
 
 
 def test_conv_gemm_benchmark_writes_the_network_record(tmp_path):

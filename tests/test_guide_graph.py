@@ -1,4 +1,4 @@
-"""methods.guidance.graph: the composed guide's reward and gradient as a captured graph, bitwise the eager plans."""
+"""methods.accel.guide_graph: the composed guide's reward and gradient as a captured graph, bitwise the eager plans."""
 from __future__ import annotations
 
 import copy
@@ -12,8 +12,8 @@ from bench.perf.efficiency import build_timing_planner
 from bench.presets import get_preset
 from bench.perf.profile_methods import reset_state
 from bench.tasks import get_task
-from methods.guidance import graph as guide_graph
-from methods.guidance.graph import GuideGraphs, _eval_batch_norm_backward
+from methods.accel import accelerate, guide_graph, guide_graphs
+from methods.accel.guide_graph import GuideGraphs, _eval_batch_norm_backward
 
 
 def _plans(planner, task, backend, *, seeds=(0,), steps=5, sampler="ddpm", batch=1):
@@ -21,7 +21,7 @@ def _plans(planner, task, backend, *, seeds=(0,), steps=5, sampler="ddpm", batch
     obs, goal = reset_state(task)
     o = torch.as_tensor(obs[None], dtype=torch.float32).repeat(batch, 1)
     g = torch.as_tensor(goal[None], dtype=torch.float32).repeat(batch, 1)
-    planner.set_guide_backend(backend)
+    accelerate(planner, guide=backend)
     planner.reset()
     out = []
     for seed in seeds:
@@ -54,7 +54,7 @@ def test_graph_guide_plans_are_bitwise_the_eager_plans(method, task_id):
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # a capture that fails would warn and run eagerly
         graph = _plans(planner, task, "graph", seeds=(0, 1))
-    assert len(planner.guide_graphs) == 1, "the second plan of the episode runs the captured graph"
+    assert len(guide_graphs(planner)) == 1, "the second plan of the episode runs the captured graph"
     eager = _plans(planner, task, "eager", seeds=(0, 1))
     for a, b in zip(eager, graph):
         _assert_same(a, b)
@@ -66,16 +66,16 @@ def test_graph_guide_batched_and_dpmsolver_and_new_weights():
     kw = dict(seeds=(3, 4), sampler="dpmsolver++", steps=3, batch=3)
     for a, b in zip(_plans(planner, task, "eager", **kw), _plans(planner, task, "graph", **kw)):
         _assert_same(a, b)
-    n = len(planner.guide_graphs)
+    n = len(guide_graphs(planner))
     with torch.no_grad():  # the graph holds the dynamics weights: an in-place update must capture anew
         planner.dynamics.net[0].weight.mul_(1.5)
     new_graph = _plans(planner, task, "graph", **kw)
-    assert len(planner.guide_graphs) == n + 1
+    assert len(guide_graphs(planner)) == n + 1
     for a, b in zip(_plans(planner, task, "eager", **kw), new_graph):
         _assert_same(a, b)
     planner.composed.spec.terms[0].weight = 2.0  # a changed guide setting too
     changed = _plans(planner, task, "graph", **kw)
-    assert len(planner.guide_graphs) == n + 2
+    assert len(guide_graphs(planner)) == n + 2
     for a, b in zip(_plans(planner, task, "eager", **kw), changed):
         _assert_same(a, b)
 
@@ -87,10 +87,10 @@ def test_diffuser_guided_sampling_graph_is_bitwise_eager():
     o, g = (torch.as_tensor(v[None], dtype=torch.float32) for v in (obs, goal))
     plans = {}
     for backend in ("eager", "graph"):
-        planner.set_guide_backend(backend)
+        accelerate(planner, guide=backend)
         plans[backend] = planner.plan(o, g, history=o[:, None], steps=5, generator=torch.Generator().manual_seed(2),
                                       horizon=8)
-    assert len(planner.guide_graphs) == 1
+    assert len(guide_graphs(planner)) == 1
     assert torch.equal(plans["eager"].actions, plans["graph"].actions)
     assert torch.equal(plans["eager"].states, plans["graph"].states)
 
@@ -99,11 +99,14 @@ def test_user_guides_and_unguided_variants_never_capture():
     task = get_task("door_open30")
     planner = build_timing_planner("noguide", task, get_preset("smoke"), "cpu")
     _plans(planner, task, "graph")
-    assert len(planner.guide_graphs) == 0
+    assert len(guide_graphs(planner)) == 0
     planner = build_timing_planner("dexhanddiff", task, get_preset("smoke"), "cpu")
-    assert planner.make_guidance(torch.zeros(1, planner.problem.goal_dim)).value_and_grad is not None
-    planner.set_guide_backend("eager")
-    assert planner.make_guidance(torch.zeros(1, planner.problem.goal_dim)).value_and_grad is None
+    guidance = planner.make_guidance(torch.zeros(1, planner.problem.goal_dim))
+    assert guidance.pure is not None and guidance.value_and_grad is None, "the planner states its reward once"
+    wrap = planner.diffusion.__dict__["_guide_wrapper"]
+    assert wrap(guidance).value_and_grad is not None, "the speed layer adds the captured route"
+    accelerate(planner, guide="eager")
+    assert planner.diffusion.__dict__["_guide_wrapper"] is None
 
 
 def test_copies_carry_no_graphs_and_plan_alike():
@@ -111,13 +114,13 @@ def test_copies_carry_no_graphs_and_plan_alike():
     task = get_task("pen_full")
     planner = build_timing_planner("dexhanddiff", task, get_preset("smoke"), "cpu")
     ref = _plans(planner, task, "graph", seeds=(0, 1))
-    assert len(planner.guide_graphs) == 1
+    assert len(guide_graphs(planner)) == 1
     other = copy.deepcopy(planner)
-    assert len(other.guide_graphs) == 0
+    assert len(guide_graphs(other)) == 0
     for a, b in zip(ref, _plans(other, task, "graph", seeds=(0, 1))):
         _assert_same(a, b)
-    graphs = pickle.loads(pickle.dumps(planner.guide_graphs))
-    assert len(graphs) == 0 and graphs.name == planner.guide_graphs.name
+    graphs = pickle.loads(pickle.dumps(guide_graphs(planner)))
+    assert len(graphs) == 0 and graphs.name == guide_graphs(planner).name
 
 
 def test_value_dependent_python_is_refused_once_and_runs_eagerly():

@@ -16,6 +16,7 @@ from bench.presets import get_preset
 from bench.sweep.store import Store
 from bench.sweep import restrict, run_sweep
 from bench.tables import NOT_IN_PAPER, get_table
+from methods import accel
 
 REPO = Path(__file__).resolve().parent.parent
 DAPG_DIR = os.environ.get("HAND_DAPG_DIR", str(REPO.parent / "shared" / "data" / "hand_dapg"))
@@ -51,10 +52,9 @@ def test_bc_is_a_planner_without_a_denoiser(data_root):
     plan = planner.plan(obs, goal, horizon=8)
     assert plan.actions.shape == (len(data), 8, problem.action_dim) and plan.states is None
     assert torch.isfinite(plan.actions).all()
-    assert planner.inference_backend is None
-    planner.set_inference_backend(None)
+    assert accel.backends(accel.accelerate(planner)) == {"denoiser": None, "guide": "graph"}
     with pytest.raises(ValueError, match="no denoiser"):
-        planner.set_inference_backend("gemm")
+        accel.accelerate(planner, denoiser="gemm")
     planner.reset()
     with pytest.raises(ValueError, match="takes no guide file"):
         planner.set_guide("guide.py")

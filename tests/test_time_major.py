@@ -1,4 +1,4 @@
-"""The time-major training path of TemporalUnet (methods.backbone.time_major): every layer kind against the native
+"""The time-major training path of TemporalUnet (methods.accel.time_major): every layer kind against the native
 convolution (values and all gradients), the whole network against its channels-first forward, the one-exponential
 Mish, and the layer benchmark; training with ``unet_layout="time_major"`` against the plain loop is in
 tests/test_training_speed.py. Speed is bench.perf.train_speed's job."""
@@ -9,8 +9,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from methods import fast_train
-from methods.backbone import time_major as tm
+from methods.accel import train as fast_train
+from methods.accel import time_major as tm
 from methods.backbone.unet import TemporalUnet
 
 

@@ -1,4 +1,4 @@
-"""Speed options of the training loop (methods.fast_train): same losses and weights as the plain eager loop, resume
+"""Speed options of the training loop (methods.accel.train): same losses and weights as the plain eager loop, resume
 with them, option validation, checkpoint keys untouched. Speed itself is measured by bench.perf.train_speed, not here."""
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from torch import nn
 
 from bench.presets import PRESETS
 from bench.perf.train_speed import check_variants, normalised_away
-from methods import fast_train
+from methods.accel import train as fast_train
 from methods.checkpoint import CheckpointMeta, latest_checkpoint, load_checkpoint
 from methods.dexhanddiff import DexHandDiff, DexHandDiffConfig
 from methods.training import (
@@ -119,7 +119,7 @@ def test_fast_path_matches_reference(toy_data, reference, tmp_path):
 def test_time_major_layout_matches_reference(toy_data, reference, tmp_path, monkeypatch):
     """``unet_layout="time_major"`` (every convolution as per-position products, the one-exponential Mish): the
     same training to float tolerance, and the checkpoint's U-Net is back in its channels-first layout."""
-    from methods.backbone import time_major
+    from methods.accel import time_major
 
     monkeypatch.setattr(time_major, "MAX_PRODUCT_LENGTH", 10**6)
     monkeypatch.setattr(time_major, "MIN_PRODUCT_WEIGHT", 0)

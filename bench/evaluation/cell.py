@@ -189,6 +189,7 @@ def prepare(method: str, task, preset, *, data_source: str = "auto", data_root=N
     from bench.problem import planning_problem
     from bench.tasks import get_task
     from methods import registry
+    from methods.accel import accelerate
     from methods.planner import checkpoint_meta
 
     task = get_task(task) if isinstance(task, str) else task
@@ -203,6 +204,7 @@ def prepare(method: str, task, preset, *, data_source: str = "auto", data_root=N
         planner = registry.build_planner(method, problem, defaults=preset.planner, **(planner_overrides or {}))
     except TypeError as e:
         raise MethodUnavailable(f"method {method} does not take these settings ({e})") from None
+    accelerate(planner)  # the default speed layer (bitwise the plain planner's plans); callers may choose others
     def shipped_by_identity():  # a shipped model of this method, training config, preset and env (any data)
         from bench.shipped import find_by_identity
 

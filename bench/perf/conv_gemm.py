@@ -6,7 +6,7 @@ matrix product, and the whole denoiser forward under eager, jit and gemm.
 
 Layers: every ``Conv1d`` / ``ConvTranspose1d`` call of a paper-size ``TemporalUnet`` (transition 67, dim 32,
 mults (1, 2, 4, 8)) at each horizon, found by forward hooks with its real input shape; each is traced alone twice,
-as the layer and as ``methods.backbone.gemm_conv``'s product with the size rule switched off (so the product is
+as the layer and as ``methods.accel.gemm_conv``'s product with the size rule switched off (so the product is
 always used), and the two run in alternation, ``--rounds`` times (median microseconds). ``rule_picks_gemm`` says
 what the rule (``MIN_WEIGHT``, ``MIN_WEIGHT_ONE_ROW``, ``MAX_ROWS``, ``MAX_ROWS_BATCHED``) does for that call: the rule was set from these numbers.
 
@@ -29,12 +29,8 @@ import time
 import warnings
 from pathlib import Path
 
+from bench.perf.common import quartiles
 from methods.provenance import load1
-
-
-def _quartiles(ts: list[float], scale: float) -> dict:
-    q = statistics.quantiles(ts, n=4)
-    return {"median": scale * statistics.median(ts), "q1": scale * q[0], "q3": scale * q[2], "min": scale * min(ts)}
 
 
 def _alternate(fns: dict, rounds: int, warmup: int = 5) -> dict[str, list[float]]:
@@ -101,7 +97,7 @@ def measure_layers(net, horizon: int, batch: int, rounds: int) -> list[dict]:
     import torch
     from torch import nn
 
-    from methods.backbone import gemm_conv as gc
+    from methods.accel import gemm_conv as gc
 
     out = []
     for name, layer, shape in conv_calls(net, horizon, batch):
@@ -132,8 +128,8 @@ def measure_layers(net, horizon: int, batch: int, rounds: int) -> list[dict]:
 def measure_network(net, horizon: int, batch: int, rounds: int) -> dict:
     import torch
 
-    from methods.backbone.fast_infer import TracedDenoiser, make_backend
-    from methods.backbone.gemm_conv import gemm_copy
+    from methods.accel.denoiser import TracedDenoiser, make_backend
+    from methods.accel.gemm_conv import gemm_copy
 
     x = torch.randn(batch, horizon, net.transition_dim)
     t = torch.full((batch,), 10, dtype=torch.long)
@@ -148,7 +144,7 @@ def measure_network(net, horizon: int, batch: int, rounds: int) -> dict:
         times = _alternate(fns, rounds)
     rec = {"horizon": horizon, "batch": batch, "rounds": rounds}
     for name in fns:
-        rec[name] = {**_quartiles(times[name], 1e3), "max_abs_diff_vs_eager": float((outs[name] - ref).abs().max())}
+        rec[name] = {**quartiles(times[name], 1e3), "max_abs_diff_vs_eager": float((outs[name] - ref).abs().max())}
     rec["gemm_speedup_vs_jit"] = rec["jit"]["median"] / rec["gemm"]["median"]
     rec["gemm_speedup_vs_eager"] = rec["eager"]["median"] / rec["gemm"]["median"]
     rec["gemm_speedup_vs_gemm_layers"] = rec["gemm_layers"]["median"] / rec["gemm"]["median"]
@@ -175,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--rounds and --net-rounds must be at least 2 (the record gives quartiles)")
     import torch
 
-    from methods.backbone import gemm_conv as gc
+    from methods.accel import gemm_conv as gc
 
     torch.set_num_threads(a.threads)
     warnings.simplefilter("ignore", torch.jit.TracerWarning)

@@ -16,7 +16,7 @@ horizon); `paper` uses the paper's efficiency-section setting (`PAPER_EFFICIENCY
 per plan, the block plans 8), the one its Hz figures were measured at; `both` adds those rows where they differ.
 One untimed warm-up plan, then an episode of `--episode-steps` env steps through `bench.evaluation.run_batch`:
 `control_hz` = executed actions / wall seconds (planning and env stepping included), `plan_ms` = median plan call.
-Each variant runs once per denoiser backend (`--backends`, `methods.backbone.fast_infer`; `--repeats N`: N
+Each variant runs once per denoiser backend (`--backends`, `methods.accel.denoiser`; `--repeats N`: N
 episodes each, in rounds that visit every backend and variant once, the record giving the median and every
 episode, since a shared machine's speed drifts from minute to minute): `eager` is the plain module (the
 reference), `jit` the default traced graph (bitwise the same plans), `gemm` the named option that runs the U-Net
@@ -47,6 +47,7 @@ from pathlib import Path
 
 from bench.perf.profile_methods import build_timing_planner  # noqa: F401 (part of this module's API)
 
+from bench.perf.common import text_table
 from methods.provenance import load1
 
 PAPER_HZ = {"door": 5.04, "pen": 5.88, "hammer": 5.86, "relocate": 5.78, "block": 6.92}  # RTX 3090
@@ -133,11 +134,12 @@ def measure_control(methods, tasks, variants, *, episode_steps: int, device: str
     many episodes, in rounds that visit every backend and variant once, so a slow minute of a shared machine hits
     all of them alike; the record gives the medians and every episode's value. ``horizons``: ``"protocol"``,
     ``"paper"`` (the paper's efficiency-section horizons) or ``"both"`` (the paper's only where they differ).
-    ``guide_backends``: how DexHandDiff evaluates its guide (``methods.guidance.graph``; None: the default), each
+    ``guide_backends``: how DexHandDiff evaluates its guide (``methods.accel.guide_graph``; None: the default), each
     timed like a denoiser backend."""
     from bench.presets import get_preset
     from bench.problem import env_family
     from bench.tasks import get_task
+    from methods.accel import accelerate, backends
 
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
@@ -156,8 +158,7 @@ def measure_control(methods, tasks, variants, *, episode_steps: int, device: str
             for backend in backends:
                 for guide in guide_backends:
                     planner = build_timing_planner(method, task, preset, device)
-                    planner.diffusion.set_inference_backend(backend)
-                    planner.set_guide_backend(guide)
+                    accelerate(planner, denoiser=backend, guide=guide)
                     planners[backend, guide] = planner
             runs: dict[tuple, list[dict]] = {}
             errors: dict[tuple, str] = {}
@@ -178,7 +179,7 @@ def measure_control(methods, tasks, variants, *, episode_steps: int, device: str
             for setting, sampler, steps in cells:
                 for (backend, guide), planner in planners.items():
                     key = (backend, guide, setting, sampler, steps)
-                    guide_name = planner.guide_backend
+                    guide_name = backends(planner)["guide"]
                     tag = (f"{task_id} {method} {sampler}:{steps} {backend}"
                            + (f" guide {guide_name}" if len(guide_backends) > 1 else "")
                            + (" (paper horizons)" if setting == "paper" else ""))
@@ -310,30 +311,33 @@ def measure_sweep_scaling(data_root, workers: int, *, tries: int = 3, seeds: int
             "speedup": times[1] / times[workers], "goal_speedup": 1.8}
 
 
+CONTROL_COLUMNS = [("task", "<15"), ("method", "<15"), ("plan/exec", "<10"), ("sampler:K", "<14"),
+                   ("denoiser/guide", "<15"), ("plan ms", ">7"), ("control Hz", ">10"), ("paper Hz", ">8"),
+                   ("x paper", ">7"), ("episodes (Hz)", "")]
+
+
 def format_table(control: list[dict]) -> str:
-    lines = ["task            method          plan/exec  sampler:K      denoiser/guide  plan ms  control Hz  paper Hz  "
-             "x paper  episodes (Hz)"]
+    rows = []
     for r in control:
         if "error" in r:
-            lines.append(f"{r['task']:<15} {r['method']:<15} {r['sampler']}:{r['steps']:<8} error: {r['error']}")
+            rows.append([r["task"], r["method"], "", f"{r['sampler']}:{r['steps']}", f"error: {r['error']}"])
             continue
         horizons = f"{r['plan_horizon']}/{r['replan_every']}" + ("*" if r.get("horizon_setting") == "paper" else "")
         backends = r.get("backend", "inductor" if r.get("compiled") else "eager") + (
             f"/{r['guide_backend']}" if r.get("guide_backend") else "")
-        lines.append(f"{r['task']:<15} {r['method']:<15} {horizons:<10} {r['sampler'] + ':' + str(r['steps']):<14} "
-                     f"{backends:<15} {r['plan_ms']:7.1f}  "
-                     f"{r['control_hz']:10.1f}  "
-                     f"{r['paper_hz'] or float('nan'):8.2f}  {r['ratio_vs_paper'] or float('nan'):7.1f}"
-                     + (f"  {r['repeats']}: {r['control_hz_min']:.1f}-{r['control_hz_max']:.1f}"
-                        if r.get("repeats", 1) > 1 else ""))
-    if any(r.get("horizon_setting") == "paper" for r in control):
-        lines.append("* the paper's efficiency-section horizons (door executes 32 per plan, block plans 8)")
-    return "\n".join(lines)
+        spread = f"{r['repeats']}: {r['control_hz_min']:.1f}-{r['control_hz_max']:.1f}" if r.get("repeats", 1) > 1 \
+            else ""
+        rows.append([r["task"], r["method"], horizons, f"{r['sampler']}:{r['steps']}", backends,
+                     f"{r['plan_ms']:.1f}", f"{r['control_hz']:.1f}", f"{r['paper_hz'] or float('nan'):.2f}",
+                     f"{r['ratio_vs_paper'] or float('nan'):.1f}", spread])
+    footer = ["* the paper's efficiency-section horizons (door executes 32 per plan, block plans 8)"] \
+        if any(r.get("horizon_setting") == "paper" for r in control) else []
+    return text_table(CONTROL_COLUMNS, rows, rule=False, footer=footer)
 
 
 def main(argv=None) -> int:
-    from methods.backbone.fast_infer import BACKENDS
-    from methods.guidance.graph import BACKENDS as GUIDE_BACKENDS
+    from methods.accel.denoiser import BACKENDS
+    from methods.accel.guide_graph import BACKENDS as GUIDE_BACKENDS
 
     p = argparse.ArgumentParser(prog="python -m bench.perf.efficiency", description=__doc__.split("\n\n")[0])
     p.add_argument("--json", default=None, help="write the records here")
@@ -341,10 +345,10 @@ def main(argv=None) -> int:
     p.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS))
     p.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS), help="SAMPLER:STEPS")
     p.add_argument("--backends", nargs="+", default=["eager", "jit", "gemm"], choices=list(BACKENDS),
-                   help="denoiser inference backends to time (methods.backbone.fast_infer)")
+                   help="denoiser inference backends to time (methods.accel.denoiser)")
     p.add_argument("--compile", action="store_true", help="also time the torch.compile'd denoiser (= backend inductor)")
     p.add_argument("--guide-backends", nargs="+", default=[None], choices=list(GUIDE_BACKENDS),
-                   help="how DexHandDiff evaluates its guide (methods.guidance.graph; default: "
+                   help="how DexHandDiff evaluates its guide (methods.accel.guide_graph; default: "
                         "graph)")
     p.add_argument("--episode-steps", type=int, default=64)
     p.add_argument("--repeats", type=int, default=1,

@@ -7,26 +7,13 @@ takes; then one guide evaluation as the sampler does it (the composed reward and
 plan, on a random normalised plan) and each term alone (its reward and gradient, through the same unnormalising
 view). Per-step figures times K give the guidance's share of a plan without the sampler's clipping and bookkeeping.
 The composed guide's step is also timed as the captured graph plans use by default (`guide_step_ms_graph`,
-`methods.guidance.graph`); the plan timings use the planner's default guide backend (`guide_backend`).
+`methods.accel.guide_graph`); the plan timings use the planner's default guide backend (`guide_backend`).
 """
 from __future__ import annotations
 
-import statistics
-import time
+from bench.perf.common import median_ms
 
 
-def _median_ms(fn, reps: int, device) -> float:
-    import torch
-
-    fn()  # warm-up
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        ts.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(ts)
 
 
 def _reward_and_grad(reward_fn, x, goal, planner):
@@ -50,6 +37,8 @@ def measure_guide_cost(task_ids, *, steps: int = 20, plan_reps: int = 10, guide_
     from bench.presets import get_preset
     from bench.perf.profile_methods import profile_planning, reset_state
     from bench.tasks import get_task
+    from methods.accel import backends
+    from methods.accel.guide_graph import GraphGuide
 
     preset, dev = get_preset(preset), torch.device(device)
     out = []
@@ -69,17 +58,18 @@ def measure_guide_cost(task_ids, *, steps: int = 20, plan_reps: int = 10, guide_
         goal_t = torch.as_tensor(goal, device=dev)[None]
         composed = planner.composed
         composed.reset()
-        per_step = _median_ms(_reward_and_grad(composed, x, goal_t, planner), guide_reps, dev)
-        terms = {t.name: _median_ms(_reward_and_grad(t.reward, x, goal_t, planner), guide_reps, dev)
+        per_step = median_ms(_reward_and_grad(composed, x, goal_t, planner), guide_reps, dev)
+        terms = {t.name: median_ms(_reward_and_grad(t.reward, x, goal_t, planner), guide_reps, dev)
                  for t in composed.spec.terms}
-        captured = planner._captured_guide(goal_t)  # the scaling factors are measured by now: the graph runs
-        graph_step = (_median_ms(lambda: captured(x, None), guide_reps, dev)
+        # the scaling factors are measured by now: the graph runs
+        captured = GraphGuide(name="guide_cost")(planner.make_guidance(goal_t)).value_and_grad
+        graph_step = (median_ms(lambda: captured(x, None), guide_reps, dev)
                       if captured(x, None) is not None else None)
-        rec = {"task": task_id, "plan_horizon": h, "steps": steps, "backend": planner.diffusion.inference_backend,
+        rec = {"task": task_id, "plan_horizon": h, "steps": steps, "backend": backends(planner)["denoiser"],
                "threads": torch.get_num_threads(), "guided_plan_ms": guided,
                "unguided_plan_ms": unguided, "guide_share": 1.0 - unguided / guided,
                "guide_step_ms": per_step, "guide_steps_ms": per_step * steps, "term_step_ms": terms,
-               "guide_backend": planner.guide_backend, "guide_step_ms_graph": graph_step}
+               "guide_backend": backends(planner)["guide"], "guide_step_ms_graph": graph_step}
         share = 100 * rec["guide_share"]
         log(f"{task_id}: guided plan {guided:.1f} ms, unguided {unguided:.1f} ms (guidance {share:.0f} %); "
             f"one guide step {per_step:.2f} ms eager ("

@@ -53,9 +53,10 @@ import sys
 import time
 from pathlib import Path
 
-from bench.perf.peers_lerobot import DEFAULT_LEROBOT_VENV, LerobotSession, _count, _lerobot_stats, _load1, _Timer
+from bench.perf.peers_lerobot import DEFAULT_LEROBOT_VENV, LerobotSession, _count, _lerobot_stats, _Timer
 from bench.perf.peers_lerobot import lerobot_row  # noqa: F401  (the lerobot rows alone; tests use it)
-from methods.provenance import REPO
+from bench.perf.common import fmt, text_table
+from methods.provenance import REPO, load1
 
 DEFAULT_TASK = "door_open90"
 TARGET_RATIO = 0.5  # the issue: our plan at most half of each peer's
@@ -170,6 +171,7 @@ def _ours_rows(problem, task, data, obs, goal, *, horizon, steps, batch, model, 
     import torch
 
     from methods import registry
+    from methods.accel import accelerate, backends
 
     rows = []
     variants = [
@@ -197,7 +199,7 @@ def _ours_rows(problem, task, data, obs, goal, *, horizon, steps, batch, model, 
         planner.fit_normalizers(data)
         planner.to(device).eval()
         backend = rid[rid.index("[") + 1:-1] if rid.endswith("]") else None
-        planner.diffusion.set_inference_backend(backend)
+        accelerate(planner, denoiser=backend)
         denoiser = planner.diffusion.model
         counter = [0]
 
@@ -222,7 +224,7 @@ def _ours_rows(problem, task, data, obs, goal, *, horizon, steps, batch, model, 
             "config": {"method": mid, **{k: (list(v) if isinstance(v, tuple) else v) for k, v in dict(model).items()},
                        "n_diffusion_steps": steps, **extra, "sampler": "ddpm", "plan_steps": steps,
                        "plan_horizon": horizon, "task": task.id,
-                       "denoiser_backend": planner.diffusion.inference_backend,
+                       "denoiser_backend": backends(planner)["denoiser"],
                        "guidance_scale": float(problem.guidance_scale if getattr(cfg, "guidance_scale", None) is None
                                                else cfg.guidance_scale)},
             "notes": [desc, "planner.plan(obs, goal, history=obs[:, None], sampler='ddpm', steps=K, horizon=H) as "
@@ -363,7 +365,7 @@ def measure_peers(horizon: int = 8, transition_dim: int = 67, steps: int = 20, b
     model = dict(OURS_MODEL if ours_model is None else ours_model)
     model.pop("n_diffusion_steps", None)
 
-    load_start = _load1()
+    load_start = load1()
     # the lerobot child first: its imports and model builds take seconds and should not overlap our timings
     lerobot = LerobotSession(None if lerobot_venv is None else Path(lerobot_venv), obs=obs, goal=goal,
                              stats=_lerobot_stats(data, goal), horizon=horizon, steps=steps, batch=batch,
@@ -384,7 +386,7 @@ def measure_peers(horizon: int = 8, transition_dim: int = 67, steps: int = 20, b
             shapes[r["id"]] = [int(s) for s in out.shape]
         for name in lerobot.names:
             lerobot.plan(name)
-    load_end = _load1()
+    load_end = load1()
     vers = _versions()
     records = []
     for r in rows:
@@ -411,14 +413,12 @@ def measure_peers(horizon: int = 8, transition_dim: int = 67, steps: int = 20, b
 # ---------------------------------------------------------------------------------------------------------------
 # output
 # ---------------------------------------------------------------------------------------------------------------
-def _fmt(v, spec: str) -> str:
-    return "-" if v is None else format(v, spec)
+PEER_COLUMNS = [("row", "<44"), ("trans", ">5"), ("params", ">10"), ("ms median", ">10"), ("IQR", ">7"),
+                ("cpu/wall", ">8"), ("ours/peer", ">9")]
 
 
 def format_table(records: list[dict]) -> str:
-    head = (f"{'row':<44} {'trans':>5} {'params':>10} {'ms median':>10} {'IQR':>7} {'cpu/wall':>8} "
-            f"{'ours/peer':>9}  note")
-    lines = [head, "-" * len(head)]
+    rows = []
     for r in records:
         p = r.get("params") or {}
         note = ""
@@ -426,11 +426,10 @@ def format_table(records: list[dict]) -> str:
             note = f"{r['status']}: {r.get('why', '')[:70]}"
         elif r["peer"] != "ours" and r.get("ratio_ours_over_peer") is not None:
             note = f"vs {r['ratio_ours_id']} (target <= {TARGET_RATIO}: {'met' if r['meets_target'] else 'NOT met'})"
-        lines.append(f"{r['id']:<44} {_fmt(r.get('transition_dim'), 'd'):>5} {_fmt(p.get('total'), ',d'):>10} "
-                     f"{_fmt(r.get('plan_ms_median'), '.1f'):>10} {_fmt(r.get('plan_ms_iqr'), '.1f'):>7} "
-                     f"{_fmt(r.get('cpu_per_wall'), '.2f'):>8} {_fmt(r.get('ratio_ours_over_peer'), '.3f'):>9}  "
-                     f"{note}".rstrip())
-    return "\n".join(lines)
+        rows.append([r["id"], fmt(r.get("transition_dim"), "d"), fmt(p.get("total"), ",d"),
+                     fmt(r.get("plan_ms_median"), ".1f"), fmt(r.get("plan_ms_iqr"), ".1f"),
+                     fmt(r.get("cpu_per_wall"), ".2f"), fmt(r.get("ratio_ours_over_peer"), ".3f"), note])
+    return text_table(PEER_COLUMNS, rows)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -457,7 +456,7 @@ def main(argv: list[str] | None = None) -> int:
     from bench.perf.profile_methods import git_info, other_processes
 
     t0 = time.perf_counter()
-    load_before, procs_before = _load1(), other_processes()
+    load_before, procs_before = load1(), other_processes()
     comps: list[dict] = []
     records = measure_peers(a.horizon, a.transition_dim, a.steps, a.batch, a.repeats, a.threads, a.device,
                             warmup=a.warmup, task=a.task, seed=a.seed,
@@ -474,7 +473,7 @@ def main(argv: list[str] | None = None) -> int:
         "settings": {"horizon": a.horizon, "transition_dim": a.transition_dim, "steps": a.steps, "batch": a.batch,
                      "repeats": a.repeats, "warmup": a.warmup, "threads": a.threads, "task": a.task,
                      "seed": a.seed, "target_ratio": TARGET_RATIO},
-        "load": {"loadavg_1min_before": load_before, "loadavg_1min_after": _load1(),
+        "load": {"loadavg_1min_before": load_before, "loadavg_1min_after": load1(),
                  "busy_processes_before": procs_before, "busy_processes_after": other_processes()},
         "comparisons": comps, "records": records, "table": table.splitlines(),
         "notes": [
@@ -492,7 +491,7 @@ def main(argv: list[str] | None = None) -> int:
     tmp.write_text(json.dumps(record, indent=1, allow_nan=False, default=str))
     os.replace(tmp, out)
     print(table)
-    print(f"load avg 1 min before {_fmt(load_before, '.2f')}, after {_fmt(record['load']['loadavg_1min_after'], '.2f')}"
+    print(f"load avg 1 min before {fmt(load_before, '.2f')}, after {fmt(record['load']['loadavg_1min_after'], '.2f')}"
           f"; {record['wall_s']:.0f} s; json: {out}")
     return 0
 

@@ -13,11 +13,13 @@ import io
 import json
 import os
 import platform
-import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from bench.perf.common import median_iqr
+from methods.provenance import load1
 
 DEFAULT_LEROBOT_VENV = Path(os.environ.get("DEXBENCH_LEROBOT_VENV",
                                            Path.home() / ".cache" / "dexbench" / "lerobot-venv"))
@@ -39,20 +41,6 @@ LEROBOT_INSTALL_NOTES = (
 # ---------------------------------------------------------------------------------------------------------------
 # timing helpers (shared with bench.perf.peers)
 # ---------------------------------------------------------------------------------------------------------------
-def _median_iqr(xs: list[float]) -> tuple[float | None, float | None]:
-    if not xs:
-        return None, None
-    if len(xs) < 2:
-        return float(xs[0]), 0.0
-    q = statistics.quantiles(xs, n=4, method="inclusive")
-    return float(statistics.median(xs)), float(q[2] - q[0])
-
-
-def _load1() -> float | None:
-    try:
-        return os.getloadavg()[0]
-    except OSError:
-        return None
 
 
 def _count(module) -> int:
@@ -80,7 +68,7 @@ class _Timer:
         return out
 
     def summary(self) -> dict:
-        med, iqr = _median_iqr(self.ms)
+        med, iqr = median_iqr(self.ms)
         return {"plan_ms_median": med, "plan_ms_iqr": iqr, "plan_ms_min": min(self.ms) if self.ms else None,
                 "plan_ms_all": [round(x, 3) for x in self.ms], "repeats": len(self.ms),
                 "cpu_per_wall": (self.cpu / self.wall) if self.wall > 0 else None}
@@ -253,7 +241,7 @@ class LerobotSession:
         env.update(OMP_NUM_THREADS=str(self.spec["threads"]), MKL_NUM_THREADS=str(self.spec["threads"]),
                    HF_HUB_OFFLINE="1", WANDB_MODE="disabled", TQDM_DISABLE="1")
         self._err = tempfile.TemporaryFile(mode="w+")
-        self._load0 = _load1()
+        self._load0 = load1()
         self.proc = subprocess.Popen([str(py), str(Path(__file__).resolve()), "--lerobot-child"],
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._err, text=True,
                                      env=env, cwd=str(self.venv), bufsize=1)
@@ -335,7 +323,7 @@ class LerobotSession:
                         "transition_dim": self.spec["action_dim"], "params": rec.pop("params"),
                         "config": rec.pop("config"), "versions": self.ready.get("versions"),
                         "torch_threads": self.ready.get("torch_threads"), **rec,
-                        "loadavg_1min_start": self._load0, "loadavg_1min_end": _load1(), "notes": notes})
+                        "loadavg_1min_start": self._load0, "loadavg_1min_end": load1(), "notes": notes})
         return out
 
 

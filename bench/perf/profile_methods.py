@@ -30,13 +30,13 @@ import datetime as _dt
 import json
 import os
 import platform
-import statistics
 import subprocess
 import sys
 import time
 import traceback
 from pathlib import Path
 
+from bench.perf.common import fmt, median, text_table
 from methods.provenance import REPO, load1
 
 DEFAULT_DOOR_TASK = "door_open30"
@@ -105,10 +105,6 @@ def git_info() -> dict:
                 "dirty": bool(_git("status", "--porcelain", "--untracked-files=no"))}
     except (OSError, subprocess.SubprocessError):
         return {"commit": "unknown", "dirty": None}
-
-
-def _median(xs: list[float]) -> float | None:
-    return float(statistics.median(xs)) if xs else None
 
 
 def _method_ids() -> list[str]:
@@ -193,7 +189,7 @@ def profile_training(planner, data, batch_size: int, lr: float, warmup: int, ste
         if i >= warmup:
             times.append(dt)
             losses.append(value)
-    med = _median(times)
+    med = median(times)
     return {"batch_size": batch_size, "windows": len(train_data), "data_prep_s": prep_s, "warmup_steps": warmup,
             "timed_steps": steps, "step_s_all": times, "step_s_median": med,
             "step_s_min": min(times) if times else None,
@@ -225,7 +221,7 @@ def profile_planning(planner, obs, goal, horizon: int, sampler: str, steps: int,
         if i >= warmup:
             times.append(dt)
         shape = list(plan.actions.shape)
-    med = _median(times)
+    med = median(times)
     return {"sampler": sampler, "steps": steps, "horizon": horizon, "batch": 1, "warmup": warmup, "reps": reps,
             "plan_ms_all": times, "plan_ms_median": med,
             "plan_ms_min": min(times) if times else None, "plan_hz": (1000.0 / med) if med else None,
@@ -245,6 +241,7 @@ def profile_cell(method_id: str, task_id: str, preset, a, device) -> dict:
     from bench.problem import planning_problem
     from bench.tasks import get_task
     from methods import registry
+    from methods.accel import accelerate
     from methods.checkpoint import to_jsonable
 
     entry: dict = {"method": method_id, "task": task_id, "weights": "untrained (random init; timing only)",
@@ -257,7 +254,7 @@ def profile_cell(method_id: str, task_id: str, preset, a, device) -> dict:
         entry["problem"] = {"obs_dim": problem.obs_dim, "action_dim": problem.action_dim,
                             "goal_dim": problem.goal_dim, "cond_dim": problem.cond_dim}
         torch.manual_seed(preset.train.seed)
-        planner = registry.build_planner(method_id, problem, **dict(preset.planner))
+        planner = accelerate(registry.build_planner(method_id, problem, **dict(preset.planner)))
         entry["planner_config"] = to_jsonable(planner.config)
         diff = getattr(planner, "diffusion", None)
         denoiser = getattr(diff, "model", None)
@@ -304,35 +301,28 @@ def profile_cell(method_id: str, task_id: str, preset, a, device) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-def _fmt(v, spec: str) -> str:
-    return "-" if v is None else format(v, spec)
+PROFILE_COLUMNS = [("method", "<18"), ("task", "<14"), ("params", ">9"), ("denoiser", ">9"), ("train it/s", ">10"),
+                   ("H", ">3"), ("ddpm20 ms", ">10"), ("plan Hz", ">8"), ("ctl Hz(8)", ">9"), ("dpm10 ms", ">9"),
+                   ("ctl Hz(8)", ">9"), ("cpu/wall", ">8")]
 
 
 def format_table(results: list[dict]) -> str:
-    head = (f"{'method':<18} {'task':<14} {'params':>9} {'denoiser':>9} {'train it/s':>10} "
-            f"{'H':>3} {'ddpm20 ms':>10} {'plan Hz':>8} {'ctl Hz(8)':>9} {'dpm10 ms':>9} {'ctl Hz(8)':>9} {'cpu/wall':>8}  note")
-    lines = [head, "-" * len(head)]
+    rows = []
     for r in results:
-        p = r.get("params", {})
-        tr = r.get("train", {})
-        plans = r.get("plan", {})
+        p, tr, plans = r.get("params", {}), r.get("train", {}), r.get("plan", {})
         dd = next((v for k, v in plans.items() if k.startswith("ddpm")), {})
         dpm = next((v for k, v in plans.items() if k.startswith("dpmsolver")), {})
-        note = ""
-        if r.get("error"):
-            note = f"ERROR {r['error']['phase']}: {r['error']['type']}: {r['error']['message'][:60]}"
-        lines.append(
-            f"{r['method']:<18} {r['task']:<14} {_fmt(p.get('total'), ',d'):>9} {_fmt(p.get('denoiser'), ',d'):>9} "
-            f"{_fmt(tr.get('steps_per_s'), '.3f'):>10} {_fmt(r.get('plan_horizon'), 'd'):>3} "
-            f"{_fmt(dd.get('plan_ms_median'), '.1f'):>10} {_fmt(dd.get('plan_hz'), '.2f'):>8} "
-            f"{_fmt(dd.get(f'control_hz_{EXEC_ACTIONS}'), '.1f'):>9} "
-            f"{_fmt(dpm.get('plan_ms_median'), '.1f'):>9} {_fmt(dpm.get(f'control_hz_{EXEC_ACTIONS}'), '.1f'):>9}"
-            f" {_fmt(r.get('cpu_per_wall'), '.2f'):>8}"
-            f"  {note}".rstrip())
-    lines.append(f"(untrained weights; train it/s = loss + backward + Adam at the batch size above; plan at batch 1; "
-                 f"ctl Hz(8) = {EXEC_ACTIONS} * 1000 / plan_ms, env stepping excluded; "
-                 f"cpu/wall ~ threads when the cores were not shared)")
-    return "\n".join(lines)
+        err = r.get("error")
+        note = f"ERROR {err['phase']}: {err['type']}: {err['message'][:60]}" if err else ""
+        rows.append([r["method"], r["task"], fmt(p.get("total"), ",d"), fmt(p.get("denoiser"), ",d"),
+                     fmt(tr.get("steps_per_s"), ".3f"), fmt(r.get("plan_horizon"), "d"),
+                     fmt(dd.get("plan_ms_median"), ".1f"), fmt(dd.get("plan_hz"), ".2f"),
+                     fmt(dd.get(f"control_hz_{EXEC_ACTIONS}"), ".1f"), fmt(dpm.get("plan_ms_median"), ".1f"),
+                     fmt(dpm.get(f"control_hz_{EXEC_ACTIONS}"), ".1f"), fmt(r.get("cpu_per_wall"), ".2f"), note])
+    return text_table(PROFILE_COLUMNS, rows, footer=[
+        f"(untrained weights; train it/s = loss + backward + Adam at the batch size above; plan at batch 1; "
+        f"ctl Hz(8) = {EXEC_ACTIONS} * 1000 / plan_ms, env stepping excluded; "
+        f"cpu/wall ~ threads when the cores were not shared)"])
 
 
 def _record(a, argv_list, preset, device, load_before, procs_before, results, t0, *, cells: int,
@@ -438,7 +428,7 @@ def main(argv: list[str] | None = None) -> int:
         write(False)
     record = write(True)
     print(format_table(results))
-    print(f"load avg 1 min: before {_fmt(load_before, '.2f')}, after {_fmt(record['load']['loadavg_1min_after'], '.2f')}"
+    print(f"load avg 1 min: before {fmt(load_before, '.2f')}, after {fmt(record['load']['loadavg_1min_after'], '.2f')}"
           f"; torch threads {torch.get_num_threads()}; {record['wall_s']:.0f} s; json: {out}")
     return 1 if any(r.get("error") for r in results) else 0
 
@@ -450,13 +440,14 @@ def build_timing_planner(method: str, task, preset, device: str, **overrides):
 
     from bench.problem import planning_problem
     from methods import registry
+    from methods.accel import accelerate
 
     problem = planning_problem(task)
     torch.manual_seed(preset.train.seed)
     planner = registry.build_planner(method, problem, **{**dict(preset.planner), **overrides})
     obs, _ = reset_state(task)
     planner.fit_normalizers(synthetic_episodes(task, problem, obs, 4, 40, 0))
-    return planner.to(device).eval()
+    return accelerate(planner.to(device).eval())  # the harness's default speed layer
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """The training speed option ``unet_layout="time_major"``, layer by layer: every convolution of the paper-size
 U-Net at the training batch, forward + backward, natively (on the channels-last view of time-major memory) and as
-``methods.backbone.time_major``'s per-position products (a 1x1 convolution: one linear layer), alternating; and
+``methods.accel.time_major``'s per-position products (a 1x1 convolution: one linear layer), alternating; and
 Mish, native against the one-exponential version. ``uses_product`` (``MAX_PRODUCT_LENGTH``,
 ``MIN_PRODUCT_WEIGHT``) was set from these numbers.
 
@@ -39,7 +39,7 @@ def measure_layers(net, horizon: int, batch: int, rounds: int) -> list[dict]:
     import torch
     from torch import nn
 
-    from methods.backbone import time_major as tm
+    from methods.accel import time_major as tm
 
     seen: dict[tuple, dict] = {}
     for name, layer, shape in conv_calls(net, horizon, 2):
@@ -77,7 +77,7 @@ def measure_mish(batch: int, rounds: int) -> dict:
     import torch
     import torch.nn.functional as F
 
-    from methods.backbone import time_major as tm
+    from methods.accel import time_major as tm
 
     x = torch.randn(batch, 4, 256, requires_grad=True)  # one deep-level activation of the paper's U-Net
     g = torch.randn(batch, 4, 256)
@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     a = _parser().parse_args(argv_list)
     import torch
 
-    from methods.backbone import time_major as tm
+    from methods.accel import time_major as tm
 
     torch.set_num_threads(a.threads)
     load_before, t0 = load1(), time.perf_counter()

@@ -1,5 +1,5 @@
 """Training throughput of the paper-size planners: the plain eager step against each speed option of
-``methods.training.TrainConfig`` (``methods.fast_train``) and the best combination, with a loss-equality check.
+``methods.training.TrainConfig`` (``methods.accel.train``) and the best combination, with a loss-equality check.
 
     python -m bench.perf.train_speed --json results/benchmarks/train_speed_cpu.json [--methods M ...] [--steps N]
         [--threads N] [--device cpu|cuda] [--variants V ...] [--warmup N] [--chunk N] [--profile]
@@ -54,11 +54,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bench.perf.common import fmt, text_table
 from methods.provenance import cpu_name, load1
 
 DEFAULT_METHODS = ("dexhanddiff", "diffuser", "decision_diffuser", "diffusion_policy")
 DEFAULT_TASK = "door_open90"
-# name -> TrainConfig speed options (methods.fast_train); "best" is derived from the measured ones
+# name -> TrainConfig speed options (methods.accel.train); "best" is derived from the measured ones
 VARIANTS: dict[str, dict[str, Any]] = {
     "eager": {},
     "adam_foreach": {"adam_impl": "foreach"},
@@ -177,7 +178,7 @@ class _Runner:
     def __init__(self, name: str, options: dict, template, train_data, base_config, device):
         import torch
 
-        from methods import fast_train
+        from methods.accel import train as fast_train
         from methods.backbone.ema import EMA
         from methods.training import BatchSampler, LogAccumulator, TrainStep
 
@@ -448,25 +449,19 @@ def measure(methods=DEFAULT_METHODS, steps: int = 10, threads: int = 1, device: 
 
 
 
-def _fmt(v, spec: str) -> str:
-    return "-" if v is None else format(v, spec)
+TRAIN_COLUMNS = [("method", "<18"), ("variant", "<22"), ("ph", ">2"), ("steps/s", ">8"), ("speedup", ">7"),
+                 ("paired", ">6"), ("cpu x", ">6"), ("cpu/wall", ">8"), ("loss max rel", ">12"), ("param rel", ">9"),
+                 ("eff.", ">7"), ("compile s", ">9")]
 
 
 def format_table(records: list[dict]) -> str:
-    head = (f"{'method':<18} {'variant':<22} {'ph':>2} {'steps/s':>8} {'speedup':>7} {'paired':>6} {'cpu x':>6} "
-            f"{'cpu/wall':>8} {'loss max rel':>12} {'param rel':>9} {'eff.':>7} {'compile s':>9}")
-    lines = [head, "-" * len(head)]
-    for r in records:
-        if r["variant"].startswith("profile"):
-            continue
-        lines.append(
-            f"{r['method']:<18} {r['variant']:<22} {r.get('phase', 1):>2} {_fmt(r.get('steps_per_s'), '.3f'):>8} "
-            f"{_fmt(r.get('speedup_vs_eager'), '.3f'):>7} {_fmt(r.get('speedup_paired'), '.3f'):>6} "
-            f"{_fmt(r.get('speedup_cpu_time'), '.3f'):>6} {_fmt(r.get('cpu_per_wall'), '.2f'):>8} "
-            f"{_fmt(r.get('loss_max_rel_diff'), '.2e'):>12} {_fmt(r.get('param_rel_diff'), '.1e'):>9} "
-            f"{_fmt(r.get('param_rel_diff_effective'), '.1e'):>7} "
-            f"{_fmt(r.get('compile_s'), '.1f'):>9}" + (f"  {r['note']}" if r.get("note") else ""))
-    return "\n".join(lines)
+    rows = [[r["method"], r["variant"], str(r.get("phase", 1)), fmt(r.get("steps_per_s"), ".3f"),
+             fmt(r.get("speedup_vs_eager"), ".3f"), fmt(r.get("speedup_paired"), ".3f"),
+             fmt(r.get("speedup_cpu_time"), ".3f"), fmt(r.get("cpu_per_wall"), ".2f"),
+             fmt(r.get("loss_max_rel_diff"), ".2e"), fmt(r.get("param_rel_diff"), ".1e"),
+             fmt(r.get("param_rel_diff_effective"), ".1e"), fmt(r.get("compile_s"), ".1f"), r.get("note") or ""]
+            for r in records if not r["variant"].startswith("profile")]
+    return text_table(TRAIN_COLUMNS, rows)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -545,8 +540,8 @@ def main(argv: list[str] | None = None) -> int:
     write(records, True)
     print(format_table(records))
     print(f"torch {torch.__version__}, {a.threads} thread(s), device {a.device}; "
-          f"load avg 1 min before {_fmt(header['load']['loadavg_1min_before'], '.2f')}, after "
-          f"{_fmt(load1(), '.2f')}; {time.perf_counter() - t0:.0f} s; json: {out}")
+          f"load avg 1 min before {fmt(header['load']['loadavg_1min_before'], '.2f')}, after "
+          f"{fmt(load1(), '.2f')}; {time.perf_counter() - t0:.0f} s; json: {out}")
     return 0
 
 

@@ -88,7 +88,7 @@ def denoiser_spec(backend: str | None = None) -> dict:
     """The denoiser backend's part of a cell key: nothing for eager and jit (bitwise the same records, so existing
     keys stay valid), the name for the others (gemm, inductor: float-rounding equal, so their cells are kept apart).
     ``backend`` None: the default (``jit``)."""
-    from methods.backbone.fast_infer import BITWISE_BACKENDS, default_backend
+    from methods.accel.denoiser import BITWISE_BACKENDS, default_backend
 
     name = default_backend() if backend is None else backend
     return {} if name in BITWISE_BACKENDS else {"denoiser": name}

@@ -34,6 +34,7 @@ def _prepare(job: dict, train: bool = True, lazy_data: bool = False):
     backends it plans with (none of them changes the model key)."""
     from bench.evaluation.cell import prepare
     from bench.presets import get_preset
+    from methods.accel import accelerate
 
     preset = get_preset(job["preset"])
     if job.get("unet_layout"):
@@ -41,8 +42,7 @@ def _prepare(job: dict, train: bool = True, lazy_data: bool = False):
     prep = prepare(job["method"], job["task"], preset, data_source=job.get("data_source", "auto"),
                    data_root=job.get("data_root"), ckpt_dir=job.get("ckpt_dir"), device=job.get("device", "cpu"),
                    train=train, lazy_data=lazy_data)
-    prep.planner.set_inference_backend(job.get("denoiser"))
-    prep.planner.set_guide_backend(job.get("guide_backend"))
+    accelerate(prep.planner, denoiser=job.get("denoiser"), guide=job.get("guide_backend"))
     return prep
 
 
@@ -87,6 +87,7 @@ def eval_job(job: dict) -> list[str]:
     from methods.provenance import git_commit, machine, versions
     from bench.sweep.store import FORMAT_VERSION, Store
     from bench.sweep.plan import denoiser_spec, sampling_settings
+    from methods.accel import backends
     from methods.checkpoint import to_jsonable
 
     store = Store(job["store"])
@@ -103,12 +104,12 @@ def eval_job(job: dict) -> list[str]:
         if cell["spec"].get("sampling") != built:
             raise RuntimeError(f"sampling settings mismatch for {job['method']} on {job['task']}: planned "
                                f"{cell['spec'].get('sampling')}, built {built}")
-    denoiser = denoiser_spec(prep.planner.inference_backend)
+    denoiser = denoiser_spec(backends(prep.planner)["denoiser"])
     for cell in todo:  # likewise the denoiser backend, where it changes results (the sweep's --denoiser)
         if cell["spec"].get("denoiser") != denoiser.get("denoiser"):
             raise RuntimeError(f"denoiser backend mismatch for {job['method']} on {job['task']}: planned "
                                f"{cell['spec'].get('denoiser', 'jit')}, built "
-                               f"{prep.planner.inference_backend}")
+                               f"{backends(prep.planner)['denoiser']}")
     train_info = prep.ensure_trained(job.get("device", "cpu"))
     guide = None
     if job.get("guide"):
@@ -137,8 +138,7 @@ def eval_job(job: dict) -> list[str]:
             "summary": out["summary"], "episodes": out["episodes"], "timing": to_jsonable(timing),
             "wall_s": {"setup": setup_s, "cell": time.perf_counter() - t1},
             "concurrent_workers": job.get("workers", 1),
-            "denoiser_backend": prep.planner.inference_backend,
-            "guide_backend": prep.planner.guide_backend,
+            **{f"{k}_backend": v for k, v in backends(prep.planner).items()},
             "git": git_commit(), "machine": machine(job.get("device", "cpu")), "versions": versions(),
         }
         store.put(cell["key"], to_jsonable(record))

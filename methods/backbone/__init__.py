@@ -16,6 +16,7 @@ from methods.backbone.diffusion import (
     make_inpaint,
     make_loss_weights,
 )
+from methods.backbone.hooks import PureReward
 from methods.backbone.ema import EMA
 from methods.backbone.normalizer import Normalizer
 from methods.backbone.unet import TemporalUnet, count_parameters
@@ -30,6 +31,7 @@ __all__ = [
     "Inpaint",
     "LossContext",
     "Normalizer",
+    "PureReward",
     "SampleOutput",
     "TemporalUnet",
     "count_parameters",

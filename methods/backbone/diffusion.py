@@ -34,7 +34,7 @@ and inpainting is applied once to the initial noise, so inpainted entries hold e
 Classifier guidance (``Guidance``): ``fn(x, ctx) -> reward`` of shape ``(batch,)`` (to be *maximised*; an energy is a
 negative reward). Its gradient w.r.t. the trajectory it is given (x0 by default) is taken with autograd (or comes,
 with the reward, from the guide's ``value_and_grad`` where it offers one: a captured graph of the same function,
-``methods.guidance.graph``). Entries that are inpainted or outside ``grad_mask`` are zeroed, the gradient is
+``methods.accel.guide_graph``). Entries that are inpainted or outside ``grad_mask`` are zeroed, the gradient is
 optionally clipped (element-wise by value, then per batch item by L2 norm), optionally multiplied by the step's
 posterior variance (``scale_by_variance``, the ``Sigma`` in ``mu + alpha * Sigma * g`` of the paper's Eq. 5; at the
 last step, where it is zero, the variance of training step 1 is used, like Diffuser's clipped log variance), and
@@ -66,7 +66,6 @@ from diffusers import DDIMScheduler, DDPMScheduler, DPMSolverMultistepScheduler
 from diffusers.utils.torch_utils import randn_tensor
 from torch import nn
 
-from methods.backbone.fast_infer import TracedDenoiser, default_backend, make_backend
 from methods.backbone.hooks import Guidance, GuideContext, Inpaint, InpaintSpec, make_inpaint
 
 __all__ = [
@@ -181,33 +180,22 @@ class GaussianDiffusion(nn.Module):
                 )
         self.register_buffer("loss_weights", loss_weights, persistent=False)
         self.extra_losses: list[ExtraLoss] = list(extra_losses or [])
-        self._fast_model = None  # set by `set_inference_backend`; never part of the state dict
 
-    @property
-    def inference_backend(self) -> str:
-        return self.__dict__.get("_backend_name") or default_backend()
-
-    def set_inference_backend(self, name: str | None) -> None:
-        """How sampling runs the denoiser (``methods.backbone.fast_infer``): ``"jit"`` (default; bitwise equal to
-        eager on the CPU), ``"eager"``, ``"gemm"`` (jit with wide convolutions as time-major matrix products;
-        float-rounding equal), or ``"inductor"`` (torch.compile with freezing; minutes of compilation per
-        input shape, float-tolerance equal). None: the default, ``"jit"``. Used only in
-        eval mode with gradients off; training and checkpoints are untouched."""
-        name = default_backend() if name is None else name
-        fast = make_backend(name, self.model)
-        self.__dict__["_backend_name"] = name
-        self.__dict__["_fast_model"] = fast  # a plain attribute: not a submodule, so not in the state dict
-
-    def compile_for_inference(self, enable: bool = True) -> None:
-        """``set_inference_backend("inductor")`` (`bench.run --compile`); ``False`` restores the default."""
-        self.set_inference_backend("inductor" if enable else None)
+    # ---- the speed layer's slots: `methods.accel` fills them, the core only reads them ----------------------------
+    def set_accelerators(self, denoiser: Callable | None = None,
+                         guide_wrapper: Callable[[Guidance], Guidance] | None = None) -> None:
+        """What sampling runs instead of the plain parts (None: the module itself, and the guide as given):
+        ``denoiser``, called like ``model`` in eval mode with gradients off (it may offer ``fixed_weights()``, a
+        context for one sampling loop); ``guide_wrapper``, applied to each sampling call's ``Guidance``. Plain
+        attributes, so neither enters the state dict. ``methods.accel.accelerate`` is how the harness sets them."""
+        self.__dict__["_fast_denoiser"] = denoiser
+        self.__dict__["_guide_wrapper"] = guide_wrapper
 
     def _denoiser(self):
-        if self.training or torch.is_grad_enabled():
+        fast = self.__dict__.get("_fast_denoiser")
+        if fast is None or self.training or torch.is_grad_enabled():
             return self.model
-        if "_backend_name" not in self.__dict__:
-            self.set_inference_backend(None)
-        return self._fast_model if self._fast_model is not None else self.model
+        return fast
 
     # ------------------------------------------------------------------------------------------------------------
     def _scheduler_kwargs(self) -> dict:
@@ -398,6 +386,9 @@ class GaussianDiffusion(nn.Module):
         shape = (batch_size, horizon, self.transition_dim)
         if guide is not None and not isinstance(guide, Guidance):
             guide = Guidance(fn=guide, scale=guide_scale)
+        wrap = self.__dict__.get("_guide_wrapper")
+        if guide is not None and wrap is not None:
+            guide = wrap(guide)
         if cond is not None:
             cond = cond.to(device, dtype)
         sched = self.make_sampler(sampler, num_inference_steps)
@@ -417,8 +408,8 @@ class GaussianDiffusion(nn.Module):
         if sampler == "ddim":
             step_kwargs["eta"] = eta
 
-        denoiser = self._denoiser()  # a traced backend checks its weights once for the loop, not every step
-        with denoiser.fixed_weights() if isinstance(denoiser, TracedDenoiser) else contextlib.nullcontext():
+        loop = getattr(self._denoiser(), "fixed_weights", None)  # e.g. a traced denoiser checks its weights once
+        with loop() if loop is not None else contextlib.nullcontext():
             for i, t in enumerate(timesteps):
                 t_int = int(t)
                 t_batch = torch.full((batch_size,), t_int, device=device, dtype=torch.long)

@@ -6,7 +6,7 @@ the order of operations is in its module docstring. Both act in normalised traje
 """
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Hashable, Mapping
 from dataclasses import dataclass
 from typing import Union
 
@@ -97,9 +97,33 @@ class GuideContext:
     target: str  # "x0", "x_t" or "mean": what the guide's first argument is
 
 
+@dataclass(frozen=True)
+class PureReward:
+    """A reward stated as a pure function of the plan: ``fn(x, *args) -> (reward (B,), *aux)``. ``args`` are the
+    tensors it reads besides ``x``; ``modules`` are the modules whose weights it reads and ``key`` names everything
+    else it reads (settings), so a speed layer may compile ``fn`` once per input shapes, ``key`` and weights.
+    ``on_aux`` receives the ``aux`` outputs of each evaluation (e.g. per-term rewards kept for the plan's info)."""
+
+    fn: Callable[..., tuple[torch.Tensor, ...]]
+    args: tuple[torch.Tensor, ...] = ()
+    key: Hashable = None
+    modules: tuple = ()  # torch.nn.Module entries (None skipped)
+    on_aux: Callable[[tuple[torch.Tensor, ...]], None] | None = None
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        out = self.fn(x, *self.args)
+        if self.on_aux is not None:
+            self.on_aux(tuple(o.detach() for o in out[1:]))
+        return out[0]
+
+
 @dataclass
 class Guidance:
-    fn: Callable[[torch.Tensor, GuideContext], torch.Tensor]  # reward per batch item, to maximise
+    # reward per batch item, to maximise. None: ``pure``'s reward (which must then exist for every call)
+    fn: Callable[[torch.Tensor, GuideContext], torch.Tensor] | None = None
+    # the same reward as a pure function, where one exists for this call (None where ``fn`` must run, e.g. while a
+    # guide still measures per-episode state): what a speed layer (``methods.accel.guide_graph``) compiles
+    pure: Callable[[torch.Tensor, GuideContext], PureReward | None] | None = None
     scale: float = 1.0
     # "x0": gradient at the predicted x0, added to it; "x_t": at the noisy sample (Diffuser); "mean": at the posterior
     # mean mu of the reverse step, added to it: x_{t-1} ~ N(mu + scale * g, Sigma) (DexHandDiff Eq. 5, with
@@ -113,18 +137,29 @@ class Guidance:
     grad_mask: torch.Tensor | None = None  # bool/0-1, broadcastable to (B, H, D): entries the guide may move
     # per batch item, L2 over the trajectory, of the whole step (after scale and variance): the direction is kept
     max_step_norm: float | None = None
-    # a faster route to ``(reward, d reward.sum() / dx)`` of the same ``fn`` (e.g. a captured graph,
-    # methods.guidance.graph); it returns None where ``fn`` and autograd should be used instead
+    # a faster route to ``(reward, d reward.sum() / dx)`` of the same reward, filled in by a speed layer (a captured
+    # graph of ``pure``, methods.accel.guide_graph); it returns None where autograd should be used instead
     value_and_grad: Callable[[torch.Tensor, GuideContext], tuple[torch.Tensor, torch.Tensor] | None] | None = None
     # (x before, x after) -> x: applied after each step, e.g. moving every entry that encodes a guided quantity
     # with it (DexHandDiff's consistent goal encodings)
     post_step: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None
 
     def __post_init__(self):
+        if self.fn is None and self.pure is None:
+            raise ValueError("a Guidance needs a reward: fn, pure, or both")
         if self.target not in GUIDE_TARGETS:
             raise ValueError(f"guidance target must be one of {', '.join(GUIDE_TARGETS)}, got {self.target!r}")
         if self.max_step_norm is not None and not self.max_step_norm > 0:
             raise ValueError(f"max_step_norm must be positive or None, got {self.max_step_norm}")
+
+    def reward(self, x: torch.Tensor, ctx: GuideContext) -> torch.Tensor:
+        """The reward of ``x``: ``fn`` where given, else ``pure``'s."""
+        if self.fn is not None:
+            return self.fn(x, ctx)
+        pure = self.pure(x, ctx)
+        if pure is None:
+            raise ValueError("this Guidance has no fn and its pure reward is None for this call")
+        return pure(x)
 
     def step(self, x: torch.Tensor, ctx: GuideContext, inp: Inpaint | None,
              variance: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -144,7 +179,7 @@ class Guidance:
             else:
                 with torch.enable_grad():
                     xg = x.detach().requires_grad_(True)
-                    reward = self.fn(xg, ctx)
+                    reward = self.reward(xg, ctx)
                     if reward.ndim == 0:
                         reward = reward.expand(b)
                     if reward.shape != (b,):

@@ -113,7 +113,7 @@ class TemporalUnet(nn.Module):
     tensor of diffusion step indices.
 
     ``layout`` (runtime state, not saved) says which forward runs: ``"channels_first"``, the code below, or
-    ``"time_major"``, the same function computed by ``methods.backbone.time_major`` (faster CPU training), whose
+    ``"time_major"``, the same function computed by ``methods.accel.time_major`` (faster CPU training), whose
     ``enabled`` block replaces this instance's forward and sets ``layout``. This class does not import it.
     """
 

@@ -186,7 +186,7 @@ class TimeMajorConv(nn.Module):
 
 
 class GemmUnet(nn.Module):
-    """A ``TemporalUnet`` run time-major for inference: ``methods.backbone.time_major.forward`` over the same
+    """A ``TemporalUnet`` run time-major for inference: ``methods.accel.time_major.forward`` over the same
     blocks, every convolution a ``TimeMajorConv`` and Mish the native kernel. Same function as the network (to
     float rounding), same call signature; the weights are copied in at construction (the ``gemm`` backend builds
     one per trace, and traces again when the weights change)."""
@@ -211,7 +211,7 @@ class GemmUnet(nn.Module):
 def gemm_rewrite(module: nn.Module) -> nn.Module:
     """What the ``gemm`` backend traces: a ``GemmUnet`` of a ``TemporalUnet``; for any other denoiser,
     ``gemm_copy`` (its convolutions wrapped, channels-first, under the size rule)."""
-    from .unet import TemporalUnet
+    from methods.backbone.unet import TemporalUnet
 
     if type(module) is TemporalUnet:
         try:

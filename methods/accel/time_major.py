@@ -13,8 +13,8 @@ what GroupNorm's channels-last kernel reads; so no layer copies the activations 
 
 Which layers take the product is a fixed rule on shapes (``uses_product``), set from the layer timings of
 ``python -m bench.perf.time_major_layers``, so it is the same on every run. Enabled by the training speed option
-``unet_layout="time_major"`` (``methods.fast_train``): only while the loss runs, only on the training module;
-inference (``methods.backbone.fast_infer``) is untouched.
+``unet_layout="time_major"`` (``methods.accel.train``): only while the loss runs, only on the training module;
+inference (``methods.accel.denoiser``) is untouched.
 """
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .unet import ConvBlock, ResidualTemporalBlock, TemporalUnet
+from methods.backbone.unet import ConvBlock, ResidualTemporalBlock, TemporalUnet
 
 __all__ = ["LAYOUTS", "conv", "conv_plan", "conv_transpose_plan", "enabled", "forward", "mish", "native_conv",
            "uses_product"]
@@ -232,7 +232,7 @@ def _residual_block(block: ResidualTemporalBlock, h: torch.Tensor, emb: torch.Te
 def forward(net: TemporalUnet, x: torch.Tensor, timesteps, cond=None, cond_mask=None, *, conv: Conv = conv,
             act: Act = mish) -> torch.Tensor:
     """``net(x, timesteps, cond, cond_mask)`` computed time-major (see the module docstring). ``conv(layer, h)``
-    and ``act`` may be replaced: the ``gemm`` inference backend (``methods.backbone.gemm_conv.GemmUnet``) walks
+    and ``act`` may be replaced: the ``gemm`` inference backend (``methods.accel.gemm_conv.GemmUnet``) walks
     the same network with its own convolutions and the native Mish."""
     if x.ndim != 3 or x.shape[-1] != net.transition_dim:
         raise ValueError(f"expected x of shape (batch, horizon, {net.transition_dim}), got {tuple(x.shape)}")

@@ -28,15 +28,17 @@ CUDA tensors always take the eager path: the bitwise check is made for the CPU k
 """
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from collections.abc import Callable, Iterable
 
 import torch
 
-from methods.backbone.fast_infer import GraphCache, tensor_meta, tensors_key
+from methods.accel.denoiser import GraphCache, tensor_meta, tensors_key
+from methods.backbone.hooks import Guidance
 
 BACKENDS = ("graph", "eager")
-DEFAULT_BACKEND = "graph"  # unless `Planner.set_guide_backend` (bench.run/sweep --guide-backend) says otherwise
+DEFAULT_BACKEND = "graph"  # unless `methods.accel.accelerate(guide=...)` (bench.run/sweep --guide-backend) says
 
 
 def default_backend() -> str:
@@ -141,5 +143,38 @@ class GuideGraphs:
         return self._graphs.add(key, graph)
 
 
+class GraphGuide:
+    """The ``"graph"`` backend as a ``GaussianDiffusion`` guide wrapper: each sampling call's ``Guidance`` with a
+    ``pure`` reward gets a ``value_and_grad`` running that reward's captured graph (None, hence autograd, where
+    ``pure`` gives None or the capture fails). A copy of it (a copied planner) starts with no graphs.
+
+    The weights' key is read once per sampling call: a plan changes no weight, and reading every tensor's version
+    on each guide step costs more than it is worth."""
+
+    def __init__(self, name: str = "guide"):
+        self.graphs = GuideGraphs(name=name)
+
+    def __call__(self, guidance: Guidance) -> Guidance:
+        if guidance.pure is None or guidance.value_and_grad is not None:
+            return guidance
+        graphs, weights = self.graphs, {}
+
+        def value_and_grad(x: torch.Tensor, ctx):
+            reward = guidance.pure(x, ctx)
+            if reward is None:
+                return None
+            ids = tuple(id(m) for m in reward.modules)
+            if ids not in weights:
+                weights[ids] = tensors_key(module_tensors(reward.modules))
+            out = graphs(reward.fn, x, reward.args, (reward.key, weights[ids]))
+            if out is None:
+                return None
+            if reward.on_aux is not None:
+                reward.on_aux(tuple(out[1:-1]))
+            return out[0], out[-1]
+
+        return dataclasses.replace(guidance, value_and_grad=value_and_grad)
+
+
 __all__ = ["BACKENDS", "DEFAULT_BACKEND", "GuideGraphs", "capture", "check_backend", "default_backend",
-           "eager_value_and_grad", "module_tensors", "tensors_key"]
+           "eager_value_and_grad", "GraphGuide", "module_tensors", "tensors_key"]

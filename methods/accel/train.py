@@ -17,7 +17,7 @@ is trained (beyond float round-off). Measured by ``python -m bench.perf.train_sp
 * ``compile_mode`` (default None): ``torch.compile``'s ``mode`` (``"reduce-overhead"`` = CUDA graphs,
   ``"max-autotune"``, ...); None: the default mode.
 * ``unet_layout`` (default ``"channels_first"``): ``"time_major"`` runs every ``TemporalUnet`` of the module
-  through ``methods.backbone.time_major`` while the loss is computed: the same parameters and function, with the
+  through ``methods.accel.time_major`` while the loss is computed: the same parameters and function, with the
   deep, short convolutions as matrix products and a one-exponential Mish. On a 2-core AMD EPYC at batch 256 a
   paper-size step runs 1.45-1.9x faster (DexHandDiff least: its dynamics MLP is unchanged); losses equal eager's to
   float round-off (not bit for bit). Meant for CPUs (on CUDA it launches many small kernels instead of one
@@ -50,7 +50,7 @@ from typing import Any
 
 import torch
 
-from methods.backbone import time_major
+from methods.accel import time_major
 
 __all__ = [
     "ADAM_IMPLS",

@@ -13,7 +13,7 @@ through ~100 Python module calls, and at horizon 8 the Python side costs about a
   `TracedDenoiser.fixed_weights`, else on every call). A module that cannot be traced falls back to eager with one
   warning.
 * ``"gemm"``     -- the ``"jit"`` graph of the U-Net run time-major, every convolution one matrix product of its
-  input windows and its pre-transposed weight (`methods.backbone.gemm_conv.GemmUnet`: the product MKL does fast on
+  input windows and its pre-transposed weight (`methods.accel.gemm_conv.GemmUnet`: the product MKL does fast on
   these CPUs, taps that only read zero padding left out, no activation transposed); other denoisers get their
   wide, short convolutions rewritten alone. A different summation order, so plans match eager to float rounding
   (~1e-6), not bit for bit: a named option, not the default.
@@ -21,7 +21,7 @@ through ~100 Python module calls, and at horizon 8 the Python side costs about a
   float-tolerance equal, not bitwise).
 
 Only eval mode with gradients off uses a backend other than eager (training and x_t-targeted guidance need the
-graph); nothing here enters the state dict.
+graph); nothing here enters the state dict. `methods.accel.accelerate` installs one on a planner's diffusion.
 """
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ from torch import nn
 
 BACKENDS = ("eager", "jit", "gemm", "inductor")
 BITWISE_BACKENDS = ("eager", "jit")  # the backends whose plans are bitwise the eager module's
-DEFAULT_BACKEND = "jit"  # what a planner plans with unless `set_inference_backend` (bench.run/sweep --denoiser) says
+DEFAULT_BACKEND = "jit"  # what `methods.accel.accelerate` installs unless told otherwise (bench.run/sweep --denoiser)
 
 
 def default_backend() -> str:
@@ -171,7 +171,7 @@ def make_backend(name: str, model: nn.Module):
     if name == "jit":
         return TracedDenoiser(model)
     if name == "gemm":
-        from methods.backbone.gemm_conv import gemm_rewrite
+        from methods.accel.gemm_conv import gemm_rewrite
 
         return TracedDenoiser(model, rewrite=gemm_rewrite, name="gemm")
     return torch.compile(model, dynamic=False, options={"freezing": True})
