@@ -116,3 +116,9 @@ def test_no_import_cycles():
         if n not in index:
             visit(n)
     assert not cycles, cycles
+
+
+def test_results_hold_records_not_scripts():
+    """Scripts that made a record live beside the code (``bench/``, ``scripts/``), runnable from the repo root."""
+    scripts = sorted(str(p.relative_to(REPO)) for ext in ("*.py", "*.sh") for p in (REPO / "results").rglob(ext))
+    assert not scripts, scripts

@@ -9,7 +9,7 @@ NAME=FIELD=VALUE[;FIELD=VALUE...]. Per setting and goal it records the plan's me
 entries, with the share of entries whose step hit the per-entry cap.
 
 Usage (from the repository root):
-  .venv/bin/python results/cpu/guidance_check/plan_diag.py [--train-steps N] [NAME=SETTINGS ...] \
+  .venv/bin/python -m bench.plan_diag [--train-steps N] [NAME=SETTINGS ...] \
       > results/cpu/guidance_check/plan_diag.json
 `--train-steps N`: the same model trained to N steps (bench.run --train-steps), for the training-budget question.
 """
@@ -19,15 +19,14 @@ import dataclasses
 import json
 import math
 import sys
-from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
-from bench.evaluation.cell import prepare  # noqa: E402
-from bench.run import git_commit, parse_overrides  # noqa: E402
-from bench.tasks.door import OBS_HINGE  # noqa: E402
+from bench.evaluation.cell import prepare
+from bench.run import git_commit, parse_overrides
+from bench.tasks.door import OBS_HINGE
+from methods.accel import accelerate
 
 DEFAULT = ["default=", "none=guide=none", "norm05=guide_max_step=null;guide_max_norm=0.5",
            "mean_norm05=guide_target=mean;guide_max_step=null;guide_max_norm=0.5",
@@ -51,7 +50,9 @@ def main(specs):
         specs = specs[2:] or DEFAULT
     prep = prepare("dexhanddiff", "door_open@40", preset, data_source="dapg", train=False)
     prep.ensure_trained()
-    pl = prep.planner.eval()
+    # the recording below wraps the eager guide, so every guidance call must run it (the default graph backend would
+    # take over once an episode's scaling factors are measured)
+    pl = accelerate(prep.planner.eval(), guide="eager")
     s0 = start_states(prep.data)
     base_cfg, a_dim = pl.config, pl.action_dim
     hinge_entry = a_dim + OBS_HINGE

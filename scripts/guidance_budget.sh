@@ -3,9 +3,9 @@
 # seeds): the cpu-preset DexHandDiff model evaluated at each step count in STEPS, trained on from one to the next
 # (bench.run --train-steps resumes the same model; each finished run's last checkpoint is kept), plus the sim-free
 # plan diagnostics (does a plan's end follow the goal?) at each step count.
-# Usage: results/cpu/budget/run.sh            (STEPS="3000 4500 6000" by default; THREADS=2)
+# Usage: scripts/guidance_budget.sh            (STEPS="3000 4500 6000" by default; THREADS=2)
 # Needs the 5000-episode DAPG door set: `make data-door-full`. Resumable: finished records are skipped.
-cd "$(dirname "$0")/../../.."
+cd "$(dirname "$0")/.."
 OUT=${OUT:-results/cpu/budget}
 STEPS=${STEPS:-3000 4500 6000}
 THREADS=${THREADS:-2}
@@ -18,7 +18,7 @@ for n in $STEPS; do
       --train-steps "$n" --json > "$f.json" 2> "$f.log" || { echo "$f failed: see $f.log"; rm -f "$f.json"; exit 1; }
   done
   f="$OUT/plan_diag_${n}.json"
-  [ -f "$f" ] || OMP_NUM_THREADS=$THREADS .venv/bin/python results/cpu/guidance_check/plan_diag.py --train-steps "$n" \
+  [ -f "$f" ] || OMP_NUM_THREADS=$THREADS .venv/bin/python -m bench.plan_diag --train-steps "$n" \
     default= none=guide=none > "$f" || { echo "$f failed"; rm -f "$f"; exit 1; }
 done
 python3 - "$OUT" $STEPS <<'PY'

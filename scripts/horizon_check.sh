@@ -1,6 +1,6 @@
 #!/bin/bash
 # horizon choice on held-out goals (door 40 and 80 deg, tune-split seeds), dexhanddiff_disc cpu model
-cd "$(dirname "$0")/../../.."
+cd "$(dirname "$0")/.."
 OUT=${OUT:-results/cpu/horizon_check}
 for ang in 40 80; do for hr in "8 8" "32 8" "32 32"; do
   set -- $hr; name="disc_a${ang}_h$1_r$2"

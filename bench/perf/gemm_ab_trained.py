@@ -3,7 +3,7 @@ plans of 64-step door_open90 episodes (K = 20, plan 32 / execute 8) with the jit
 U-Net and the channels-first gemm layer rewrite, alternating round by round. Needs the cpu preset's checkpoint and
 the door dataset (``make data-door-full``; the checkpoint trains on first use of ``bench.run`` with that model).
 
-    python results/benchmarks/gemm_unet_ab/trained_ab.py [--rounds 4] [--json FILE]
+    python -m bench.perf.gemm_ab_trained [--rounds 4] [--json FILE]
 """
 import argparse
 import json
@@ -11,15 +11,14 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
 
-import torch  # noqa: E402
+import torch
 
-from bench.evaluation.cell import prepare  # noqa: E402
-from bench.perf.efficiency import control_frequency  # noqa: E402
-from bench.perf.profile_methods import git_info  # noqa: E402
-from methods.backbone.fast_infer import TracedDenoiser  # noqa: E402
-from methods.backbone.gemm_conv import gemm_copy  # noqa: E402
+from bench.evaluation.cell import prepare
+from bench.perf.efficiency import control_frequency
+from bench.perf.profile_methods import git_info
+from methods.accel.denoiser import TracedDenoiser
+from methods.accel.gemm_conv import gemm_copy
 
 p = argparse.ArgumentParser()
 p.add_argument("--rounds", type=int, default=4)

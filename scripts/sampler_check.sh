@@ -2,7 +2,7 @@
 # issue 6: does DPM-Solver++ at few steps match DDPM K=20's success? trained cpu DexHandDiff, door open-90 (the
 # trained goal), tune-split seeds (reported test seeds untouched), TRIES (default 1) x 10 seeds each;
 # VARIANTS: "SAMPLER STEPS" pairs, separated by commas
-cd "$(dirname "$0")/../../.."
+cd "$(dirname "$0")/.."
 OUT=${OUT:-results/benchmarks/sampler_check}; mkdir -p $OUT
 IFS=, read -ra variants <<< "${VARIANTS:-ddpm 20,dpmsolver++ 10,dpmsolver++ 6}"
 for v in "${variants[@]}"; do

@@ -5,22 +5,20 @@ are all within the task's tolerance of the goal (the door tasks' own success rul
 the stored observations), and the longest stretch each episode spends within tolerance. `reach_windows` asks what
 goal inpainting at the end of a plan conditions on: of the training windows (train horizon 32) that start with the
 door shut and the palm away from the handle, how many end with the door within tolerance of 90 degrees. Usage:
-  .venv/bin/python results/cpu/guidance_check/data_prior.py [MAX_EPISODES] > results/cpu/guidance_check/data_prior.json
+  .venv/bin/python -m bench.door_prior [MAX_EPISODES] > results/cpu/guidance_check/data_prior.json
 """
 from __future__ import annotations
 
 import json
 import math
 import sys
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
-from bench.data import training_episodes  # noqa: E402
-from bench.run import git_commit  # noqa: E402
-from bench.tasks import get_task  # noqa: E402
-from bench.tasks.door import OBS_HINGE, PAPER_ANGLES  # noqa: E402
+from bench.data import training_episodes
+from bench.run import git_commit
+from bench.tasks import get_task
+from bench.tasks.door import OBS_HINGE, PAPER_ANGLES
 
 
 def longest_run(flags: np.ndarray) -> int:

@@ -3,7 +3,7 @@ now the backend for TemporalUnet) against the channels-first layer rewrite it re
 ``gemm_copy``), with ``jit`` as the reference, episodes alternating round by round in one process (this VM's speed
 drifts too much between processes to compare runs).
 
-    python results/benchmarks/gemm_unet_ab/ab.py [--rounds 5] [--json results/benchmarks/gemm_unet_ab/ab.json]
+    python -m bench.perf.gemm_ab [--rounds 5] [--json results/benchmarks/gemm_unet_ab/ab.json]
 """
 import argparse
 import json
@@ -12,16 +12,15 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
 
-import torch  # noqa: E402
+import torch
 
-from bench.perf.efficiency import build_timing_planner, control_frequency  # noqa: E402
-from bench.presets import get_preset  # noqa: E402
-from bench.perf.profile_methods import git_info  # noqa: E402
-from bench.tasks import get_task  # noqa: E402
-from methods.backbone.fast_infer import TracedDenoiser  # noqa: E402
-from methods.backbone.gemm_conv import gemm_copy  # noqa: E402
+from bench.perf.efficiency import build_timing_planner, control_frequency
+from bench.presets import get_preset
+from bench.perf.profile_methods import git_info
+from bench.tasks import get_task
+from methods.accel.denoiser import TracedDenoiser
+from methods.accel.gemm_conv import gemm_copy
 
 p = argparse.ArgumentParser()
 p.add_argument("--rounds", type=int, default=5)

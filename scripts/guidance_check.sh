@@ -1,12 +1,12 @@
 #!/bin/bash
 # Sampling-time settings of DexHandDiff on held-out door goals only (open 40 and 80 degrees, tune-split seeds),
 # on the trained cpu-preset model: what each setting does to success, the final hinge angle and contact.
-# Usage: results/cpu/guidance_check/run.sh [NAME=SETTINGS ...]   (SETTINGS: space-separated FIELD=VALUE for --set)
+# Usage: scripts/guidance_check.sh [NAME=SETTINGS ...]   (SETTINGS: space-separated FIELD=VALUE for --set)
 # The README's later rows came from:
-#   run.sh "norm05=guide_max_step=null guide_max_norm=0.5" "norm2=guide_max_step=null guide_max_norm=2" \
+#   scripts/guidance_check.sh "norm05=guide_max_step=null guide_max_norm=0.5" "norm2=guide_max_step=null guide_max_norm=2" \
 #     "meannorm05=guide_target=mean guide_max_step=null guide_max_norm=0.5" \
 #     "meanvarnorm2=guide_target=mean scale_by_variance=true guide_max_step=null guide_max_norm=2" "soft=soft_goal=true"
-cd "$(dirname "$0")/../../.."
+cd "$(dirname "$0")/.."
 OUT=${OUT:-results/cpu/guidance_check}
 METHOD=${METHOD:-dexhanddiff}
 if [ $# -eq 0 ]; then set -- "default=" "none=guide=none" "goal=guide=goal" "a500=guidance_scale=500" \
