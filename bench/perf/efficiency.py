@@ -139,7 +139,8 @@ def measure_control(methods, tasks, variants, *, episode_steps: int, device: str
     from bench.presets import get_preset
     from bench.problem import env_family
     from bench.tasks import get_task
-    from methods.accel import accelerate, backends
+    from methods.accel import accelerate
+    from methods.accel import backends as installed_backends
 
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
@@ -179,7 +180,7 @@ def measure_control(methods, tasks, variants, *, episode_steps: int, device: str
             for setting, sampler, steps in cells:
                 for (backend, guide), planner in planners.items():
                     key = (backend, guide, setting, sampler, steps)
-                    guide_name = backends(planner)["guide"]
+                    guide_name = installed_backends(planner)["guide"]
                     tag = (f"{task_id} {method} {sampler}:{steps} {backend}"
                            + (f" guide {guide_name}" if len(guide_backends) > 1 else "")
                            + (" (paper horizons)" if setting == "paper" else ""))
