@@ -1,7 +1,7 @@
 """The time-major training path of TemporalUnet (methods.accel.time_major): every layer kind against the native
 convolution (values and all gradients), the whole network against its channels-first forward, the one-exponential
 Mish, and the layer benchmark; training with ``unet_layout="time_major"`` against the plain loop is in
-tests/test_training_speed.py. Speed is bench.perf.train_speed's job."""
+tests/methods/accel/test_train.py. Speed is bench.perf.train_speed's job."""
 from __future__ import annotations
 
 import pytest

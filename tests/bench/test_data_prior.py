@@ -9,8 +9,9 @@ import pytest
 
 from bench import data_prior as prior
 from bench.tasks import get_task
+from tests import REPO_ROOT
 
-DAPG_DIR = Path(os.environ.get("HAND_DAPG_DIR", Path(__file__).resolve().parents[2] / "shared/data/hand_dapg"))
+DAPG_DIR = Path(os.environ.get("HAND_DAPG_DIR", REPO_ROOT.parent / "shared/data/hand_dapg"))
 
 
 def rollout(task, seed, goal, actions):

@@ -15,8 +15,9 @@ import pytest
 from bench.report import render
 from bench.evaluation import episode_seed
 from bench.tasks import get_task
+from tests import REPO_ROOT
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = REPO_ROOT
 DAPG_DIR = Path(os.environ.get("HAND_DAPG_DIR") or (REPO / ".." / "shared" / "data" / "hand_dapg")).resolve()
 TASKS = ["door_open30", "pen_full", "hammer_full", "relocate_full", "block_full"]
 W, H = 64, 48

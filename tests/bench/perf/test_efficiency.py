@@ -4,7 +4,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -13,8 +12,9 @@ from bench.perf.efficiency import build_timing_planner, control_frequency
 from bench.presets import get_preset
 from bench.tasks import get_task
 from methods.accel import accelerate
+from tests import REPO_ROOT
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = REPO_ROOT
 
 
 def _plan(planner, task_obs_goal, sampler="ddpm", steps=5):
@@ -37,7 +37,7 @@ def test_compiled_denoiser_plans_like_eager_and_leaves_the_state_dict():
     fast = _plan(planner, og)
     assert sorted(planner.state_dict()) == keys, "the compiled module must not enter the checkpoint"
     # inductor's kernels reorder reductions by ISA: 20 guided denoising steps differ by up to 1.3e-4 on an AVX2
-    # EPYC (under 1e-4 on an AVX-512 Xeon); the jit backend, the default, is bitwise (tests/test_fast_infer.py)
+    # EPYC (under 1e-4 on an AVX-512 Xeon); the jit backend, the default, is bitwise (tests/methods/accel/test_denoiser.py)
     torch.testing.assert_close(fast.actions, ref.actions, atol=5e-4, rtol=1e-3)
     torch.testing.assert_close(fast.states, ref.states, atol=5e-4, rtol=1e-3)
     planner.train()  # training mode never uses the compiled path

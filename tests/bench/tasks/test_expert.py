@@ -13,8 +13,9 @@ import pytest
 
 from bench.tasks import get_task
 from data_collection import dapg
+from tests import REPO_ROOT
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = REPO_ROOT
 DAPG_DIR = Path(os.environ.get("HAND_DAPG_DIR") or (REPO / ".." / "shared" / "data" / "hand_dapg")).resolve()
 pytestmark = pytest.mark.skipif(not (DAPG_DIR / "policies").is_dir(), reason=f"no hand_dapg files at {DAPG_DIR}")
 

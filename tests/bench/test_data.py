@@ -10,8 +10,9 @@ import pytest
 
 from bench.data import DIGEST_CACHE, DataError, state_scale, training_episodes
 from bench.tasks import get_task
+from tests import REPO_ROOT
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = REPO_ROOT
 DAPG_DIR = Path(os.environ.get("HAND_DAPG_DIR") or (REPO / ".." / "shared" / "data" / "hand_dapg")).resolve()
 needs_dapg = pytest.mark.skipif(not (DAPG_DIR / "policies").is_dir(), reason=f"hand_dapg files not at {DAPG_DIR}")
 

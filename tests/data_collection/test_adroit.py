@@ -14,8 +14,9 @@ from data_collection import adroit, minari_io
 from data_collection.adroit_specs import ADROIT_SPECS
 from data_collection.minari_io import DatasetError
 from data_collection.rollout import RolloutConfig, chunk_name, collect_chunks
+from tests import REPO_ROOT
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = REPO_ROOT
 DAPG_DIR = Path(os.environ.get("HAND_DAPG_DIR") or (REPO / ".." / "shared" / "data" / "hand_dapg")).resolve()
 needs_data = pytest.mark.skipif(
     not (DAPG_DIR / "policies").is_dir(),

@@ -20,8 +20,9 @@ from bench.presets import get_preset
 from bench.sweep.store import Store, cell_key
 from bench.sweep import model_status_lines, order_jobs, plan_sweep, restrict, run_sweep
 from bench.tables import Entry, TableSpec, get_table
+from tests import REPO_ROOT
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = REPO_ROOT
 DAPG_DIR = os.environ.get("HAND_DAPG_DIR", str(REPO.parent / "shared" / "data" / "hand_dapg"))
 SMOKE = get_preset("smoke")
 

@@ -14,8 +14,9 @@ from bench.evaluation import EvalConfig, episode_seed, evaluate, horizons_for
 from bench.problem import planning_problem
 from bench.tasks import get_task
 from methods.base import Plan
+from tests import REPO_ROOT
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = REPO_ROOT
 DAPG_DIR = Path(os.environ.get("HAND_DAPG_DIR") or (REPO / ".." / "shared" / "data" / "hand_dapg")).resolve()
 TIMING_KEYS = {"plan_ms", "plan_ms_mean"}
 

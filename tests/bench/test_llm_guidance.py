@@ -18,8 +18,9 @@ import torch
 from methods.guidance.user import check_guidance_source, load_guide_file, load_guide_source
 from bench.llm_guidance import PARTS, OpenAIChat, ReplayBackend, Validator, build_prompt, extract_code, generate
 from bench.llm_guidance.__main__ import main as cli_main
+from tests import REPO_ROOT
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = REPO_ROOT
 DAPG_DIR = Path(os.environ.get("HAND_DAPG_DIR") or (REPO / ".." / "shared" / "data" / "hand_dapg")).resolve()
 
 # A two-phase door guide as a model would write it (helpers, adaptive scales, soft goal, dynamics term).

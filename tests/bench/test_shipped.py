@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from tests.test_bench_run import data_root  # noqa: F401 - the 4-episode door set fixture
+from tests.bench.test_run import data_root  # noqa: F401 - the 4-episode door set fixture
 
 
 def test_export_then_evaluate_without_training_or_data(data_root, tmp_path, monkeypatch):

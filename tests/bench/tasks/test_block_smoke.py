@@ -11,11 +11,11 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
+from tests import REPO_ROOT
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = REPO_ROOT
 DATASET_ID = "dexbench/block-rotate-z/tqc-expert-v0"
 
 pytestmark = pytest.mark.slow

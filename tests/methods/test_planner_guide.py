@@ -17,8 +17,9 @@ from bench.sweep.store import Store
 from bench.sweep import restrict, run_sweep
 from bench.tables import NOT_IN_PAPER, get_table
 from methods import accel
+from tests import REPO_ROOT
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = REPO_ROOT
 DAPG_DIR = os.environ.get("HAND_DAPG_DIR", str(REPO.parent / "shared" / "data" / "hand_dapg"))
 pytestmark = pytest.mark.skipif(not (Path(DAPG_DIR) / "policies").is_dir(), reason=f"hand_dapg files not at {DAPG_DIR}")
 

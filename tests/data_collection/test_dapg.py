@@ -17,8 +17,9 @@ import pytest
 from data_collection import dapg
 from data_collection.adroit_specs import ADROIT_SPECS, ADROIT_TASKS
 from data_collection.dapg import DapgLoadError, UnsafePickleError
+from tests import REPO_ROOT
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = REPO_ROOT
 ARCH = {"door": (39, 32, 32, 28), "hammer": (46, 32, 32, 26), "pen": (45, 64, 64, 24), "relocate": (39, 32, 32, 30)}
 
 

@@ -7,8 +7,9 @@ from pathlib import Path
 import pytest
 
 from bench.sweep.store import Store, cell_key
+from tests import REPO_ROOT
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = REPO_ROOT
 DAPG_DIR = Path(os.environ.get("HAND_DAPG_DIR") or (REPO / ".." / "shared" / "data" / "hand_dapg")).resolve()
 
 
