@@ -39,8 +39,8 @@ def make_jobs(plan: SweepPlan, store, preset, *, ckpt_dir, data_source, data_roo
     from bench.evaluation.cell import default_ckpt_dir, is_trained
 
     base = {"preset": preset.name, "data_source": data_source, "data_root": data_root,
-            "ckpt_dir": str(default_ckpt_dir(ckpt_dir)), "device": device, "store": str(store.root),
-            "workers": workers, **{k: v for k, v in (speed or {}).items() if v is not None}}
+            "ckpt_dir": str(default_ckpt_dir(ckpt_dir)), "device": device, "workers": workers,
+            **{k: v for k, v in (speed or {}).items() if v is not None}}
     todo = [c for c in plan.cells if not store.has(c.key)]
     needed = {c.model_key for c in todo}
     train = []
@@ -48,15 +48,12 @@ def make_jobs(plan: SweepPlan, store, preset, *, ckpt_dir, data_source, data_roo
         if not is_trained(default_ckpt_dir(ckpt_dir) / mkey, preset.train.steps):
             method, task = plan.model_of[mkey]
             train.append(("train", {**base, "method": method, "task": task, "model_key": mkey}))
-    groups: dict = {}
-    for c in todo:
-        groups.setdefault((c.method, c.task, c.guide, c.model_key), []).append(c)
-    lists = list(groups.items())
+    # one job a cell: the driver stores a cell when its job returns, so a job killed mid-way loses only its own
+    # cell; a job's set-up is cheap now that evaluation reads only the data summary (bench.data.dataset_summary).
+    # With several workers, try-0 cells (which carry the timing episode) go first.
+    lists = [((c.method, c.task, c.guide, c.model_key), [c]) for c in todo]
     if workers > 1:
-        # one job a cell, try-0 cells (which carry the timing episode) first: whole (method, task) groups would
-        # leave a worker idle whenever the groups do not divide evenly (3 groups on 2 workers: 1.5x at best), and a
-        # job's set-up is cheap now that evaluation reads only the data summary (bench.data.dataset_summary)
-        lists = sorted(((g, [c]) for g, cs in lists for c in cs), key=lambda gc: gc[1][0].try_idx)
+        lists.sort(key=lambda gc: gc[1][0].try_idx)
     evals = [("eval", {**base, "method": m, "task": t, "guide": g, "model_key": mk,
                        "cells": [{"key": c.key, "try": c.try_idx, "spec": c.spec, "eval": c.eval} for c in cs]})
              for (m, t, g, mk), cs in lists]
@@ -136,6 +133,9 @@ def run_sweep(tables, preset, *, store, executor, ckpt_dir=None, data_source="au
     it changes results (`plan.denoiser_spec`)."""
     from tqdm.auto import tqdm
 
+    from bench.evaluation.cell import default_ckpt_dir
+    from bench.sweep.transport import install_bundle
+
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     t0 = time.perf_counter()
     with store_lock(store):
@@ -160,7 +160,6 @@ def run_sweep(tables, preset, *, store, executor, ckpt_dir=None, data_source="au
         def poll():
             if time.perf_counter() - state["last"] >= 1.0:
                 state["last"] = time.perf_counter()
-                bar.n = sum(store.has(k) for k in keys)
                 bar.refresh()
 
         errors = []
@@ -172,10 +171,14 @@ def run_sweep(tables, preset, *, store, executor, ckpt_dir=None, data_source="au
                     errors.append(f"{phase} {err}")
                     log(f"{phase} job failed: {err}")
                 elif phase == "train":
+                    if res.get("bundle") is not None:  # trained where this disk is not: keep a copy here
+                        install_bundle(default_ckpt_dir(ckpt_dir) / res["model_key"], res.pop("bundle"))
                     log(f"model {res['model_key']} ready ({res.get('wall_s', 0):.0f} s)")
+                else:  # the driver is the store's only writer
+                    for key, record in res["records"]:
+                        store.put(key, record)
+                        bar.update(1)
             poll()
-            bar.n = sum(store.has(k) for k in keys)
-            bar.refresh()
         finally:
             bar.close()
         done = sum(store.has(k) for k in keys)
@@ -204,7 +207,9 @@ def _parser():
     p.add_argument("--ray-address", default=None, help="join this Ray cluster (default: start a local one)")
     p.add_argument("--gpus-per-job", type=float, default=0.0, help="Ray: GPUs each job asks for")
     p.add_argument("--store", default=None, help="results store (default $DEXBENCH_HOME/store)")
-    p.add_argument("--ckpt-dir", default=None)
+    p.add_argument("--ckpt-dir", default=None,
+                   help="model folders (default $DEXBENCH_HOME/checkpoints); with --executor ray each node uses "
+                        "this path on its own disk (or a shared folder), and the driver keeps a copy of every model")
     p.add_argument("--data-root", default=None)
     p.add_argument("--data-source", default="auto")
     p.add_argument("--device", default="cpu")
@@ -281,7 +286,7 @@ def main(argv=None) -> int:
             return 0
         try:
             ex = make_executor(a.executor, workers=workers, threads=a.threads, address=a.ray_address,
-                               gpus_per_job=a.gpus_per_job)
+                               gpus_per_job=a.gpus_per_job, shared_ckpt_dir=a.ckpt_dir)
         except ExecutorError as e:
             raise SweepError(str(e)) from None
         try:

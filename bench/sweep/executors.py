@@ -10,12 +10,18 @@ stop the others; its error comes back as a string with the job's description.
 * `ray`: `ray.init(address=...)` joins an existing cluster (`auto`, `ray://host:10001` or `host:6379`), or starts a
   local one with `workers` CPUs when no address is given; each job asks for `num_cpus=threads` and
   `num_gpus=gpus_per_job` (set it to use the cluster's GPUs; `--device cuda` then runs models there).
+  Its nodes need share no disk: jobs write models into their own node's `$DEXBENCH_HOME/checkpoints` (or the
+  `shared_ckpt_dir` every node sees), a training job returns its model as a bundle (`bench.sweep.transport`),
+  the driver keeps a copy and puts it into Ray's object store, and the model's evaluation jobs start once it is
+  there and install it on whichever node runs them. The object lives on the driver's node, so a worker node that
+  dies takes only its jobs in flight with it.
 """
 from __future__ import annotations
 
 import concurrent.futures as cf
 import multiprocessing as mp
 import traceback
+from pathlib import Path
 from typing import Callable, Iterator
 
 EXECUTORS = ("local", "ray")
@@ -29,11 +35,11 @@ def _describe(job: dict) -> str:
     return f"{job.get('method')} on {job.get('task')}"
 
 
-def _call(kind: str, job: dict, threads: int):
+def _call(kind: str, job: dict, threads: int, bundle: dict | None = None):
     from bench.sweep.worker import init_worker, run_job
 
     init_worker(threads)
-    return run_job(kind, job)
+    return run_job(kind, {**job, "bundle": bundle} if bundle is not None else job)
 
 
 def _format_error(e: BaseException) -> str:
@@ -105,12 +111,14 @@ def _check_reachable(address: str, timeout: float = 5.0) -> None:
 class RayExecutor:
     name = "ray"
 
-    def __init__(self, address: str | None = None, workers: int = 1, threads: int = 1, gpus_per_job: float = 0.0):
+    def __init__(self, address: str | None = None, workers: int = 1, threads: int = 1, gpus_per_job: float = 0.0,
+                 shared_ckpt_dir: str | None = None):
         try:
             import ray
         except ImportError:
             raise ExecutorError("the Ray executor needs Ray: pip install -e '.[ray]'") from None
         self.ray, self.threads, self.gpus = ray, threads, gpus_per_job
+        self.shared_ckpt_dir = shared_ckpt_dir  # a checkpoint folder every node sees (None: each node its own)
         self.started = False
         try:
             if not ray.is_initialized():
@@ -126,20 +134,65 @@ class RayExecutor:
             raise ExecutorError(f"cannot start or reach a Ray cluster {where}: {str(e).splitlines()[0]}") from None
 
     def run(self, jobs: list[tuple[str, dict]], poll: Callable[[], None] = lambda: None) -> Iterator:
+        """Training jobs and the evaluations of models that need none start at once; a model's evaluations start
+        when its training job has returned the model (or fail with it)."""
         ray = self.ray
         remote = ray.remote(num_cpus=self.threads, num_gpus=self.gpus, max_retries=0)(_call)
-        refs = {remote.remote(kind, job, self.threads): i for i, (kind, job) in enumerate(jobs)}
-        pending = list(refs)
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1, timeout=1.0)
+        training = {job["model_key"] for kind, job in jobs if kind == "train"}
+        waiting: dict[str, list[int]] = {}
+        models: dict[str, object] = {}  # model key -> ObjectRef of its bundle (None: a shipped model)
+        refs: dict = {}
+
+        def submit(i: int, bundle=None) -> None:
+            kind, job = jobs[i]
+            job = {**job, "ckpt_dir": self.shared_ckpt_dir}
+            if kind == "train":
+                job["return_model"] = True
+            refs[remote.remote(kind, job, self.threads, bundle)] = i
+
+        for i, (kind, job) in enumerate(jobs):
+            if kind == "eval" and job["model_key"] in training:
+                waiting.setdefault(job["model_key"], []).append(i)
+            elif kind == "eval":
+                submit(i, self._driver_model(job, models))
+            else:
+                submit(i)
+        while refs:
+            done, _ = ray.wait(list(refs), num_returns=1, timeout=1.0)
             poll()
             for ref in done:
-                i = refs[ref]
+                i = refs.pop(ref)
+                kind, job = jobs[i]
                 try:
-                    yield i, ray.get(ref), None
+                    res = ray.get(ref)
                 except Exception as e:  # noqa: BLE001  (RayTaskError wraps the worker's exception)
                     cause = getattr(e, "cause", None) or e
-                    yield i, None, f"{_describe(jobs[i][1])}: {_format_error(cause)}"
+                    yield i, None, f"{_describe(job)}: {_format_error(cause)}"
+                    if kind == "train":
+                        for j in waiting.pop(job["model_key"], []):
+                            yield j, None, f"{_describe(jobs[j][1])}: its model's training failed"
+                    continue
+                if kind == "train":
+                    bundle = res.get("bundle")
+                    models[job["model_key"]] = ray.put(bundle) if bundle is not None else None
+                    for j in waiting.pop(job["model_key"], []):
+                        submit(j, models[job["model_key"]])
+                yield i, res, None
+
+    def _driver_model(self, job: dict, models: dict):
+        """The bundle of a model the driver's own checkpoint folder holds finished (None where it holds none: a
+        shipped model, in every checkout), put into the object store once."""
+        mkey = job["model_key"]
+        if mkey not in models:
+            from bench.evaluation.cell import _trained_step
+            from bench.presets import get_preset
+            from bench.sweep.transport import model_bundle
+
+            run_dir, steps = Path(job["ckpt_dir"]) / mkey, get_preset(job["preset"]).train.steps
+            step = _trained_step(run_dir)
+            models[mkey] = self.ray.put(model_bundle(run_dir, steps)) if step is not None and step >= steps \
+                else None
+        return models[mkey]
 
     def close(self) -> None:
         if self.started:
@@ -147,11 +200,11 @@ class RayExecutor:
 
 
 def make_executor(name: str, *, workers: int = 1, threads: int = 1, address: str | None = None,
-                  gpus_per_job: float = 0.0):
+                  gpus_per_job: float = 0.0, shared_ckpt_dir: str | None = None):
     if name == "local":
         return LocalExecutor(workers, threads)
     if name == "ray":
-        return RayExecutor(address, workers, threads, gpus_per_job)
+        return RayExecutor(address, workers, threads, gpus_per_job, shared_ckpt_dir)
     raise ExecutorError(f"unknown executor {name!r}; valid executors: {', '.join(EXECUTORS)}")
 
 

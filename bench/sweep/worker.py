@@ -1,9 +1,11 @@
-"""What a sweep worker runs: train one model, or evaluate a list of cells of one (method, task, guide).
+"""What a sweep worker runs: train one model, or evaluate cells of one (method, task, guide).
 
-Jobs are plain dicts (picklable for process pools and Ray). An eval job writes each finished cell to the store as
-soon as it is done (atomically), so a killed sweep keeps every cell finished before the kill. A cell runs exactly
-what `bench.evaluation.evaluate` runs for that try (same seeds, same generator seed), so a sweep's numbers equal
-`bench.run`'s for the same method, task and preset.
+Jobs are plain dicts (picklable for process pools and Ray) and results are returned, never written here: the sweep
+driver is the only writer of the store, so a worker on a machine without the store's disk works the same, and a
+killed worker loses only the jobs it had in flight. A training job may return its finished model as a bundle
+(``return_model``; ``bench.sweep.transport``) and an evaluation job may bring one (``bundle``), for machines that
+share no checkpoint folder. A cell runs exactly what `bench.evaluation.evaluate` runs for that try (same seeds,
+same generator seed), so a sweep's numbers equal `bench.run`'s for the same method, task and preset.
 """
 from __future__ import annotations
 
@@ -52,7 +54,12 @@ def train_job(job: dict) -> dict:
         raise RuntimeError(f"model key mismatch for {job['method']} on {job['task']}: planned {job['model_key']}, "
                            f"built {prep.model_key}")
     info = prep.ensure_trained(job.get("device", "cpu"))
-    return {"model_key": prep.model_key, **{k: v for k, v in info.items() if k != "last_logs"}}
+    out = {"model_key": prep.model_key, **{k: v for k, v in info.items() if k != "last_logs"}}
+    if job.get("return_model") and "shipped" not in info:  # a shipped model is in every checkout already
+        from bench.sweep.transport import model_bundle
+
+        out["bundle"] = model_bundle(prep.run_dir, prep.preset.train.steps)
+    return out
 
 
 def run_try(planner, task, cfg, try_idx: int, *, scale=None, method_id: str = "") -> dict:
@@ -79,22 +86,24 @@ def run_try(planner, task, cfg, try_idx: int, *, scale=None, method_id: str = ""
                         "generator_seed": gseed}}
 
 
-def eval_job(job: dict) -> list[str]:
-    """Evaluate `job["cells"]` (dicts with key, try, spec); skips cells already in the store; returns keys written."""
+def eval_job(job: dict) -> dict:
+    """Evaluate `job["cells"]` (dicts with key, try, spec); returns ``{"records": [[key, record], ...]}``."""
     from bench.evaluation.cell import eval_config_for
     from bench.data import state_scale
     from bench.evaluation import measure_control_frequency
     from methods.provenance import git_commit, machine, versions
-    from bench.sweep.store import FORMAT_VERSION, Store
+    from bench.sweep.store import FORMAT_VERSION
     from bench.sweep.plan import denoiser_spec, sampling_settings
     from methods.accel import backends
     from methods.checkpoint import to_jsonable
 
-    store = Store(job["store"])
-    todo = [c for c in job["cells"] if not store.has(c["key"])]
-    if not todo:
-        return []
+    todo = job["cells"]
     t0 = time.perf_counter()
+    if job.get("bundle"):  # the model, from a machine whose checkpoint folder this one does not share
+        from bench.evaluation.cell import default_ckpt_dir
+        from bench.sweep.transport import install_bundle
+
+        install_bundle(default_ckpt_dir(job.get("ckpt_dir")) / job["model_key"], job["bundle"])
     prep = _prepare(job, train=False, lazy_data=True)  # a trained model's cells need only the data's summary
     if prep.model_key != job["model_key"]:
         raise RuntimeError(f"model key mismatch for {job['method']} on {job['task']}: planned {job['model_key']}, "
@@ -118,10 +127,8 @@ def eval_job(job: dict) -> list[str]:
         guide = {"file": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
     scale = state_scale(prep.data)
     setup_s = time.perf_counter() - t0
-    written = []
+    records = []
     for cell in todo:
-        if store.has(cell["key"]):  # another worker finished it meanwhile
-            continue
         cfg = eval_config_for(prep.task, prep.preset, prep.planner.config, progress=False, **cell["eval"])
         prep.planner.eval()
         t1 = time.perf_counter()
@@ -141,9 +148,8 @@ def eval_job(job: dict) -> list[str]:
             **{f"{k}_backend": v for k, v in backends(prep.planner).items()},
             "git": git_commit(), "machine": machine(job.get("device", "cpu")), "versions": versions(),
         }
-        store.put(cell["key"], to_jsonable(record))
-        written.append(cell["key"])
-    return written
+        records.append([cell["key"], to_jsonable(record)])
+    return {"records": records}
 
 
 JOBS = {"train": train_job, "eval": eval_job}

@@ -421,7 +421,8 @@ def test_evaluating_a_trained_model_reads_only_its_data_summary(data_root, tmp_p
     assert gone.ensure_trained()["trained"] and isinstance(gone.data, EpisodeBatch)
 
 
-def test_several_workers_get_one_job_a_cell_timing_tries_first(data_root, tmp_path):
+def test_one_job_a_cell_timing_tries_first_with_several_workers(data_root, tmp_path):
+    """The driver stores a cell when its job returns, so every job is one cell (a killed job loses only its own)."""
     from bench.sweep import make_jobs
 
     preset = SMOKE.with_protocol(tries=3)
@@ -429,7 +430,8 @@ def test_several_workers_get_one_job_a_cell_timing_tries_first(data_root, tmp_pa
                       data_root=data_root)
     kw = dict(ckpt_dir=tmp_path / "ckpt", data_source="auto", data_root=data_root, device="cpu")
     _, one = make_jobs(plan, Store(tmp_path / "s"), preset, workers=1, **kw)
-    assert [len(job["cells"]) for _, job in one] == [3, 3, 3], "one worker keeps each (method, task) together"
+    assert all(len(job["cells"]) == 1 for _, job in one) and len(one) == 9
+    assert all("store" not in job for _, job in one), "workers never see the store"
     _, two = make_jobs(plan, Store(tmp_path / "s"), preset, workers=2, **kw)
     assert all(len(job["cells"]) == 1 for _, job in two) and len(two) == 9
     assert [job["cells"][0]["try"] for _, job in two] == [0, 0, 0, 1, 1, 1, 2, 2, 2]
