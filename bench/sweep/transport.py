@@ -1,21 +1,18 @@
 """A trained model as bytes, so it can travel to machines that share no disk with the one that trained it.
 
-A bundle holds what evaluation loads from a finished model folder: the finished-run marker and the checkpoint of the
-preset's step (config, weights and EMA; no optimiser or RNG state, which only resuming needs). The Ray executor
+A bundle holds what evaluation loads from a finished model folder: the finished-run marker and the whole checkpoint
+of the preset's step (config, weights and EMA, and the optimiser and training state the checkpoint's integrity check
+lists). The Ray executor
 returns one from every training job, the sweep driver writes it into its own checkpoint folder (so the driver's disk
 holds every finished model, as its store holds every finished cell) and hands it to the evaluation jobs of that
-model through Ray's object store; a job installs it on its node before loading. Nothing in a bundle is unpickled:
-the weights are safetensors and the rest JSON or text.
+model through Ray's object store; a job installs it on its node before loading. Installing only writes files; they
+are read as any checkpoint is (safetensors weights, allow-listed state).
 """
 from __future__ import annotations
 
 import os
 import shutil
 from pathlib import Path
-
-# the files of one checkpoint folder that evaluation needs (methods.checkpoint.load_checkpoint)
-_CHECKPOINT_FILES = ("config.json", "model.safetensors", "KEEP")
-
 
 class BundleError(RuntimeError):
     pass
@@ -31,9 +28,9 @@ def model_bundle(run_dir: Path, step: int) -> dict[str, bytes]:
     rel = folder.relative_to(run_dir)
     out = {TRAINED_MARKER: (run_dir / TRAINED_MARKER).read_bytes(),
            str(rel.parent / LATEST_FILE): (folder.name + "\n").encode()}
-    for name in _CHECKPOINT_FILES:
-        if (folder / name).is_file():
-            out[str(rel / name)] = (folder / name).read_bytes()
+    for path in sorted(folder.iterdir()):
+        if path.is_file():
+            out[str(rel / path.name)] = path.read_bytes()
     return out
 
 
