@@ -17,6 +17,7 @@ import os
 import sys
 from pathlib import Path
 
+from bench.llm_guidance.budget import DEFAULT_MAX_TOKENS
 from methods.provenance import REPO
 
 GUIDE_DIR = REPO / "results" / "llm_guides"
@@ -29,6 +30,16 @@ class UserError(Exception):
 class _Parser(argparse.ArgumentParser):
     def error(self, message):
         raise UserError(message)
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be positive, got {value}")
+    return value
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -49,6 +60,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--validate-timeout", type=float, default=10.0,
                    help="wall-clock limit of one validation run on the dummy batches (default 10 s)")
     p.add_argument("--temperature", type=float, default=0.2)
+    p.add_argument("--max-tokens", type=_positive, default=DEFAULT_MAX_TOKENS,
+                   help=f"bound of each reply, in tokens (default {DEFAULT_MAX_TOKENS}; less where the context is "
+                        "fuller)")
+    p.add_argument("--context-tokens", type=_positive, default=None,
+                   help="the model's context size in tokens (default: what the server reports; vLLM and llama.cpp's "
+                        "llama-server report it, Ollama and llama-cpp-python's server do not)")
     p.add_argument("--out", default=None, help="guide file to write (default results/llm_guides/<task>.py)")
     p.add_argument("--print-prompt", action="store_true", help="print the stage-1 prompt and exit")
     return p
@@ -116,7 +133,7 @@ def run(argv: list[str] | None = None) -> int:
 
     try:
         res = generate(task, instruction, backend, out=out, max_rounds=a.max_rounds, time_limit=a.validate_timeout,
-                       progress=say)
+                       progress=say, max_tokens=a.max_tokens, context_tokens=a.context_tokens)
     except BackendError as e:
         raise UserError(f"{e} (round log: {log_path})") from None
     except ValidatorError as e:

@@ -1,8 +1,8 @@
 """Stage 2 transport: chat backends (an OpenAI-compatible HTTP endpoint, or recorded replies) and code extraction.
 
 ``OpenAIChat`` speaks the chat-completions protocol with the standard library only: ``POST {base_url}/chat/
-completions`` with ``{"model", "messages", "temperature"}`` and ``Authorization: Bearer <key>``; the reply is
-``choices[0].message.content``. Hosted APIs, vLLM (``http://host:8000/v1``) and Ollama (``http://host:11434/v1``)
+completions`` with ``{"model", "messages", "temperature", "max_tokens"}`` and ``Authorization: Bearer <key>``; the
+reply is ``choices[0].message.content``. ``context_tokens()`` asks the server for the model's context size. Hosted APIs, vLLM (``http://host:8000/v1``) and Ollama (``http://host:11434/v1``)
 all speak it. ``ReplayBackend`` answers from recorded replies (a round log ``*.rounds.jsonl`` written by an
 earlier run, a directory of text files, or one text file), for offline reruns. Every failure is a
 ``BackendError`` with a one-line message (nothing here prints or exits).
@@ -71,9 +71,41 @@ class OpenAIChat:
         return {"backend": self.name, "base_url": redact_url(self.base_url), "model": self.model,
                 "temperature": self.temperature, "timeout_s": self.timeout}
 
-    def complete(self, messages: list[dict]) -> ChatReply:
+    def context_tokens(self) -> int | None:
+        """The served model's context size where the server says it: ``max_model_len`` in vLLM's ``/models``,
+        ``meta.n_ctx`` / ``n_ctx_train`` in llama.cpp's, or llama.cpp's ``/props``. None where it says nothing
+        (Ollama and llama-cpp-python's server among them: pass ``--context-tokens``)."""
+        root = self.base_url[: -len("/v1")] if self.base_url.endswith("/v1") else self.base_url
+        models = self._get_json(self.base_url + "/models")
+        entries = models.get("data") if isinstance(models, dict) else None
+        for entry in entries if isinstance(entries, list) else []:
+            if not isinstance(entry, dict) or (entry.get("id") not in (None, self.model) and len(entries) > 1):
+                continue
+            meta = entry.get("meta") if isinstance(entry.get("meta"), dict) else {}
+            for value in (entry.get("max_model_len"), entry.get("context_length"), meta.get("n_ctx"),
+                          meta.get("n_ctx_train")):
+                if isinstance(value, int) and value > 0:
+                    return value
+        props = self._get_json(root + "/props")
+        settings = props.get("default_generation_settings") if isinstance(props, dict) else None
+        n_ctx = settings.get("n_ctx") if isinstance(settings, dict) else None
+        return n_ctx if isinstance(n_ctx, int) and n_ctx > 0 else None
+
+    def _get_json(self, url: str):
+        req = urllib.request.Request(url, method="GET", headers={"Accept": "application/json",
+                                                                 "Authorization": f"Bearer {self.api_key}"})
+        try:
+            with self._opener.open(req, timeout=min(self.timeout, 10.0)) as r:
+                return json.loads(r.read().decode("utf-8", errors="replace"))
+        except (urllib.error.URLError, OSError, ValueError, http.client.HTTPException):
+            return None
+
+    def complete(self, messages: list[dict], max_tokens: int | None = None) -> ChatReply:
         url = redact_url(self.url)
-        body = json.dumps({"model": self.model, "messages": messages, "temperature": self.temperature}).encode()
+        request = {"model": self.model, "messages": messages, "temperature": self.temperature}
+        if max_tokens is not None:
+            request["max_tokens"] = int(max_tokens)
+        body = json.dumps(request).encode()
         req = urllib.request.Request(self.url, data=body, method="POST", headers={
             "Content-Type": "application/json", "Accept": "application/json",
             "Authorization": f"Bearer {self.api_key}"})
@@ -138,7 +170,10 @@ class ReplayBackend:
     def describe(self) -> dict:
         return {"backend": self.name, "replay": str(self.path), "model": self.model, "replies": len(self.replies)}
 
-    def complete(self, messages: list[dict]) -> ChatReply:
+    def context_tokens(self) -> None:
+        return None
+
+    def complete(self, messages: list[dict], max_tokens: int | None = None) -> ChatReply:
         if self.used >= len(self.replies):
             raise BackendError(f"replay {self.path}: all {len(self.replies)} recorded replies used up")
         text = self.replies[self.used]

@@ -1,9 +1,10 @@
 """Stage 2: ask the model, extract and validate its code, feed every failure back, write the validated guide.
 
-Each round: send the conversation, take the reply's code (``client.extract_code``), validate it
-(``validate.Validator``: static allow-list first, then the sandboxed dummy-batch run), append one JSON line to
-the round log. A failure goes back to the model as a user message naming the check, the line and what to fix;
-the conversation keeps the earlier replies. The first valid candidate ends the loop and is written as a guide
+Each round: send the task prompt and the earlier attempts that fit the model's context (``budget``: each attempt's
+code, not its prose, and its report; the reply bounded by ``max_tokens``), take the reply's code
+(``client.extract_code``), validate it (``validate.Validator``: static allow-list first, then the sandboxed
+dummy-batch run), append one JSON line to the round log. A failure goes back to the model as a user message naming
+the check, the line and what to fix. The first valid candidate ends the loop and is written as a guide
 file: a comment header with the provenance (task, instruction, model, rounds, validation report, the full
 prompt) followed by the code exactly as validated, then re-checked as a whole with ``load_guide_file``. A sidecar
 ``<stem>.json`` holds the same provenance as data; the round log ``<stem>.rounds.jsonl`` is written in every case
@@ -20,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from bench.llm_guidance.budget import DEFAULT_MAX_TOKENS, ContextBudget, ContextError
 from bench.llm_guidance.client import BackendError, extract_code
 from bench.llm_guidance.prompt import Prompt, build_prompt
 from bench.llm_guidance.validate import ValidationReport, Validator
@@ -146,10 +148,13 @@ def _atomic_write(path: Path, text: str) -> None:
 
 def generate(task, instruction: str, backend, *, out: str | Path | None = None, max_rounds: int = 4,
              time_limit: float = 10.0, validator: Validator | None = None, log_path: str | Path | None = None,
-             progress: Callable[[str], None] | None = None) -> GenerationResult:
+             progress: Callable[[str], None] | None = None, max_tokens: int = DEFAULT_MAX_TOKENS,
+             context_tokens: int | None = None) -> GenerationResult:
     """Run the two-stage pipeline for ``task`` (id or ``TaskSpec``). Writes the round log (to ``log_path`` or next
     to ``out``) in every case and, if a round validates and ``out`` is given, the guide file and its sidecar.
-    Raises ``BackendError`` when the model cannot be asked (the round log so far is kept)."""
+    Each request bounds its reply to ``max_tokens`` and fits the model's context (``context_tokens``, else what the
+    server reports; ``budget.ContextBudget``). Raises ``BackendError`` when the model cannot be asked, or the task
+    prompt does not fit its context (the round log so far is kept)."""
     from bench.problem import planning_problem
     from bench.tasks import get_task
     from methods.guidance.user import load_guide_file
@@ -166,8 +171,14 @@ def generate(task, instruction: str, backend, *, out: str | Path | None = None, 
     own_validator = validator is None
     validator = validator or Validator(time_limit=time_limit)
     result = GenerationResult(False, task.id, prompt, log_path=log_path)
-    messages = prompt.messages()
+    base = prompt.messages()
+    attempts: list[tuple[str, str]] = []  # (code, feedback) of each rejected round
     info = backend.describe()
+    if context_tokens is None:
+        probe = getattr(backend, "context_tokens", None)
+        context_tokens = probe() if callable(probe) else None
+    budget = ContextBudget(context_tokens, max_tokens)
+    info = {**info, "context_tokens": context_tokens, "max_tokens": max_tokens}
     recorded = getattr(backend, "prompt_sha256", None)
     if recorded and recorded != prompt.sha256:
         say("warning: the replayed replies were recorded for a different prompt (other instruction or template); "
@@ -180,11 +191,18 @@ def generate(task, instruction: str, backend, *, out: str | Path | None = None, 
         for rnd in range(1, max_rounds + 1):
             say(f"round {rnd}/{max_rounds}: asking {info.get('model')} ({info.get('backend')}) ...")
             try:
-                reply = backend.complete(messages)
+                messages, round_max, fit = budget.request(base, attempts)
+            except ContextError as e:
+                if log is not None:
+                    log.write(json.dumps({"round": rnd, "task": task.id, "error": str(e)}) + "\n")
+                raise BackendError(str(e)) from None
+            try:
+                reply = backend.complete(messages, max_tokens=round_max)
             except BackendError as e:
                 if log is not None:
                     log.write(json.dumps({"round": rnd, "task": task.id, "error": str(e)}) + "\n")
                 raise
+            budget.observe(messages, reply.usage)
             code, how = extract_code(reply.text)
             report = validator.validate(code, task.id, CODE_FILENAME)
             summary = report.summary()
@@ -193,6 +211,7 @@ def generate(task, instruction: str, backend, *, out: str | Path | None = None, 
                 "round": rnd, "task": task.id, "model": getattr(backend, "model", ""), "backend": info.get("backend"),
                 "prompt_sha256": prompt.sha256,
                 "request": {"messages": len(messages), "new": messages[-1] if rnd > 1 else None,
+                            "max_tokens": round_max, **fit,
                             **({"prompt": {"system": prompt.system, "user": prompt.user}} if rnd == 1 else {})},
                 "response": reply.text, "served_model": reply.model, "latency_s": round(reply.latency_s, 3),
                 "usage": reply.usage,
@@ -206,8 +225,9 @@ def generate(task, instruction: str, backend, *, out: str | Path | None = None, 
             if report.ok:
                 result.ok, result.code, result.report = True, code, report
                 break
-            messages = [*messages, {"role": "assistant", "content": reply.text},
-                        {"role": "user", "content": feedback_message(report, code, problem, rnd, max_rounds)}]
+            # the next request carries this attempt's code, not its prose, with the report (budget.py)
+            attempts.append((code if code else "# (the reply held no python code block)",
+                             feedback_message(report, code, problem, rnd, max_rounds)))
         if result.ok and out is not None:
             model = str(getattr(backend, "model", "") or "")
             text = guide_text(result.code, prompt, model, result.rounds, result.report, sidecar.name,

@@ -17,6 +17,7 @@ import torch
 
 from methods.guidance.user import check_guidance_source, load_guide_file, load_guide_source
 from bench.llm_guidance import PARTS, OpenAIChat, ReplayBackend, Validator, build_prompt, extract_code, generate
+from bench.llm_guidance.client import BackendError
 from bench.llm_guidance.__main__ import main as cli_main
 from tests import REPO_ROOT
 
@@ -80,17 +81,32 @@ class ChatServer:
     def __init__(self):
         self.script: list = []
         self.requests: list[dict] = []
+        # a served context (vLLM-style max_model_len in /v1/models), enforced as a small-context server does: a
+        # request whose prompt (4 characters a token) plus max_tokens exceeds it gets HTTP 400
+        self.context: int | None = None
         server = self
 
         class Handler(BaseHTTPRequestHandler):
             def log_message(self, *a):
                 pass
 
+            def do_GET(self):
+                if self.path == "/v1/models" and server.context:
+                    return self._send(200, {"object": "list", "data": [
+                        {"id": "test-model", "object": "model", "max_model_len": server.context}]})
+                return self._send(404, {"error": {"message": f"no route {self.path}"}})
+
             def do_POST(self):
                 body = json.loads(self.rfile.read(int(self.headers.get("Content-Length", 0))) or b"{}")
                 server.requests.append({"path": self.path, "auth": self.headers.get("Authorization"), "body": body})
                 if self.path != "/v1/chat/completions":
                     return self._send(404, {"error": {"message": f"no route {self.path}"}})
+                prompt = sum(len(m["content"]) for m in body["messages"]) // 4 + 8 * len(body["messages"])
+                if server.context:
+                    asked = prompt + body.get("max_tokens", 10 ** 9)
+                    if asked > server.context:
+                        return self._send(400, {"error": {"message": f"This model's maximum context length is "
+                                                                     f"{server.context} tokens, you requested {asked}"}})
                 item = server.script.pop(0) if server.script else {"status": 500, "body": {"error": "script empty"}}
                 if isinstance(item, dict) and item.get("sleep"):
                     time.sleep(item["sleep"])
@@ -100,7 +116,7 @@ class ChatServer:
                 self._send(200, {"id": "chatcmpl-test", "object": "chat.completion", "model": body.get("model"),
                                  "choices": [{"index": 0, "finish_reason": "stop",
                                               "message": {"role": "assistant", "content": item}}],
-                                 "usage": {"prompt_tokens": 1, "completion_tokens": 1}})
+                                 "usage": {"prompt_tokens": prompt, "completion_tokens": len(item) // 4}})
 
             def _send(self, status, payload):
                 raw = json.dumps(payload).encode()
@@ -135,7 +151,9 @@ def server():
 def chat(server):
     server.script.clear()
     server.requests.clear()
-    return server
+    server.context = None
+    yield server
+    server.context = None
 
 
 @pytest.fixture(scope="module")
@@ -441,3 +459,60 @@ def test_generated_guide_drives_a_smoke_bench_run(fixed_run, data_root, tmp_path
     assert rec["guide_file"]["sha256"] == hashlib.sha256(guide.read_bytes()).hexdigest()
     assert rec["method"] == "dexhanddiff" and len(rec["episodes"]) == 2
     assert all(torch.isfinite(torch.tensor(float(e["return"]))) for e in rec["episodes"])
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# (6) small-context models: bounded replies, and every round inside the served context
+# ---------------------------------------------------------------------------------------------------------------
+def test_rounds_stay_inside_a_small_context(chat, validator, tmp_path):
+    """A small model's first reply fills its context with prose and no code; the next rounds still fit, because a
+    feedback round carries the previous attempt's code and report, not its prose."""
+    chat.context = 6144  # the door prompt is about 3000 tokens at 4 characters a token
+    prose = "Let me think about the door. " * 700  # ~20k characters, no code block
+    chat.script[:] = [prose, _answer(BUGGY, prose[:4000]), _answer(GOOD)]
+    backend = OpenAIChat(chat.base_url, "sk-test", "test-model")
+    assert backend.context_tokens() == 6144
+    res = generate("door_open30", "open the door to 30 degrees", backend, out=tmp_path / "g.py", max_rounds=3,
+                   validator=validator)
+    assert res.ok and res.n_rounds == 3
+    bodies = [r["body"] for r in chat.requests if r["path"] == "/v1/chat/completions"]
+    assert len(bodies) == 3 and all(0 < b["max_tokens"] <= 2048 for b in bodies)
+    assert all(prose[:200] not in m["content"] for b in bodies[1:] for m in b["messages"])
+    second, third = bodies[1]["messages"], bodies[2]["messages"]
+    assert second[2]["content"].startswith("```python") and "no python code block" in second[2]["content"]
+    assert "IndexError" in third[-1]["content"] and "states[..., 39]" in third[-2]["content"]
+    logged = [r["request"] for r in res.rounds]
+    assert all(r["context_tokens"] == 6144 and r["estimated_prompt_tokens"] + r["max_tokens"] <= 6144
+               for r in logged)
+
+
+def test_a_prompt_larger_than_the_context_is_one_clear_error(chat, validator, tmp_path):
+    chat.context = 1024
+    backend = OpenAIChat(chat.base_url, "sk-test", "test-model")
+    log = tmp_path / "g.rounds.jsonl"
+    with pytest.raises(BackendError, match="leaves no room for a 512-token reply in a context of 1024"):
+        generate("door_open30", "open the door", backend, out=tmp_path / "g.py", validator=validator)
+    assert "error" in json.loads(log.read_text().splitlines()[0])
+    assert not chat.requests or all(r["path"] != "/v1/chat/completions" for r in chat.requests)
+
+
+def test_context_budget_drops_the_oldest_attempts_then_cuts_the_code():
+    from bench.llm_guidance.budget import ContextBudget, ContextError
+
+    base = [{"role": "system", "content": "s" * 300}, {"role": "user", "content": "u" * 3000}]
+    attempts = [("\n".join(f"x{i} = {i}" for i in range(300)), f"feedback {k}") for k in range(4)]
+    free = ContextBudget(None, 1000)
+    msgs, max_tokens, info = free.request(base, attempts)
+    assert len(msgs) == 2 + 8 and max_tokens == 1000 and info["attempts_sent"] == 4
+    small = ContextBudget(3000, 1000)
+    msgs, max_tokens, info = small.request(base, attempts)
+    assert small.estimate(msgs) + max_tokens <= 3000 and 0 < info["attempts_sent"] < 4
+    assert msgs[-1]["content"] == "feedback 3", "the newest attempt is the one kept"
+    tight = ContextBudget(2200, 1000)
+    msgs, max_tokens, info = tight.request(base, attempts)
+    assert info["attempts_sent"] == 1 and info["code_cut"] and "cut to fit" in msgs[-2]["content"]
+    assert tight.estimate(msgs) + max_tokens <= 2200
+    with pytest.raises(ContextError):
+        ContextBudget(1000, 1000).request(base, attempts)
+    tight.observe(msgs, {"prompt_tokens": 400})  # the server counts fewer tokens: more characters per token
+    assert tight.chars_per_token > 3.5
