@@ -19,7 +19,7 @@ DEFAULT_MAX_TOKENS = 2048  # a guide file is 60-150 lines: about 600-2000 tokens
 MIN_COMPLETION = 512  # below this a complete guide file cannot come back
 CHARS_PER_TOKEN = 3.5  # before the server reports usage (BPE tokenizers give 3.5-4.5 on English and code)
 MESSAGE_OVERHEAD = 8  # chat-template tokens around each message
-SAFETY = 0.9  # keep estimates this far inside the context
+SAFETY = 0.9  # estimates are inflated by 1 / SAFETY: an upper bound of what the server will count
 
 
 class ContextError(RuntimeError):
@@ -37,7 +37,7 @@ class ContextBudget:
 
     def estimate(self, messages: list[dict]) -> int:
         chars = sum(len(m.get("content") or "") for m in messages)
-        return math.ceil(chars / self.chars_per_token) + MESSAGE_OVERHEAD * len(messages)
+        return math.ceil(chars / self.chars_per_token / SAFETY) + MESSAGE_OVERHEAD * len(messages)
 
     def observe(self, messages: list[dict], usage: dict | None) -> None:
         """Recalibrate from the server's count of the prompt it was just sent."""
@@ -48,7 +48,7 @@ class ContextBudget:
         self.chars_per_token = max(1.0, chars / (tokens - MESSAGE_OVERHEAD * len(messages)))
 
     def _room(self) -> float:
-        return self.context_tokens * SAFETY
+        return self.context_tokens
 
     def request(self, base: list[dict], attempts: list[tuple[str, str]]) -> tuple[list[dict], int, dict]:
         """``(messages, max_tokens, info)`` for the next request: ``base`` (system + task prompt), then as many of
@@ -97,15 +97,17 @@ def _cut_to(pair: list[dict], budget: float, est: ContextBudget) -> list[dict] |
     """The attempt with its code cut to its first lines so that the pair costs at most ``budget`` tokens (None
     where not even its report fits)."""
     feedback = pair[1]
-    room = budget - est.estimate([feedback]) - MESSAGE_OVERHEAD
     code = pair[0]["content"].removeprefix("```python\n").removesuffix("\n```")
     lines = code.split("\n")
-    keep = []
-    for line in lines:
-        if math.ceil((sum(len(x) + 1 for x in keep) + len(line) + 80) / est.chars_per_token) > room:
-            break
-        keep.append(line)
-    if not keep:
+
+    def cut(n: int) -> list[dict]:
+        note = f"# ... {len(lines) - n} more lines, cut to fit the model's context"
+        return [{"role": "assistant", "content": _fenced("\n".join([*lines[:n], note]))}, feedback]
+
+    lo, hi = 0, len(lines)  # the most lines that fit: est.estimate grows with n
+    if est.estimate(cut(0)) > budget:
         return None
-    note = f"# ... {len(lines) - len(keep)} more lines, cut to fit the model's context"
-    return [{"role": "assistant", "content": _fenced("\n".join([*keep, note]))}, feedback]
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        lo, hi = (mid, hi) if est.estimate(cut(mid)) <= budget else (lo, mid - 1)
+    return cut(lo)
