@@ -21,6 +21,7 @@ import pytest
 from bench.compare_records import differences
 from bench.sweep.store import Store
 from tests import REPO_ROOT
+from tests.bench.sweep.test_sweep import data_root  # noqa: F401 - the 4-episode door set fixture
 
 ray = pytest.importorskip("ray")
 RAY = Path(sys.executable).with_name("ray")
@@ -116,18 +117,6 @@ def _assert_same_cells(ours: dict, ref: dict) -> None:
         assert ours[k]["summary"]["success_rate"] == ref[k]["summary"]["success_rate"], k
         assert ours[k]["summary"]["ghost_l2"] == ref[k]["summary"]["ghost_l2"], k
         assert not differences(ours[k], ref[k]), (k, differences(ours[k], ref[k]))
-
-
-@pytest.fixture(scope="module")
-def data_root(tmp_path_factory):
-    dapg = Path(os.environ.get("HAND_DAPG_DIR", REPO_ROOT.parent / "shared" / "data" / "hand_dapg"))
-    if not (dapg / "policies").is_dir():
-        pytest.skip(f"hand_dapg files not found at {dapg}")
-    from data_collection import adroit
-
-    root = tmp_path_factory.mktemp("ray_data")
-    adroit.build_dapg("door", episodes=4, seed=0, root=root, dapg_dir=dapg, workers=1, chunk_size=4, progress=False)
-    return root
 
 
 @pytest.fixture(scope="module")
