@@ -25,7 +25,8 @@ install:
 	$(PIP) install -q torch==2.13.0
 	$(PIP) install -q -e ".[block,ray,dev]"
 
-# The whole test suite (what CI runs): 22.5 minutes measured on 2 cores shared with two training jobs.
+# The whole test suite (what CI runs): 574 s in CI at the last stop; 22.5 min on 2 cores shared with two training
+# jobs before the two-node Ray tests, which took 7 more minutes there.
 test:
 	$(PY) -m pytest -q
 
