@@ -365,6 +365,7 @@ class DexHandDiff(DiffusionPlanner):
         composed = self.composed
         modules = (self.dynamics, self.inv_dyn, self.state_normalizer, self.action_normalizer)
         term_names = tuple(t.name for t in composed.spec.terms)
+        settings = (id(composed), repr(composed.spec))  # read once per plan: a plan changes no guide setting
 
         def keep(aux: tuple) -> None:  # what `composed(view)` keeps for the plan's info
             composed.last_terms = dict(zip(term_names, aux[:-1]))
@@ -380,7 +381,7 @@ class DexHandDiff(DiffusionPlanner):
                 total, terms, m = composed.evaluate(self._view(x, goal), dict(zip(names, factors)))
                 return (total, *terms.values(), m)
 
-            return PureReward(evaluate, (goal, *fixed.values()), key=(id(composed), repr(composed.spec), names),
+            return PureReward(evaluate, (goal, *fixed.values()), key=(*settings, names),
                               modules=modules, on_aux=keep)
 
         return pure
@@ -393,7 +394,8 @@ class DexHandDiff(DiffusionPlanner):
         c = self.config
         alpha = float(self.problem.guidance_scale if c.guidance_scale is None else c.guidance_scale)
         return Guidance(
-            fn=self._guide_fn(goal, user), pure=self._pure_guide(goal) if user is None else None, scale=alpha, target=c.guide_target,
+            fn=self._guide_fn(goal, user), pure=self._pure_guide(goal) if user is None else None, scale=alpha,
+            target=c.guide_target,
             n_steps=c.n_guide_steps,
             scale_by_variance=c.scale_by_variance,
             clip_grad_value=None if c.guide_max_step is None else c.guide_max_step / alpha,

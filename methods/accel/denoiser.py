@@ -6,8 +6,9 @@ through ~100 Python module calls, and at horizon 8 the Python side costs about a
 * ``"eager"``    -- the plain module.
 * ``"jit"``      -- (default) `torch.jit.trace` + `torch.jit.freeze` of the module, one graph per input signature
   (shapes, dtypes, device, which of cond / cond_mask are given). It runs the same ATen kernels in the same order
-  without the Python dispatch, so its outputs equal eager's bit for bit on the CPU (tests/methods/accel/test_denoiser.py checks
-  this for every sampler); it is 1.5-1.8x faster per forward on this CPU. Frozen graphs hold copies of the weights,
+  without the Python dispatch, so its outputs equal eager's bit for bit on the CPU
+  (tests/methods/accel/test_denoiser.py checks this for every sampler); it is 1.5-1.8x faster per forward on this
+  CPU. Frozen graphs hold copies of the weights,
   so the cache is keyed by every parameter's storage and version counter: an optimiser step, `load_state_dict`,
   an EMA swap or `.to()` retraces instead of running stale weights (checked once per sampling loop, inside
   `TracedDenoiser.fixed_weights`, else on every call). A module that cannot be traced falls back to eager with one

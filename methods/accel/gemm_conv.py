@@ -23,7 +23,8 @@ cases where the layer-by-layer measurements favour it; every other call runs the
 choice depends only on shapes, so it is the same on every run.
 
 Either way the arithmetic is the same convolution summed in another order: outputs match ``nn.Conv1d`` to float
-rounding (about 1e-6 relative), not bit for bit (tests/methods/accel/test_denoiser.py checks layers, networks and plans).
+rounding (about 1e-6 relative), not bit for bit (tests/methods/accel/test_denoiser.py checks layers, networks and
+plans).
 """
 from __future__ import annotations
 
