@@ -204,7 +204,7 @@ def _parser():
     p.add_argument("--executor", default="local", help=f"one of {', '.join(EXECUTORS)}")
     p.add_argument("--workers", type=int, default=None, help="parallel jobs (default: the CPU count)")
     p.add_argument("--threads", type=int, default=1, help="torch threads per job (default 1)")
-    p.add_argument("--ray-address", default=None, help="join this Ray cluster (default: start a local one)")
+    p.add_argument("--ray-address", default=None, help="join this Ray cluster (default: start a local one, whatever RAY_ADDRESS says)")
     p.add_argument("--gpus-per-job", type=float, default=0.0, help="Ray: GPUs each job asks for")
     p.add_argument("--store", default=None, help="results store (default $DEXBENCH_HOME/store)")
     p.add_argument("--ckpt-dir", default=None,

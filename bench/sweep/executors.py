@@ -126,8 +126,10 @@ class RayExecutor:
                     _check_reachable(address)
                     ray.init(address=address, log_to_driver=False, logging_level="ERROR")
                 else:
-                    ray.init(num_cpus=max(workers * threads, 1), include_dashboard=False, log_to_driver=False,
-                             logging_level="ERROR")
+                    # "local", not None: None would join whatever cluster RAY_ADDRESS or a stale
+                    # /tmp/ray/ray_current_cluster (left by any `ray start` on this machine) names.
+                    ray.init(address="local", num_cpus=max(workers * threads, 1), include_dashboard=False,
+                             log_to_driver=False, logging_level="ERROR")
                 self.started = True
         except (ConnectionError, RuntimeError, ValueError) as e:
             where = f"at {address}" if address else "locally"

@@ -47,7 +47,8 @@ import numpy as np
 from data_collection.block import env as benv
 from data_collection.block.config import BlockTrainConfig, get_config
 from data_collection.block.runs import (TrainError, _atomic_text, _rng_state, _set_rng_state, base_vec_env,
-                                        latest_checkpoint, load_checkpoint, make_vec_env)
+                                        latest_checkpoint, load_checkpoint, make_vec_env,
+                                        quiet_logger)
 from bench.tasks.block import MAX_STEPS
 
 FORMAT = "dexbench-block-learner-v1"
@@ -259,7 +260,8 @@ def check_identity(meta: dict, identity: dict, learner_dir) -> None:
 def build_model(cfg: BlockTrainConfig, seed: int, device: str = "cpu"):
     from sb3_contrib import TQC
 
-    return TQC("MultiInputPolicy", make_vec_env(cfg), seed=seed, device=device, verbose=0, **cfg.sb3_kwargs())
+    model = TQC("MultiInputPolicy", make_vec_env(cfg), seed=seed, device=device, verbose=0, **cfg.sb3_kwargs())
+    return quiet_logger(model)
 
 
 def load_learner(learner_dir, cfg: BlockTrainConfig, device: str = "cpu", identity: dict | None = None):

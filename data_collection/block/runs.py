@@ -140,6 +140,15 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
     return path
 
 
+def quiet_logger(model):
+    """Give the model a logger that writes nothing: SB3's own default, made at every learn() call, also leaves an
+    empty SB3-<time> folder in the temp directory each time."""
+    from stable_baselines3.common.logger import Logger
+
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
+
+
 def load_checkpoint(path: Path, cfg: BlockTrainConfig, device: str, custom_objects: dict | None = None):
     from collections import deque
 
@@ -148,6 +157,7 @@ def load_checkpoint(path: Path, cfg: BlockTrainConfig, device: str, custom_objec
     vec_env = make_vec_env(cfg)
     model = TQC.load(path / "model.zip", env=vec_env, device=device, force_reset=False,
                      custom_objects=custom_objects)
+    quiet_logger(model)
     model.load_replay_buffer(path / "replay_buffer.pkl", truncate_last_traj=False)  # we continue the episode
     with open(path / "state.pkl", "rb") as f:
         state = pickle.load(f)

@@ -86,7 +86,6 @@ def train(cfg: BlockTrainConfig, steps: int, run_dir=None, *, eval_every: int = 
     match; ``warmup_steps`` policy steps refill the replay buffer first), else fresh. ``save_learner``: write the
     compact learner there when the session ends (steps, max_minutes or target)."""
     import torch
-    from sb3_contrib import TQC
 
     from data_collection.block import learner as blearner
 
@@ -157,8 +156,7 @@ def train(cfg: BlockTrainConfig, steps: int, run_dir=None, *, eval_every: int = 
         log(f"[block train] new run folder {run_dir} from the learner {learner} ({model.num_timesteps} steps, "
             f"{history['wall_s']:.0f} s); warm-up of {warmup_steps} policy steps without updates")
     else:
-        model = TQC("MultiInputPolicy", make_vec_env(cfg), seed=seed, device=str(resolved), verbose=0,
-                    **cfg.sb3_kwargs())
+        model = blearner.build_model(cfg, seed, str(resolved))
         history = {"wall_s": 0.0, "evals": [], "curve": [], "best": None}
         log(f"[block train] new run in {run_dir}: config {cfg.name}, {n} env(s), device {resolved}")
     _atomic_text(run_dir / "eval.jsonl", _jsonl(history["evals"]))

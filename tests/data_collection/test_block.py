@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import tempfile
 
 import numpy as np
 import pytest
@@ -39,8 +40,11 @@ def test_configs_name_their_sources():
 
 @pytest.mark.parametrize("n_envs,learning_starts,norm", [(1, 150, False), (2, 250, False), (2, 250, True)],
                          ids=["1env-episode-boundary", "2envs-mid-episode", "2envs-obs-normalised"])
-def test_resume_is_bit_exact(tmp_path, n_envs, learning_starts, norm):
-    """300 steps, checkpoint, resume to 600 == 600 uninterrupted (with 2 envs 300 steps is mid-episode)."""
+def test_resume_is_bit_exact(tmp_path, n_envs, learning_starts, norm, monkeypatch):
+    """300 steps, checkpoint, resume to 600 == 600 uninterrupted (with 2 envs 300 steps is mid-episode); training
+    leaves no log folders in the temp directory."""
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
     cfg = get_config("tiny").with_changes(n_envs=n_envs, learning_starts=learning_starts, normalize_obs=norm)
     a = train(cfg, 600, tmp_path / "a", **KW)
     b300 = train(cfg, 300, tmp_path / "b", **KW)
@@ -63,6 +67,7 @@ def test_resume_is_bit_exact(tmp_path, n_envs, learning_starts, norm):
         assert (tmp_path / run / "best_actor.safetensors").is_file()
         assert [p.name for p in (tmp_path / run).glob("ckpt_*")] == ["ckpt_000000600"], "old checkpoints pruned"
     assert [e["success"] for e in a["evals"]] == [e["success"] for e in b["evals"]]
+    assert not list((tmp_path / "tmp").glob("SB3-*")), "training left SB3 log folders in the temp directory"
     if norm:
         ra, rb = a["model"].get_vec_normalize_env().obs_rms, b["model"].get_vec_normalize_env().obs_rms
         assert all(np.array_equal(ra[k].mean, rb[k].mean) and ra[k].count == rb[k].count for k in ra)

@@ -263,10 +263,13 @@ def test_sweep_user_errors_are_one_line(args, expect, tmp_path):
     assert len(lines) == 1 and expect in lines[0], p.stderr
 
 
-def test_ray_executor_runs_a_tiny_sweep(data_root, tmp_path):
+def test_ray_executor_runs_a_tiny_sweep(data_root, tmp_path, monkeypatch):
+    """Without an address the executor starts its own instance, even where RAY_ADDRESS (here a dead one) or a stale
+    /tmp/ray/ray_current_cluster from an earlier `ray start` names another."""
     pytest.importorskip("ray")
     from bench.sweep.executors import RayExecutor
 
+    monkeypatch.setenv("RAY_ADDRESS", "127.0.0.1:9")
     ex = RayExecutor(workers=1)
     try:
         res = _run(_table(("diffuser",), ("door_open30", "door_open90")), tmp_path, data_root, executor=ex)
