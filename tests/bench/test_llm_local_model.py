@@ -44,6 +44,8 @@ pytestmark = pytest.mark.skipif(_missing() is not None,
                                        f"pip install -e '.[llm-local]'")
 
 
+# One thread: llama.cpp's threads spin while they wait for each other, so two of them on two cores that other work
+# shares generate 4x slower than one (10 against 38 tokens/s here, beside two training jobs).
 @pytest.fixture(scope="module")
 def local_server(tmp_path_factory):
     with socket.socket() as s:
@@ -51,7 +53,7 @@ def local_server(tmp_path_factory):
         port = s.getsockname()[1]
     log = tmp_path_factory.mktemp("llama") / "server.log"
     proc = subprocess.Popen([sys.executable, "-m", "llama_cpp.server", "--model", str(_gguf()), "--host",
-                             "127.0.0.1", "--port", str(port), "--n_ctx", str(CONTEXT), "--n_threads", "2",
+                             "127.0.0.1", "--port", str(port), "--n_ctx", str(CONTEXT), "--n_threads", "1",
                              "--model_alias", "smollm2"],
                             stdout=open(log, "w"), stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}/v1"
