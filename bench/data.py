@@ -318,6 +318,20 @@ def _selection(task, max_episodes: int | None) -> str:
     return selection
 
 
+def candidate_dataset_ids(task, source: str = "auto") -> tuple[str, ...]:
+    """The dataset ids (with the task's selection) that `dataset_identity(task, source)` can report, without the
+    data: what a results store's cells are matched against when the dataset is not on this machine."""
+    sel = _selection(task, None)
+    if task.train_data == "block":
+        return (task.dataset_id + sel,)
+    from data_collection.adroit import HUMAN_DATASET_ID, d4rl_dataset_id, dapg_dataset_id
+
+    ids = {"auto": (d4rl_dataset_id(task.train_data), dapg_dataset_id(task.train_data)),
+           "minari": (d4rl_dataset_id(task.train_data),), "dapg": (dapg_dataset_id(task.train_data),),
+           "human": (HUMAN_DATASET_ID,)}.get(source, ())
+    return tuple(i + sel for i in ids)
+
+
 def dataset_identity(task, source: str = "auto", root=None, max_episodes: int | None = None) -> tuple[str, str]:
     """(dataset_id, dataset_hash) exactly as `training_episodes` would report them, without reading episodes."""
     if isinstance(task, str):

@@ -254,6 +254,7 @@ def _provenance(table, preset, store, summary, plan) -> dict:
             "cell_commits": commits, "eval_wall_s_total": float(sum(cell_s)),
             "models": _models(pairs, store),
             "render_git": git_commit(), "render_machine": machine("cpu"), "versions": versions(),
+            "datasets_from_store": list(plan.notes),
             "note": "per-cell provenance (commit, machine, wall time, seeds) is in each store record; "
                     f"per-episode records are in {table.name}.episodes.csv"}
 
@@ -283,6 +284,7 @@ def render_table(table, preset, store, out: Path, plan, n_boot: int = 2000) -> l
     for reason, part in skipped.groupby("reason", sort=True):
         which = ", ".join(f"{m} on {t}" for m, t in zip(part["method"], part["task"]))
         notes.append(f"- Skipped {which}: {reason}")
+    notes += [f"- {n}." for n in plan.notes]
     stats = []
     if table.metric != "control_hz" and summary["ci_low"].notna().any():
         d = DIGITS[table.metric]
@@ -339,7 +341,8 @@ def render_tables(tables, preset, store, out, *, data_source="auto", data_root=N
     from bench.sweep.plan import plan_sweep
 
     if plan is None:
-        plan = plan_sweep(tables, preset, data_source=data_source, data_root=data_root, device=device)
+        plan = plan_sweep(tables, preset, data_source=data_source, data_root=data_root, device=device,
+                          recorded_datasets=store.dataset_identities)
     paths = []
     for t in tables:
         paths += render_table(t, preset, store, out, plan, n_boot=n_boot)

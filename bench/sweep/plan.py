@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 
 @dataclass
@@ -30,6 +31,7 @@ class SweepPlan:
     skipped: dict = field(default_factory=dict)  # (method, task, guide) -> reason
     model_of: dict = field(default_factory=dict)  # model key -> (method, task) that trains it
     entry_cells: dict = field(default_factory=dict)  # (table, row, col) -> [cell keys]
+    notes: list = field(default_factory=list)  # what the plan assumed (a dataset identity taken from the store)
 
 
 def _repo_path(p: str) -> Path:
@@ -39,16 +41,43 @@ def _repo_path(p: str) -> Path:
     return path if path.is_absolute() else REPO / path
 
 
-def model_identity(method: str, task, preset, data_source: str, data_root, cache: dict) -> tuple[str, object]:
-    """(model key, planner config) of `method` on `task` under `preset`, without loading episodes or weights."""
-    from bench.data import dataset_identity
+def recorded_dataset_identity(task, data_source: str, recorded: dict[str, set[str]], err) -> tuple[str, str]:
+    """The one (dataset id, hash) that stored cells were made from for this task and source, for a dataset that is
+    not on this machine (`err`, its DataError, is raised again when there is none, or more than one)."""
+    from bench.data import DataError, candidate_dataset_ids
+
+    found = [(i, h) for i in candidate_dataset_ids(task, data_source) for h in sorted(recorded.get(i, ()))]
+    if len(found) == 1:
+        return found[0]
+    if found:
+        raise DataError(f"{str(err).splitlines()[0]}; the store holds cells of {len(found)} versions of it "
+                        f"({', '.join(f'{i} {h}' for i, h in found)}): build the dataset or pass --data-source")
+    raise err
+
+
+def model_identity(method: str, task, preset, data_source: str, data_root, cache: dict,
+                   recorded: Callable[[], dict] | None = None) -> tuple[str, object]:
+    """(model key, planner config) of `method` on `task` under `preset`, without loading episodes or weights.
+    Where the dataset is absent and `recorded` is given (the store's `dataset_identities`), the identity the stored
+    cells name stands in for it (`cache["notes"]` says so)."""
+    from bench.data import DataError, dataset_identity
     from bench.problem import planning_problem
     from methods import registry
     from methods.planner import checkpoint_meta
 
     dkey = (task.train_data, task.split.name if task.split else None, data_source, str(data_root))
     if dkey not in cache:
-        cache[dkey] = dataset_identity(task, data_source, data_root)
+        try:
+            cache[dkey] = dataset_identity(task, data_source, data_root)
+        except DataError as err:
+            if recorded is None:
+                raise
+            if "recorded" not in cache:
+                cache["recorded"] = recorded()
+            cache[dkey] = recorded_dataset_identity(task, data_source, cache["recorded"], err)
+            cache.setdefault("notes", []).append(
+                f"{cache[dkey][0]} is not on this machine: its identity (hash {cache[dkey][1]}) is the one the "
+                f"store's cells name")
     dataset_id, dataset_hash = cache[dkey]
     problem = planning_problem(task, max_episode_steps=preset.protocol.max_episode_steps)
     entry = registry.get_method(method).resolve(problem)
@@ -94,8 +123,11 @@ def denoiser_spec(backend: str | None = None) -> dict:
     return {} if name in BITWISE_BACKENDS else {"denoiser": name}
 
 
-def plan_sweep(tables, preset, *, data_source="auto", data_root=None, device="cpu", denoiser=None) -> SweepPlan:
-    """The cells of `tables` under `preset` and their keys; `denoiser`: the backend the cells are evaluated with."""
+def plan_sweep(tables, preset, *, data_source="auto", data_root=None, device="cpu", denoiser=None,
+               recorded_datasets: Callable[[], dict] | None = None) -> SweepPlan:
+    """The cells of `tables` under `preset` and their keys; `denoiser`: the backend the cells are evaluated with.
+    `recorded_datasets` (a report's store's `dataset_identities`): where a dataset is absent, key its cells by the
+    identity stored cells name, so that a checkout without the data still finds the committed results."""
     import dataclasses
 
     from bench.evaluation.cell import eval_config_for
@@ -122,7 +154,8 @@ def plan_sweep(tables, preset, *, data_source="auto", data_root=None, device="cp
                         continue
                     guide_sha = hashlib.sha256(gp.read_bytes()).hexdigest()
                 try:
-                    mkey, config = model_identity(e.method, task, preset, data_source, data_root, cache)
+                    mkey, config = model_identity(e.method, task, preset, data_source, data_root, cache,
+                                                  recorded_datasets)
                 except DataError as err:
                     plan.skipped[ident] = str(err).splitlines()[0]
                     continue
@@ -144,6 +177,7 @@ def plan_sweep(tables, preset, *, data_source="auto", data_root=None, device="cp
                 plan.model_of.setdefault(mkey, (e.method, task.id))
                 seen[ident] = keys
             plan.entry_cells[(table.name, e.row, e.col)] = seen[ident]
+    plan.notes = cache.get("notes", [])
     return plan
 
 

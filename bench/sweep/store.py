@@ -77,6 +77,15 @@ class Store:
             return []
         return sorted(p.stem for p in self.cells.glob("*/*.json"))
 
+    def dataset_identities(self) -> dict[str, set[str]]:
+        """Dataset id -> the dataset hashes the stored cells' models were trained on."""
+        out: dict[str, set[str]] = {}
+        for k in self.keys():
+            ds = (self.get(k) or {}).get("dataset") or {}
+            if ds.get("id") and ds.get("hash"):
+                out.setdefault(ds["id"], set()).add(ds["hash"])
+        return out
+
     def corrupt(self) -> list[Path]:
         """Files in the store that do not hold a valid record under their own key."""
         return [self.path(k) for k in self.keys() if self.get(k) is None]

@@ -206,6 +206,35 @@ def test_render_matches_a_hand_made_store(data_root, tmp_path):
     assert prov["cells"] == {"done": 1, "not run": 1} and prov["models"] == {}
 
 
+def test_a_checkout_without_the_dataset_renders_the_stored_cells(data_root, tmp_path):
+    """The committed store renders where the training data is absent: the dataset identity its cells name keys
+    them (and the table says so); two versions of the dataset in the store are ambiguous, and none is skipped."""
+    from bench.data import dataset_identity
+    from bench.report import render_tables
+
+    table = _table(("dexhanddiff",), ("door_open30", "door_open90"))
+    ds_id, ds_hash = dataset_identity("door_open30", "auto", data_root)
+    plan = plan_sweep([table], SMOKE, data_root=data_root)
+    store = Store(tmp_path / "store")
+    for c in plan.cells:
+        store.put(c.key, {"try": c.try_idx, "timing": {}, "dataset": {"id": ds_id, "hash": ds_hash},
+                          "episodes": [{"seed": i, "success": i == 0, "ghost_l2": 1.0} for i in range(2)]})
+    empty = tmp_path / "no_data"
+    empty.mkdir()
+    assert plan_sweep([table], SMOKE, data_root=empty).cells == []
+    blind = plan_sweep([table], SMOKE, data_root=empty, recorded_datasets=store.dataset_identities)
+    assert [c.key for c in blind.cells] == [c.key for c in plan.cells] and blind.entry_cells == plan.entry_cells
+    render_tables([table], SMOKE, store, tmp_path / "out", data_root=empty, n_boot=50)
+    md = (tmp_path / "out" / "mini.md").read_text()
+    assert "| dexhanddiff | 50.0 ± 0.0 | 50.0 ± 0.0 |" in md
+    assert f"{ds_id} is not on this machine" in md and ds_hash in md
+
+    other = store.get(store.keys()[0])
+    store.put("f" * 24, {**other, "dataset": {"id": ds_id, "hash": "0" * 16}})
+    two = plan_sweep([table], SMOKE, data_root=empty, recorded_datasets=store.dataset_identities)
+    assert two.cells == [] and all("2 versions" in r for r in two.skipped.values())
+
+
 def test_sweep_of_some_methods_renders_the_whole_table(data_root, tmp_path, monkeypatch):
     """`--methods diffuser` runs only diffuser cells but the table it writes keeps the other rows of the store."""
     from bench import tables as tables_mod
