@@ -53,8 +53,8 @@ class ContextBudget:
     def request(self, base: list[dict], attempts: list[tuple[str, str]]) -> tuple[list[dict], int, dict]:
         """``(messages, max_tokens, info)`` for the next request: ``base`` (system + task prompt), then as many of
         the newest ``attempts`` (code, feedback) as fit beside a completion of ``max_tokens``."""
-        pairs = [[{"role": "assistant", "content": _fenced(code)}, {"role": "user", "content": feedback}]
-                 for code, feedback in attempts]
+        pairs = [[{"role": "assistant", "content": _fenced(code) if code.strip() else NO_CODE},
+                  {"role": "user", "content": feedback}] for code, feedback in attempts]
         info = {"context_tokens": self.context_tokens, "attempts_total": len(attempts)}
         if self.context_tokens is None:  # unknown context: bound the completion only
             msgs = [*base, *(m for p in pairs for m in p)]
@@ -89,6 +89,11 @@ class ContextBudget:
         return msgs, max_tokens, info
 
 
+# What stands for an attempt that held no code. Not a fenced block: a small model shown a placeholder block as its
+# own earlier reply sends that block back (SmolLM2-135M did, round after round; results/cpu/llm_local).
+NO_CODE = "(That reply held no Python code block.)"
+
+
 def _fenced(code: str) -> str:
     return f"```python\n{code.rstrip()}\n```"
 
@@ -97,6 +102,8 @@ def _cut_to(pair: list[dict], budget: float, est: ContextBudget) -> list[dict] |
     """The attempt with its code cut to its first lines so that the pair costs at most ``budget`` tokens (None
     where not even its report fits)."""
     feedback = pair[1]
+    if pair[0]["content"] == NO_CODE:
+        return pair if est.estimate(pair) <= budget else None
     code = pair[0]["content"].removeprefix("```python\n").removesuffix("\n```")
     lines = code.split("\n")
 

@@ -226,8 +226,7 @@ def generate(task, instruction: str, backend, *, out: str | Path | None = None, 
                 result.ok, result.code, result.report = True, code, report
                 break
             # the next request carries this attempt's code, not its prose, with the report (budget.py)
-            attempts.append((code if code else "# (the reply held no python code block)",
-                             feedback_message(report, code, problem, rnd, max_rounds)))
+            attempts.append((code or "", feedback_message(report, code, problem, rnd, max_rounds)))
         if result.ok and out is not None:
             model = str(getattr(backend, "model", "") or "")
             text = guide_text(result.code, prompt, model, result.rounds, result.report, sidecar.name,

@@ -467,6 +467,8 @@ def test_generated_guide_drives_a_smoke_bench_run(fixed_run, data_root, tmp_path
 def test_rounds_stay_inside_a_small_context(chat, validator, tmp_path):
     """A small model's first reply fills its context with prose and no code; the next rounds still fit, because a
     feedback round carries the previous attempt's code and report, not its prose."""
+    from bench.llm_guidance.budget import NO_CODE
+
     chat.context = 6144  # the door prompt is about 3000 tokens at 4 characters a token
     prose = "Let me think about the door. " * 700  # ~20k characters, no code block
     chat.script[:] = [prose, _answer(BUGGY, prose[:4000]), _answer(GOOD)]
@@ -479,7 +481,8 @@ def test_rounds_stay_inside_a_small_context(chat, validator, tmp_path):
     assert len(bodies) == 3 and all(0 < b["max_tokens"] <= 2048 for b in bodies)
     assert all(prose[:200] not in m["content"] for b in bodies[1:] for m in b["messages"])
     second, third = bodies[1]["messages"], bodies[2]["messages"]
-    assert second[2]["content"].startswith("```python") and "no python code block" in second[2]["content"]
+    # a codeless attempt is a plain note, not a block a small model could send back (SmolLM2-135M did)
+    assert second[2]["role"] == "assistant" and second[2]["content"] == NO_CODE and "```" not in NO_CODE
     assert "IndexError" in third[-1]["content"] and "states[..., 39]" in third[-2]["content"]
     logged = [r["request"] for r in res.rounds]
     assert all(r["context_tokens"] == 6144 and r["estimated_prompt_tokens"] + r["max_tokens"] <= 6144
@@ -497,7 +500,7 @@ def test_a_prompt_larger_than_the_context_is_one_clear_error(chat, validator, tm
 
 
 def test_context_budget_drops_the_oldest_attempts_then_cuts_the_code():
-    from bench.llm_guidance.budget import ContextBudget, ContextError
+    from bench.llm_guidance.budget import NO_CODE, ContextBudget, ContextError
 
     base = [{"role": "system", "content": "s" * 300}, {"role": "user", "content": "u" * 3000}]
     attempts = [("\n".join(f"x{i} = {i}" for i in range(300)), f"feedback {k}") for k in range(4)]
@@ -512,6 +515,8 @@ def test_context_budget_drops_the_oldest_attempts_then_cuts_the_code():
     msgs, max_tokens, info = tight.request(base, attempts)
     assert info["attempts_sent"] == 1 and info["code_cut"] and "cut to fit" in msgs[-2]["content"]
     assert tight.estimate(msgs) + max_tokens <= 2200
+    msgs, _, info = tight.request(base, [*attempts, ("", "no code: reply with a block")])
+    assert msgs[-2]["content"] == NO_CODE and not info["code_cut"], "a codeless attempt is never cut"
     with pytest.raises(ContextError):
         ContextBudget(1000, 1000).request(base, attempts)
     tight.observe(msgs, {"prompt_tokens": 400})  # the server counts fewer tokens: more characters per token
