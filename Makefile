@@ -61,12 +61,14 @@ quick:
 quick-train:
 	$(PY) -m bench.run --method dexhanddiff --task door_open30 --preset quick --data-source dapg
 
-# 10-episode DAPG sets per Adroit task for the smoke preset (seconds); block needs the TQC expert's set.
+# 10-episode sets for the smoke preset (seconds): DAPG per Adroit task, and the committed TQC expert's for block.
 data-smoke:
 	@for t in door pen hammer relocate; do \
 	  test -f $(SMOKE_DATA)/dexbench/$$t/dapg-expert-v0/data/metadata.json || \
 	  $(PY) -m data_collection.adroit --task $$t --source dapg --episodes 10 --workers 1 --chunk-size 10 \
 	    --out $(SMOKE_DATA) --no-progress || exit 1; done
+	@test -f $(SMOKE_DATA)/dexbench/block-rotate-z/tqc-expert-v0/data/metadata.json || \
+	  $(PY) -m data_collection.block collect --episodes 10 --out $(SMOKE_DATA) --quiet
 
 # The paper's tables (PRESET=smoke|quick|paper, EXECUTOR=local|ray, WORKERS=N); reruns resume from the store.
 table1 table2 table3 table4 ablation door-curve: $(TABLE_DEPS)
