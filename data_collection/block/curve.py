@@ -16,7 +16,7 @@ def _rows(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
 
 
-def plot_runs(run_dirs, out, target: float = 0.8) -> Path:
+def plot_runs(run_dirs, out, target: float = 0.8, collect_bar: float = 0.6) -> Path:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -27,26 +27,29 @@ def plot_runs(run_dirs, out, target: float = 0.8) -> Path:
         evals = _rows(run / "eval.jsonl")
         if not evals:
             raise FileNotFoundError(f"{run}: no eval.jsonl (not a block training run folder?)")
-        ident = json.loads((run / "run.json").read_text()).get("identity", {}) if (run / "run.json").is_file() else {}
-        label = ident.get("config", run.name)
+        label = run.name  # folder names are unique; several folders of one config continue each other
         steps = [e["steps"] for e in evals]
         succ = [e["success"] for e in evals]
         hours = [e["wall_s"] / 3600 for e in evals]
-        line, = ax_steps.plot(steps, succ, marker="o", label=f"{label} (eval, {evals[0]['n_episodes']} seeded ep.)")
-        ax_wall.plot(hours, succ, marker="o", color=line.get_color(), label=label)
+        line, = ax_steps.plot(steps, succ, marker="o", markersize=4, label=label)
+        ax_wall.plot(hours, succ, marker="o", markersize=4, color=line.get_color())
         curve = _rows(run / "curve.jsonl")
         if curve:
             ax_steps.plot([c["steps"] for c in curve], [c["train_success_last100"] or 0 for c in curve],
-                          color=line.get_color(), alpha=0.35, linewidth=1, label=f"{label} (train, last 100)")
+                          color=line.get_color(), alpha=0.35, linewidth=1)
     for ax in (ax_steps, ax_wall):
         ax.axhline(target, color="grey", linestyle="--", linewidth=1)
+        ax.axhline(collect_bar, color="grey", linestyle=":", linewidth=1)
         ax.set_ylim(0, 1)
         ax.grid(alpha=0.3)
     ax_steps.set_xlabel("env steps")
     ax_wall.set_xlabel("wall time (hours, this machine)")
     ax_steps.set_ylabel("deterministic success")
-    ax_steps.legend(fontsize=7, loc="upper left")
-    fig.suptitle("TQC+HER on HandManipulateBlockRotateZ-v1 (dashed: the 0.8 expert bar)", fontsize=10)
+    ax_steps.legend(fontsize=7, loc="lower right")
+    fig.suptitle(f"TQC+HER on HandManipulateBlockRotateZ-v1: evaluation on 100 seeded episodes (dots), training "
+                 f"success of the last 100 episodes (thin)\ndashed: the {target} expert bar; dotted: the "
+                 f"{collect_bar} collection bar. A later folder of a config holds the earlier folders' history too",
+                 fontsize=9)
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
