@@ -220,6 +220,25 @@ def test_half_split_on_collected_data(random_set):
     assert all(BLOCK_HALF.sample_goal(rng)["yaw"] < 0 for _ in range(20)), "and tests on negative yaw"
 
 
+def test_committed_expert_collects_only_successful_episodes(tmp_path, monkeypatch):
+    """The committed actor (results/block_expert/actor.safetensors, the default policy) passes its own bar on the
+    collector's seeds too, and what it writes is a Minari dataset of successful episodes only, each of which
+    bench's rule scores successful, with the expert's rate in the metadata."""
+    import minari
+
+    assert bcollect.DEFAULT_POLICY.is_file() and BlockExpert(bcollect.DEFAULT_POLICY).meta["eval"]["success"] >= 0.6
+    out = bcollect.collect(episodes=4, out=tmp_path, chunk_size=4, progress=False, argv=["test"])
+    assert out["kept"] == 4 and out["tries"] >= 4
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))  # minari's own loader, not ours
+    ds = minari.load_dataset(DATASET_ID)
+    assert ds.total_episodes == 4
+    prov = ds.storage.metadata["dexbench_provenance"]
+    assert prov["source"] != "random" and prov["keep_all"] is False and prov["rule_vs_info_flag_mismatches"] == 0
+    assert prov["n_successful_tries"] >= 4 and prov["success_rate"] == prov["n_successful_tries"] / prov["tries"]
+    for ep in ds:
+        assert bool(ep.infos["is_success"][-1]) and BLOCK_FULL.score_episode(ep)
+
+
 def test_missing_policy_names_the_train_command(tmp_path):
     with pytest.raises(bcollect.CollectError, match="data_collection.block train"):
         bcollect.collect(episodes=1, out=tmp_path, policy=tmp_path / "nope.safetensors", progress=False)
