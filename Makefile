@@ -34,8 +34,8 @@ ifeq ($(LLM_LOCAL),1)
 	CMAKE_ARGS="$(LLAMA_CMAKE_ARGS)" $(PIP) install -q -e ".[llm-local]"
 endif
 
-# The whole test suite (what CI runs): 574 s in CI at the last stop; 22.5 min on 2 cores shared with two training
-# jobs before the two-node Ray tests, which took 7 more minutes there.
+# The whole test suite (what CI runs): 980 s in CI at the last stop; 38 min on 2 cores shared with two long jobs
+# (block training and collection), the local-model LLM test (2.5 min there) included.
 test:
 	$(PY) -m pytest -q
 
