@@ -108,6 +108,15 @@ CONFIGS: dict[str, BlockTrainConfig] = {
                  "batch_size": "as fast", "net_arch": "as fast", "n_envs": "as fast", "torch_threads": "as fast",
                  "learning_rate": "fast's 1e-3 / ~3 for the late plateau (see the comment in config.py)"},
     ),
+    # The zoo's gamma 0.95 comes from the 50-step Fetch tasks; the HER baselines set gamma = 1 - 1/T, 0.99 for these
+    # 100-step episodes. gamma changes the value scale, so this is a fresh run: `fast` with only gamma changed, to
+    # compare against `fast`'s curve at equal steps.
+    "fast_g0.99": BlockTrainConfig(
+        name="fast_g0.99", batch_size=256, net_arch=(256, 256, 256), n_envs=2, torch_threads=2, gamma=0.99,
+        sources={**_COMMON_SOURCES,
+                 "batch_size": "as fast", "net_arch": "as fast", "n_envs": "as fast", "torch_threads": "as fast",
+                 "gamma": "OpenAI baselines HER: gamma = 1 - 1/T for T = 100-step episodes (Plappert et al. 2018)"},
+    ),
     "zoo": BlockTrainConfig(
         name="zoo", batch_size=2048, net_arch=(512, 512, 512), n_envs=1, torch_threads=2,
         sources={**_COMMON_SOURCES, "batch_size": ZOO_SRC, "net_arch": ZOO_SRC,

@@ -26,12 +26,13 @@ def _weights(model):
 
 
 def test_configs_name_their_sources():
-    fast, zoo, norm = CONFIGS["fast"], CONFIGS["zoo"], CONFIGS["fast_norm"]
+    fast, zoo, norm, g99 = CONFIGS["fast"], CONFIGS["zoo"], CONFIGS["fast_norm"], CONFIGS["fast_g0.99"]
     assert norm == fast.with_changes(name="fast_norm", normalize_obs=True), "fast_norm changes one factor"
+    assert g99 == fast.with_changes(name="fast_g0.99", gamma=0.99), "fast_g0.99 changes one factor"
     assert (fast.batch_size, fast.net_arch, fast.n_envs, fast.learning_rate, fast.gamma, fast.tau,
             fast.n_sampled_goal, fast.goal_selection_strategy) == (256, (256,) * 3, 2, 1e-3, 0.95, 0.05, 4, "future")
     assert (zoo.batch_size, zoo.net_arch) == (2048, (512,) * 3)
-    for cfg in (fast, zoo, norm):
+    for cfg in (fast, zoo, norm, g99):
         assert cfg.learning_starts > 100 * cfg.n_envs
         assert set(cfg.hyperparameters()) - {"name"} <= set(cfg.sources), "every hyperparameter has a source"
     with pytest.raises(KeyError):
