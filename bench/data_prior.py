@@ -11,7 +11,8 @@ entries that encode the goal change) and scored with the task's own success rule
 
 A half-side split trains on one side and tests on the other, so both numbers say how much of a score needs real
 adaptation. Relabelling is exact only where the goal does not act on the physics, true of every Adroit task here
-(the pen and relocate targets are sites the hand never touches; the door angle and nail depth are scoring targets).
+(the pen and relocate targets are sites the hand never touches; the door angle and nail depth are scoring targets),
+and of the block (its target is a visual body without contacts, and the flat observation does not hold the goal).
 
     python -m bench.data_prior --task pen_half [--source dapg] [--max-episodes N] [--out FILE.json]
 """
@@ -39,15 +40,13 @@ def test_goals(task, tries: int = PROTOCOL.tries, seeds: int = PROTOCOL.seeds, s
 
 def score_matrix(task, observations, goal_vectors, goals) -> np.ndarray:
     """success[g, e]: training episode e, relabelled to test goal g, meets the task's rule."""
-    if task.layout.obs_key is not None:
-        raise DataError(f"{task.id}: the data prior reads flat observations; this task's rule needs the dict ones")
     space = task.goal_space
     out = np.zeros((len(goals), len(observations)), dtype=bool)
     for g, goal in enumerate(goals):
         new = task.goal_vector(goal)
         for e, (obs, old) in enumerate(zip(observations, goal_vectors)):
             post = np.asarray(obs)[1:]  # the rule reads post-step observations; row 0 is the reset
-            out[g, e] = task.evaluate(space.relabel(post, old, new), goal)
+            out[g, e] = task.evaluate(space.rule_observations(space.relabel(post, old, new)), goal)
     return out
 
 

@@ -124,6 +124,11 @@ class GoalSpace(ABC):
         suits goal spaces whose goal is not in the observation (door angle, hammer depth): a copy."""
         return np.array(observations, copy=True)
 
+    def rule_observations(self, states: np.ndarray):
+        """What the task's rule reads, rebuilt from state rows (..., obs_dim) as the data holds them. The identity
+        for flat-observation envs; a dict-observation env (the Shadow Hand) rebuilds the keys its rule needs."""
+        return states
+
 
 @dataclass(frozen=True)
 class HalfSplit:

@@ -91,6 +91,11 @@ class BlockGoalSpace(GoalSpace):
         u.goal = g
         return u._get_obs()
 
+    def rule_observations(self, states):
+        # achieved_goal is (object_pos, object_quat): the last 7 entries of the flat observation (LAYOUT)
+        states = np.asarray(states)
+        return {"observation": states, "achieved_goal": states[..., 54:61]}
+
     def from_episode(self, episode):
         dg = np.asarray(episode.observations["desired_goal"])[0]
         quat = dg[3:7]

@@ -78,3 +78,40 @@ def test_data_prior_of_a_half_split(root):
     assert half["random_demo"] <= 0.1 and 0.0 <= half["best_demo"] <= 1.0
     same = prior.score_matrix(full, data.observations, data.goals, [{"target_pos": g} for g in data.goals[:3]])
     assert same[np.arange(3), np.arange(3)].tolist() == [bool(x) for x in own[:3]]
+
+
+def test_block_relabel_and_rule_view_match_the_simulator():
+    """The block's goal moves no body and is not in the flat observation; the rule's view rebuilt from the flat rows
+    is the env's achieved_goal, and scores a relabelled episode like the env's own rule."""
+    from gymnasium_robotics.utils import rotations
+
+    from bench.tasks.block import yaw_quat
+
+    task = get_task("block_half")
+    test_goal = prior.test_goals(task, tries=1, seeds=1)[0]
+    train_goal = task.split.sample(task.goal_space, np.random.default_rng(5), side="train")
+    env = task.make_env()
+    actions = np.random.default_rng(0).uniform(env.action_space.low, env.action_space.high,
+                                               size=(15, env.action_space.shape[0]))
+    env.close()
+    runs = []
+    for goal in (test_goal, train_goal):
+        env = task.make_env()
+        try:
+            rows = [env.reset(seed=11, options={"goal": goal})[0]]
+            rows += [env.step(a)[0] for a in actions]
+        finally:
+            env.close()
+        runs.append({k: np.asarray([r[k] for r in rows]) for k in ("observation", "achieved_goal", "desired_goal")})
+    a, b = runs
+    assert not np.allclose(a["desired_goal"], b["desired_goal"])  # the goals differ, so the test can fail
+    relabelled = task.goal_space.relabel(a["observation"], task.goal_vector(test_goal), task.goal_vector(train_goal))
+    np.testing.assert_allclose(relabelled, b["observation"], atol=1e-9)
+    view = task.goal_space.rule_observations(relabelled)
+    np.testing.assert_allclose(view["achieved_goal"], b["achieved_goal"], atol=1e-9)
+    final_quat = b["achieved_goal"][-1, 3:7]
+    assert task.evaluate(view, {"quat": final_quat})
+    flipped = {"quat": rotations.quat_mul(final_quat, yaw_quat(np.pi))}  # a rotation error of pi
+    assert not task.evaluate(view, flipped)
+    ok = prior.score_matrix(task, [a["observation"]], [task.goal_vector(test_goal)], [{"quat": final_quat}, flipped])
+    assert ok[:, 0].tolist() == [True, False]
