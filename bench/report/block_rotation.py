@@ -1,0 +1,81 @@
+"""Block cells against their starting point: the rotation error each episode started with and ended with.
+
+The block starts at a random yaw, so a final rotation error alone does not say whether a planner turned the block
+toward its goal. Leaving the block where it starts scores the start error, so that is the baseline to read the final
+error against. For every episode of the stored cells, the task's env is reset with the episode's seed (the
+protocol's start and goal), and the env's rotation distance is taken from the start and from the recorded final
+block quaternion (`final_goal_quantity`) to the goal.
+
+    python -m bench.report.block_rotation --store results/cpu/store --task block_half [--methods dexhanddiff,...]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import defaultdict
+
+import numpy as np
+
+from bench.sweep.store import Store
+from bench.tasks import get_task
+from bench.tasks.block import rotation_error
+
+
+def start_errors(task, seeds) -> np.ndarray:
+    """Rotation error (rad) between the block and its goal right after the seeded reset, per seed."""
+    out = []
+    for seed in seeds:
+        env = task.make_env()
+        try:
+            obs, _ = env.reset(seed=int(seed))
+        finally:
+            env.close()
+        out.append(float(rotation_error(obs["achieved_goal"][3:7], obs["desired_goal"][3:7])))
+    return np.asarray(out)
+
+
+def summarise(task, episodes: list[dict]) -> dict:
+    start = start_errors(task, [e["seed"] for e in episodes])
+    final = np.asarray([float(rotation_error(e["final_goal_quantity"], e["goal"])) for e in episodes])
+    tol = task.rule.predicate.rot_tol
+    return {
+        "episodes": len(episodes), "success": float(np.mean([e["success"] for e in episodes])),
+        "start_error_median": float(np.median(start)), "final_error_median": float(np.median(final)),
+        "final_closer_than_start": float(np.mean(final < start)),
+        "median_reduction": float(np.median(start - final)),
+        "final_error_min": float(final.min()), "start_error_min": float(start.min()),
+        "final_within_0.5": float(np.mean(final < 0.5)), "start_within_0.5": float(np.mean(start < 0.5)),
+        "rot_tol": tol,
+    }
+
+
+def cells_by_method(store: Store, task_id: str, methods=None) -> dict[str, list[dict]]:
+    """Episodes of every stored cell of `task_id`, per (method, model key, evaluation split)."""
+    out: dict[str, list[dict]] = defaultdict(list)
+    for key in store.keys():
+        rec = store.get(key)
+        if rec is None or rec.get("task") != task_id or (methods and rec.get("method") not in methods):
+            continue
+        split = rec.get("eval_config", {}).get("split", "test")
+        out[f"{rec['method']} ({rec['model_key']}, {split} split)"].extend(rec["episodes"])
+    return dict(sorted(out.items()))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.report.block_rotation", description=__doc__.split("\n\n")[0])
+    p.add_argument("--store", required=True)
+    p.add_argument("--task", default="block_half", choices=["block_half", "block_full"])
+    p.add_argument("--methods", default=None, help="comma-separated method ids (default: every one in the store)")
+    a = p.parse_args(argv)
+    task = get_task(a.task)
+    groups = cells_by_method(Store(a.store), a.task, a.methods.split(",") if a.methods else None)
+    if not groups:
+        print(f"error: no {a.task} cells in {a.store}", file=sys.stderr)
+        return 2
+    print(json.dumps({name: summarise(task, eps) for name, eps in groups.items()}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
