@@ -38,6 +38,9 @@ def start_errors(task, seeds) -> np.ndarray:
 def summarise(task, episodes: list[dict]) -> dict:
     start = start_errors(task, [e["seed"] for e in episodes])
     final = np.asarray([float(rotation_error(e["final_goal_quantity"], e["goal"])) for e in episodes])
+    q = np.asarray([e["final_goal_quantity"] for e in episodes], dtype=np.float64)
+    # the angle between the block's own z axis and world z: how far the block tipped over
+    tilt = np.degrees(np.arccos(np.clip(1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2), -1.0, 1.0)))
     tol = task.rule.predicate.rot_tol
     return {
         "episodes": len(episodes), "success": float(np.mean([e["success"] for e in episodes])),
@@ -46,6 +49,7 @@ def summarise(task, episodes: list[dict]) -> dict:
         "median_reduction": float(np.median(start - final)),
         "final_error_min": float(final.min()), "start_error_min": float(start.min()),
         "final_within_0.5": float(np.mean(final < 0.5)), "start_within_0.5": float(np.mean(start < 0.5)),
+        "final_tilt_median_deg": float(np.median(tilt)), "tipped_over_45deg": float(np.mean(tilt > 45.0)),
         "rot_tol": tol,
     }
 

@@ -36,6 +36,9 @@ def test_untouched_block_scores_its_start_and_a_solved_one_zero(tmp_path, capsys
     assert s["final_closer_than_start"] == 0.0 and abs(s["median_reduction"]) < 1e-6
     g = br.summarise(task, solved)
     assert g["final_error_median"] < 1e-3 and g["final_closer_than_start"] == 1.0 and g["success"] == 1.0
+    assert s["tipped_over_45deg"] == 0.0 and s["final_tilt_median_deg"] < 20  # the block rests flat at reset
+    upside_down = [{**e, "final_goal_quantity": [0.0, 1.0, 0.0, 0.0]} for e in still]  # pi about x
+    assert br.summarise(task, upside_down)["tipped_over_45deg"] == 1.0
 
     store = Store(tmp_path / "store")
     for key, method, eps in (("k1", "still", still), ("k2", "solver", solved)):
