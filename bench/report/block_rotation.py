@@ -25,13 +25,13 @@ from bench.tasks.block import rotation_error
 def start_errors(task, seeds) -> np.ndarray:
     """Rotation error (rad) between the block and its goal right after the seeded reset, per seed."""
     out = []
-    for seed in seeds:
-        env = task.make_env()
-        try:
+    env = task.make_env()  # the seed alone sets the start and the goal, so one env serves every episode
+    try:
+        for seed in seeds:
             obs, _ = env.reset(seed=int(seed))
-        finally:
-            env.close()
-        out.append(float(rotation_error(obs["achieved_goal"][3:7], obs["desired_goal"][3:7])))
+            out.append(float(rotation_error(obs["achieved_goal"][3:7], obs["desired_goal"][3:7])))
+    finally:
+        env.close()
     return np.asarray(out)
 
 

@@ -92,9 +92,9 @@ class BlockGoalSpace(GoalSpace):
         return u._get_obs()
 
     def rule_observations(self, states):
-        # achieved_goal is (object_pos, object_quat): the last 7 entries of the flat observation (LAYOUT)
-        states = np.asarray(states)
-        return {"observation": states, "achieved_goal": states[..., 54:61]}
+        states = np.asarray(states)  # achieved_goal is (object_pos, object_quat), both in the flat observation
+        pose = slice(LAYOUT.slice("object_pos").start, LAYOUT.slice("object_quat").stop)
+        return {"observation": states, "achieved_goal": states[..., pose]}
 
     def from_episode(self, episode):
         dg = np.asarray(episode.observations["desired_goal"])[0]
