@@ -3,7 +3,7 @@
     python -m bench.run --method M --task T [--preset smoke|quick|paper] [--tries N] [--seeds N]
         [--sampler ddpm|ddim|dpmsolver++] [--steps K] [--guide FILE] [--data-source auto|dapg|minari]
         [--data-root DIR] [--ckpt-dir DIR] [--out DIR] [--json] [--device cpu|cuda] [--retrain]
-        [--plan-horizon H] [--replan-every N] [--max-episode-steps N] [--split test|tune]
+        [--plan-horizon H] [--replan-every N] [--max-episode-steps N] [--split test|tune|train_side]
 
 Checkpoints: `<ckpt-dir>/<CheckpointMeta.key()>/` (default `$DEXBENCH_HOME/checkpoints`, else
 `~/.cache/dexbench/checkpoints`); the key covers method id + config, dataset id + hash and preset (name + training
@@ -30,6 +30,7 @@ from methods.provenance import dexbench_home, git_commit, machine, versions  # n
 SAMPLERS = ("ddpm", "ddim", "dpmsolver++")
 DATA_SOURCES = ("auto", "dapg", "minari")
 DEVICES = ("cpu", "cuda")
+SPLITS = ("test", "tune", "train_side")  # bench.evaluation.EVAL_SEED_BASE's keys, without importing torch to check
 
 
 class UserError(Exception):
@@ -89,7 +90,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--plan-horizon", type=int, default=None)
     p.add_argument("--replan-every", type=int, default=None)
     p.add_argument("--max-episode-steps", type=int, default=None)
-    p.add_argument("--split", default="test", help="test (reported goals) or tune (held-out tuning goals)")
+    p.add_argument("--split", default="test",
+                   help="test (reported goals), tune (held-out tuning goals) or train_side (goals from the training "
+                        "side of a half-side task: the in-distribution control, never reported)")
     p.add_argument("--max-episodes", type=int, default=None, help="train on at most N episodes")
     return p
 
@@ -173,8 +176,11 @@ def _validate(a) -> None:
         raise UserError(f"unknown data source {a.data_source!r}; valid: {', '.join(DATA_SOURCES)}")
     if a.device not in DEVICES:
         raise UserError(f"unknown device {a.device!r}; valid: {', '.join(DEVICES)}")
-    if a.split not in ("test", "tune"):
-        raise UserError(f"unknown split {a.split!r}; valid: test, tune")
+    if a.split not in SPLITS:
+        raise UserError(f"unknown split {a.split!r}; valid: {', '.join(SPLITS)}")
+    if a.split == "train_side" and get_task(a.task).split is None:
+        raise UserError(f"--split train_side: task {a.task} has no half-side split, so its goals have no training "
+                        "side (use a *_half task)")
     for name in ("tries", "seeds", "steps", "plan_horizon", "replan_every", "max_episode_steps", "max_episodes",
                  "threads"):
         v = getattr(a, name)

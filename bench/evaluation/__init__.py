@@ -26,7 +26,11 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-EVAL_SEED_BASE = {"test": 1_000_000, "tune": 2_000_000}  # far from data seeds (episode i of a dataset: seed i)
+EVAL_SEED_BASE = {"test": 1_000_000, "tune": 2_000_000, "train_side": 3_000_000}  # far from data seeds (seed i)
+# The side of a half-side split each evaluation split draws its goals from. "train_side" is the in-distribution
+# control: goals like the training data's, on starts no dataset episode used, so a half-side cell's failure can be
+# told apart from a model that fails on its own training distribution too.
+GOAL_SIDE = {"test": "test", "tune": "test", "train_side": "train"}
 SEEDS_PER_TRY = 1000  # seed_index < SEEDS_PER_TRY
 TIMING_SEED_OFFSET = 999  # the batch-1 timing episode of try t uses seed_index 999 (never a scored episode)
 
@@ -85,7 +89,8 @@ class EvalConfig:
     plan_horizon: int = 8
     replan_every: int = 8
     max_episode_steps: int | None = None
-    split: str = "test"  # "test": the reported goals; "tune": held-out goals for tuning (e.g. guidance scales)
+    split: str = "test"  # "test": the reported goals; "tune": held-out goals for tuning (e.g. guidance scales);
+    # "train_side": goals from the training side of a half-side split (an in-distribution control, never reported)
     device: str = "cpu"
     timing_episodes: int = 1
     rule: str | None = None
@@ -143,7 +148,7 @@ def run_batch(planner, task, seeds: list[int], cfg: EvalConfig, *, scale: np.nda
     """
     device = torch.device(cfg.device)
     kw = {} if cfg.max_episode_steps is None else {"max_episode_steps": int(cfg.max_episode_steps)}
-    envs = [task.make_env(rule=cfg.rule, **kw) for _ in seeds]
+    envs = [task.make_env(rule=cfg.rule, goal_side=GOAL_SIDE[cfg.split], **kw) for _ in seeds]
     planner.reset()  # per-episode planner state (e.g. DexHandDiff's adaptive guidance scales)
     bar = tqdm(total=envs[0].spec.max_episode_steps if envs[0].spec else None, desc=f"{task.id} x{len(seeds)}",
                unit="step", leave=False, disable=not cfg.progress)
@@ -260,7 +265,7 @@ def measure_control_frequency(planner, task, cfg: EvalConfig, try_idx: int = 0) 
     for i in range(cfg.timing_episodes):
         seed = episode_seed(try_idx + i, TIMING_SEED_OFFSET, cfg.split)
         gen = torch.Generator(device=device).manual_seed(seed)
-        env = task.make_env(rule=cfg.rule)
+        env = task.make_env(rule=cfg.rule, goal_side=GOAL_SIDE[cfg.split])
         o, info = env.reset(seed=seed)
         env.close()
         obs_t = torch.as_tensor(_state(task, o)[None], device=device)

@@ -22,21 +22,22 @@ from bench.tasks import get_task
 from bench.tasks.block import rotation_error
 
 
-def start_errors(task, seeds) -> np.ndarray:
-    """Rotation error (rad) between the block and its goal right after the seeded reset, per seed."""
+def start_errors(task, seeds, goals) -> np.ndarray:
+    """Rotation error (rad) between the block right after the seeded reset and the episode's recorded goal
+    quaternion, per seed. The seed alone sets the start, so one env serves every episode."""
     out = []
-    env = task.make_env()  # the seed alone sets the start and the goal, so one env serves every episode
+    env = task.make_env()
     try:
-        for seed in seeds:
+        for seed, goal in zip(seeds, goals):
             obs, _ = env.reset(seed=int(seed))
-            out.append(float(rotation_error(obs["achieved_goal"][3:7], obs["desired_goal"][3:7])))
+            out.append(float(rotation_error(obs["achieved_goal"][3:7], np.asarray(goal, dtype=np.float64))))
     finally:
         env.close()
     return np.asarray(out)
 
 
 def summarise(task, episodes: list[dict]) -> dict:
-    start = start_errors(task, [e["seed"] for e in episodes])
+    start = start_errors(task, [e["seed"] for e in episodes], [e["goal"] for e in episodes])
     final = np.asarray([float(rotation_error(e["final_goal_quantity"], e["goal"])) for e in episodes])
     q = np.asarray([e["final_goal_quantity"] for e in episodes], dtype=np.float64)
     # the angle between the block's own z axis and world z: how far the block tipped over

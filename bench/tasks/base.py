@@ -198,14 +198,22 @@ class TaskSpec:
     paper: str = ""  # what the paper says / its table entry
 
     # ---- goals ----
-    def sample_goal(self, rng: np.random.Generator) -> Goal:
-        """A test goal: from the test side of the split if the task has one, else from the full distribution."""
+    def sample_goal(self, rng: np.random.Generator, side: str = "test") -> Goal:
+        """A goal from one side of the split: "test" (the reported side; the full distribution for a task without
+        a split) or "train" (the training data's side, for an in-distribution control of a half-side model)."""
+        self.check_goal_side(side)
         if self.split is not None:
-            return self.split.sample(self.goal_space, rng, side="test")
+            return self.split.sample(self.goal_space, rng, side=side)
         return self.goal_space.sample(rng)
 
-    def sample_goal_for_seed(self, seed: int) -> Goal:
-        return self.sample_goal(goal_rng(seed))
+    def check_goal_side(self, side: str) -> None:
+        if side not in ("test", "train"):
+            raise ValueError(f"unknown goal side {side!r}; valid: test, train")
+        if side == "train" and self.split is None:
+            raise ValueError(f"task {self.id} has no half-side split, so its goals have no training side")
+
+    def sample_goal_for_seed(self, seed: int, side: str = "test") -> Goal:
+        return self.sample_goal(goal_rng(seed), side)
 
     def goal_vector(self, goal: Goal) -> np.ndarray:
         return np.asarray(self.goal_space.vector(goal), dtype=np.float64)
@@ -241,9 +249,10 @@ class TaskSpec:
         return self.get_rule(rule).evaluate(obs, goal, episode_step_infos(episode))
 
     # ---- env ----
-    def make_env(self, seed_goal: bool = True, rule: str | None = None, **kwargs):
-        """The env with the model edits applied, wrapped to sample/apply goals and score episodes."""
-        return TaskEnv(self, seed_goal=seed_goal, rule=rule, **kwargs)
+    def make_env(self, seed_goal: bool = True, rule: str | None = None, goal_side: str = "test", **kwargs):
+        """The env with the model edits applied, wrapped to sample/apply goals (from `goal_side` of the split) and
+        score episodes."""
+        return TaskEnv(self, seed_goal=seed_goal, rule=rule, goal_side=goal_side, **kwargs)
 
     # ---- docs ----
     def describe(self) -> str:

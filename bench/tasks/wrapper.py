@@ -44,15 +44,18 @@ class TaskEnv(gym.Wrapper):
     Goals: with `seed_goal=True` (default) every seeded reset draws its goal from `goal_rng(seed)`, so the same seed
     gives the same goal and the same observation; an unseeded reset continues the last generator. With
     `seed_goal=False` the goal generator is seeded once (from the first seeded reset) and then only continues.
-    `reset(options={"goal": g})` uses goal `g` instead of drawing one (e.g. to sweep door angles).
+    `reset(options={"goal": g})` uses goal `g` instead of drawing one (e.g. to sweep door angles). Drawn goals come
+    from the `goal_side` of a half-side split: "test" (the reported side) or "train" (the training data's side).
     """
 
     def __init__(self, task: "bench.tasks.base.TaskSpec", seed_goal: bool = True, rule: str | None = None,
-                 **kwargs: Any):
+                 goal_side: str = "test", **kwargs: Any):
         super().__init__(make_base_env(task, **kwargs))
         self.task = task
         self.rule = task.get_rule(rule)
         self.seed_goal = seed_goal
+        task.check_goal_side(goal_side)
+        self.goal_side = goal_side
         self._goal_rng: np.random.Generator | None = None
         self.goal: dict | None = None
         self._obs: list = []
@@ -68,7 +71,7 @@ class TaskEnv(gym.Wrapper):
         if self._goal_rng is None:
             self._goal_rng = np.random.default_rng()
         if goal is None:
-            goal = self.task.sample_goal(self._goal_rng)
+            goal = self.task.sample_goal(self._goal_rng, self.goal_side)
         self.goal = copy.deepcopy(goal)
         obs = self.task.goal_space.apply(self.env, self.goal, obs, info)
         info = dict(info)

@@ -85,6 +85,8 @@ def test_default_dirs_under_dexbench_home(data_root, tmp_path):
     (["--method", "diffuser", "--task", "door_open30", "--sampler", "euler"], "valid samplers: ddpm, ddim"),
     (["--method", "diffuser", "--task", "door_open30", "--tries", "0"], "--tries must be positive"),
     (["--method", "diffuser", "--task", "door_open30", "--steps", "-1"], "--steps must be positive"),
+    (["--method", "diffuser", "--task", "door_open30", "--split", "left"], "valid: test, tune, train_side"),
+    (["--method", "diffuser", "--task", "door_open30", "--split", "train_side"], "has no half-side split"),
 ])
 def test_user_errors_one_line_exit_2(tmp_path, args, expect):
     pytest.importorskip("methods.registry")

@@ -91,6 +91,26 @@ def test_relocate_goals_on_the_test_side():
     assert all(r["goal"][0] < 0 for r in res.records), "half-side relocation tests on the left half"
 
 
+def test_train_side_split_draws_training_goals_on_fresh_seeds():
+    task = get_task("relocate_half")
+    cfg = EvalConfig(tries=1, seeds=3, plan_horizon=4, replan_every=4, max_episode_steps=4, timing_episodes=0,
+                     split="train_side")
+    res = evaluate(StubPlanner(30), task, cfg, method_id="stub")
+    assert all(r["goal"][0] > 0 for r in res.records), "the in-distribution control draws right-half targets"
+    assert {r["seed"] for r in res.records} == {3_000_000, 3_000_001, 3_000_002}  # no dataset or test seed
+    with pytest.raises(ValueError, match="has no half-side split"):
+        evaluate(StubPlanner(30), get_task("relocate_full"), cfg, method_id="stub")
+    with pytest.raises(ValueError, match="unknown goal side"):
+        task.make_env(goal_side="left")
+
+
+def test_run_cli_splits_match_the_protocol():
+    from bench.evaluation import EVAL_SEED_BASE, GOAL_SIDE
+    from bench.run import SPLITS
+
+    assert SPLITS == tuple(EVAL_SEED_BASE) == tuple(GOAL_SIDE)
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # real planners from the registry (smoke preset), trained on a tiny DAPG door set
 # ---------------------------------------------------------------------------------------------------------------
