@@ -8,6 +8,7 @@ goal) to read the ball's start, and the ball's end is the recorded final ball - 
 the recorded target (`goal`).
 
     python -m bench.report.relocate_ball --store results/cpu/store --task relocate_half [--methods dexhanddiff,...]
+        [--records RUN.json ...]   # bench.run records too, e.g. the in-distribution control (--split train_side)
 """
 from __future__ import annotations
 
@@ -17,8 +18,7 @@ import sys
 
 import numpy as np
 
-from bench.report.block_rotation import cells_by_method
-from bench.sweep.store import Store
+from bench.report.block_rotation import add_source_args, episode_groups
 from bench.tasks import get_task
 
 BALL_REST_Z = 0.035  # the ball's centre height resting on the table (the env's reset puts it there)
@@ -70,14 +70,14 @@ def summarise(task, episodes: list[dict]) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.report.relocate_ball", description=__doc__.split("\n\n")[0])
-    p.add_argument("--store", required=True)
     p.add_argument("--task", default="relocate_half", choices=["relocate_half", "relocate_full"])
-    p.add_argument("--methods", default=None, help="comma-separated method ids (default: every one in the store)")
+    add_source_args(p)
     a = p.parse_args(argv)
     task = get_task(a.task)
-    groups = cells_by_method(Store(a.store), a.task, a.methods.split(",") if a.methods else None)
+    groups = episode_groups(a, a.task)
     if not groups:
-        print(f"error: no {a.task} cells in {a.store}", file=sys.stderr)
+        print(f"error: no {a.task} cells in {a.store or 'no store'} or {len(a.records or [])} record files",
+              file=sys.stderr)
         return 2
     print(json.dumps({name: summarise(task, eps) for name, eps in groups.items()}, indent=1))
     return 0

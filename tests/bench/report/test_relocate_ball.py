@@ -52,3 +52,19 @@ def test_untouched_ball_scores_its_start_and_where_balls_end(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out)
     assert list(out) == ["solver (m1, test split)"] and out["solver (m1, test split)"]["success"] == 1.0
     assert rb.main(["--store", str(tmp_path / "empty")]) == 2
+
+
+def test_run_records_are_read_and_a_bad_one_is_named(tmp_path, capsys):
+    import pytest
+
+    task = get_task("relocate_half")
+    rec = {"method": "solver", "task": "relocate_half", "checkpoint": {"key": "m9"},
+           "eval_config": {"split": "train_side"}, "episodes": _episodes(task, "start", 2)}
+    good, bad = tmp_path / "run.json", tmp_path / "bad.json"
+    good.write_text(json.dumps(rec))
+    bad.write_text("{not json")
+    assert rb.main(["--records", str(good)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert list(out) == ["solver (m9, train_side split)"] and out["solver (m9, train_side split)"]["episodes"] == 2
+    with pytest.raises(SystemExit, match="bad.json is not a bench.run record"):
+        rb.main(["--records", str(good), str(bad)])
