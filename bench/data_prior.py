@@ -10,7 +10,7 @@ entries that encode the goal change) and scored with the task's own success rule
   that only reproduces training trajectories (it would also have to pick the right one).
 
 A half-side split trains on one side and tests on the other, so both numbers say how much of a score needs real
-adaptation. Relabelling is exact only where the goal does not act on the physics, true of every Adroit task here
+adaptation. With `--split train_side` they are the same numbers for the in-distribution control's goals. Relabelling is exact only where the goal does not act on the physics, true of every Adroit task here
 (the pen and relocate targets are sites the hand never touches; the door angle and nail depth are scoring targets),
 and of the block (its target is a visual body without contacts, and the flat observation does not hold the goal).
 
@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.data import DataError, training_episodes
-from bench.evaluation import EvalConfig, episode_seed
+from bench.evaluation import EVAL_SEED_BASE, GOAL_SIDE, EvalConfig, episode_seed
 
 PROTOCOL = EvalConfig()  # 3 tries x 10 seeds
 from bench.tasks import get_task
@@ -35,7 +35,8 @@ from bench.tasks import get_task
 
 def test_goals(task, tries: int = PROTOCOL.tries, seeds: int = PROTOCOL.seeds, split: str = "test") -> list:
     """The goals the evaluation protocol draws for `tries` x `seeds` episodes of `split`."""
-    return [task.sample_goal_for_seed(episode_seed(t, s, split)) for t in range(tries) for s in range(seeds)]
+    side = GOAL_SIDE[split]
+    return [task.sample_goal_for_seed(episode_seed(t, s, split), side) for t in range(tries) for s in range(seeds)]
 
 
 def score_matrix(task, observations, goal_vectors, goals) -> np.ndarray:
@@ -76,7 +77,8 @@ def main(argv=None) -> int:
     p.add_argument("--max-episodes", type=int, default=None)
     p.add_argument("--tries", type=int, default=PROTOCOL.tries)
     p.add_argument("--seeds", type=int, default=PROTOCOL.seeds)
-    p.add_argument("--split", default="test", choices=["test", "tune"])
+    p.add_argument("--split", default="test", choices=list(EVAL_SEED_BASE),
+                   help="whose goals: test (reported), tune, or train_side (the in-distribution control's)")
     p.add_argument("--out", default=None, help="write the JSON here (default: print it)")
     a = p.parse_args(argv)
     try:

@@ -196,6 +196,24 @@ def restrict(table, methods=None, tasks=None):
     entries = tuple(e for e in table.entries if (not methods or e.method in methods) and (not tasks or e.task in tasks))
     rows = tuple(r for r in table.rows if any(e.row == r for e in entries))
     cols = tuple(c for c in table.cols if any(e.col == c for e in entries))
-    return dataclasses.replace(table, entries=entries, rows=rows, cols=cols)
+    paper_average, note = table.paper_average, table.note
+    averaged_over, all_of = (rows, table.rows) if table.average == "row" else (cols, table.cols)
+    if table.average and paper_average and averaged_over != all_of:
+        # the paper's printed average covers every row (column); beside ours, over fewer, it would mislead
+        paper_average = _paper_mean_over(entries, table.average)
+        note = "; ".join(x for x in (note, f"the paper's average is recomputed over the {len(averaged_over)} "
+                                            f"{'rows' if table.average == 'row' else 'columns'} shown (its printed "
+                                            f"one covers all {len(all_of)})") if x)
+    return dataclasses.replace(table, entries=entries, rows=rows, cols=cols, paper_average=paper_average, note=note)
+
+
+def _paper_mean_over(entries, average: str) -> dict:
+    """Per column (average="row") or per row (average="col"): the mean of the paper's numbers over the entries,
+    only where the paper has every one of them."""
+    groups: dict[str, list] = {}
+    for e in entries:
+        groups.setdefault(e.col if average == "row" else e.row, []).append(e.paper)
+    return {lab: round(sum(p[0] for p in ps) / len(ps), 1) for lab, ps in groups.items()
+            if all(p is not None for p in ps)}
 
 

@@ -50,6 +50,8 @@ def test_test_goals_are_on_the_test_side():
     goals = prior.test_goals(task)
     assert len(goals) == 30
     assert all(task.split.is_test(g) for g in goals)
+    control = prior.test_goals(task, split="train_side")  # the in-distribution control's goals
+    assert len(control) == 30 and all(task.split.is_train(g) for g in control)
 
 
 @pytest.fixture(scope="module")

@@ -487,3 +487,13 @@ def test_speed_flags_reach_sweep_workers(data_root, tmp_path):
     store = Store(tmp_path / "store")
     assert {c.key for c in plan.cells} <= set(store.keys())
     assert {store.get(k)["guide_backend"] for k in store.keys()} == {"eager"}
+
+
+def test_restricted_table_recomputes_the_papers_average_over_the_rows_shown():
+    full = get_table("table2")
+    assert restrict(full, methods=["dexhanddiff"]).paper_average["DexHandDiff"] == 70.7  # all rows: as printed
+    half = restrict(full, tasks=["pen_half", "hammer_half", "relocate_half", "block_half"])
+    assert half.paper_average == {"Diffuser (inpaint)": 27.5, "Conditional DP": 42.5, "DexHandDiff": 54.2}
+    assert "recomputed over the 4 rows shown" in half.note
+    t1 = restrict(get_table("table1"), tasks=["door_open30"])  # table 1 averages each method over the goals
+    assert t1.paper_average["DexHandDiff"] == t1.entry("DexHandDiff", t1.cols[0]).paper[0]
