@@ -12,14 +12,11 @@ the recorded target (`goal`).
 """
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 
 import numpy as np
 
-from bench.report.block_rotation import add_source_args, episode_groups
-from bench.tasks import get_task
+from bench.report.episodes import report_main
 
 BALL_REST_Z = 0.035  # the ball's centre height resting on the table (the env's reset puts it there)
 LIFTED_Z = 0.08  # a ball centre this high is off the table surface: held or thrown
@@ -69,18 +66,8 @@ def summarise(task, episodes: list[dict]) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m bench.report.relocate_ball", description=__doc__.split("\n\n")[0])
-    p.add_argument("--task", default="relocate_half", choices=["relocate_half", "relocate_full"])
-    add_source_args(p)
-    a = p.parse_args(argv)
-    task = get_task(a.task)
-    groups = episode_groups(a, a.task)
-    if not groups:
-        print(f"error: no {a.task} cells in {a.store or 'no store'} or {len(a.records or [])} record files",
-              file=sys.stderr)
-        return 2
-    print(json.dumps({name: summarise(task, eps) for name, eps in groups.items()}, indent=1))
-    return 0
+    return report_main("python -m bench.report.relocate_ball", __doc__, ["relocate_half", "relocate_full"], summarise,
+                       argv)
 
 
 if __name__ == "__main__":
