@@ -10,9 +10,11 @@ entries that encode the goal change) and scored with the task's own success rule
   that only reproduces training trajectories (it would also have to pick the right one).
 
 A half-side split trains on one side and tests on the other, so both numbers say how much of a score needs real
-adaptation. With `--split train_side` they are the same numbers for the in-distribution control's goals. Relabelling is exact only where the goal does not act on the physics, true of every Adroit task here
-(the pen and relocate targets are sites the hand never touches; the door angle and nail depth are scoring targets),
-and of the block (its target is a visual body without contacts, and the flat observation does not hold the goal).
+adaptation. With `--split train_side` they are the same numbers for the in-distribution control's goals.
+
+Relabelling is exact only where the goal does not act on the physics, true of every Adroit task here (the pen and
+relocate targets are sites the hand never touches; the door angle and nail depth are scoring targets), and of the
+block (its target is a visual body without contacts, and the flat observation does not hold the goal).
 
     python -m bench.data_prior --task pen_half [--source dapg] [--max-episodes N] [--out FILE.json]
 """

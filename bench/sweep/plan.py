@@ -99,7 +99,6 @@ def cell_preset_spec(preset) -> dict:
 def sampling_settings(config) -> dict:
     """The planner's sampling-time settings (guidance scale, term weights, caps, ...): they decide a cell's numbers
     but not its model, so they are part of the cell key and not of the model key."""
-    import dataclasses
     import json
 
     from methods.checkpoint import to_jsonable
