@@ -50,11 +50,11 @@ class TaskEnv(gym.Wrapper):
 
     def __init__(self, task: "bench.tasks.base.TaskSpec", seed_goal: bool = True, rule: str | None = None,
                  goal_side: str = "test", **kwargs: Any):
+        task.check_goal_side(goal_side)  # before the simulator is built, so a bad side leaves nothing open
         super().__init__(make_base_env(task, **kwargs))
         self.task = task
         self.rule = task.get_rule(rule)
         self.seed_goal = seed_goal
-        task.check_goal_side(goal_side)
         self.goal_side = goal_side
         self._goal_rng: np.random.Generator | None = None
         self.goal: dict | None = None
