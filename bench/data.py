@@ -186,8 +186,14 @@ def _unreadable(task, root, err: Exception) -> DataError:
                      "regenerate it (the build command with --force) or delete it")
 
 
-def _load_dataset(task, source: str, root):
+def _load_dataset(task, source: str, root, dataset_id: str | None = None):
     try:
+        if dataset_id is not None:
+            from data_collection import minari_io
+
+            if not minari_io.local_exists(dataset_id, root):
+                raise DataError(f"{task.id}: dataset {dataset_id} is not in {minari_io.resolve_root(root)}")
+            return minari_io.load_local(dataset_id, root)
         return _open_dataset(task, source, root)
     except OSError as e:  # h5py: truncated file, bad signature, ...
         raise _unreadable(task, root, e) from None
@@ -221,15 +227,17 @@ def _expected_action_dim(task) -> int:
     return planning_problem(task).action_dim
 
 
-def training_episodes(task, source: str = "auto", root=None, max_episodes: int | None = None) -> EpisodeBatch:
-    """The task's training episodes (filtered, physical units, float32); see the module docstring."""
+def training_episodes(task, source: str = "auto", root=None, max_episodes: int | None = None,
+                      dataset_id: str | None = None) -> EpisodeBatch:
+    """The task's training episodes (filtered, physical units, float32); see the module docstring. `dataset_id`
+    reads another local dataset of the same env instead (e.g. a held-out set for `bench.diagnostics.gates`)."""
     if isinstance(task, str):
         from bench.tasks import get_task
 
         task = get_task(task)
     if max_episodes is not None and max_episodes <= 0:
         raise DataError(f"max_episodes must be positive (got {max_episodes})")
-    ds = _load_dataset(task, source, root)
+    ds = _load_dataset(task, source, root, dataset_id)
     dataset_id = ds.spec.dataset_id
     obs_dim = task.layout.obs_dim
     act_dim = _expected_action_dim(task)

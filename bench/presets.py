@@ -6,6 +6,7 @@
 | quick | 32, (1, 2, 4, 8) | 32 | 20 | 2000 | 64 | 1 x 5 | full length |
 | cpu | 32, (1, 2, 4, 8) | 32 | 20 | 3 000 | 256 | 3 x 10 | full length |
 | paper | 32, (1, 2, 4, 8) | 32 | 20 | 500 000 | 256 | 3 x 10 | full length |
+| lean | 64, (1, 1, 2) | 16 | 20 | 60 000 | 64 | 3 x 10 | full length |
 
 The presets:
 - `smoke` checks the mechanics only: tiny models, seconds per method.
@@ -16,6 +17,14 @@ The presets:
   steps, the same for every method, let one session train the heaviest model (the joint DexHandDiff model, about an
   hour on 1-2 cores) and evaluate its cells. The timings are in `results/cpu/README.md`.
 - `paper` is the appendix: Adam 2e-4, batch 256, 5e5 steps, K = 20, train horizon 32, 3 tries x 10 seeds.
+- `lean` is the CPU configuration meant to be trained until the models pass the training gates
+  (`bench.diagnostics.gates`): the method unchanged (x0 prediction, K = 20, DexHandDiff's joint states and actions
+  with its dynamics model), the cost cut where the method does not live. 16-step windows (planned 16, executed 8),
+  two down-samplings instead of three, batch 64, and an EMA whose averaging window (update_every / (1 - decay) =
+  1000 steps) is a small part of the run. The paper does not give the U-Net's width; `lean` widens the first level
+  to 64 channels, because the output head maps `dim` channels onto the 67-dim door transition, so with dim 32 every
+  planned step lies in a 32-dim subspace whose floor (0.0100 on the door states) sits at the gate's threshold. At
+  (1, 1, 2) the wider net costs about what dim 32 at (1, 2, 4) does. Checkpoints of the curve's steps are kept.
 The planning horizon and replanning period are per task (`bench.evaluation.TASK_HORIZONS`), capped at the preset's
 training horizon (a smoke model trained on 8-step windows plans 8 steps).
 """
@@ -109,6 +118,16 @@ PRESETS: dict[str, Preset] = {
         train=TrainConfig(steps=500_000, batch_size=256, lr=2e-4, ema_start_step=2000, log_every=100,
                           checkpoint_every=10_000, keep_checkpoints=2, seed=0, progress=True),
         planner={"dim": 32, "dim_mults": (1, 2, 4, 8), "horizon": 32, "n_diffusion_steps": 20},
+        protocol=Protocol(tries=3, seeds=10, timing_episodes=1),
+    ),
+    "lean": Preset(
+        name="lean",
+        description="trained to pass the training gates on a CPU: dim 64, (1,1,2), train horizon 16, batch 64, "
+                    "Adam 2e-4, K=20, EMA window 1000 steps, 60 000 steps, 3 tries x 10 seeds",
+        train=TrainConfig(steps=60_000, batch_size=64, lr=2e-4, ema_decay=0.995, ema_update_every=5,
+                          ema_start_step=500, log_every=100, checkpoint_every=1000, keep_checkpoints=2,
+                          keep_steps=(1000, 3000, 10_000, 30_000, 60_000), seed=0, progress=False),
+        planner={"dim": 64, "dim_mults": (1, 1, 2), "horizon": 16, "n_diffusion_steps": 20},
         protocol=Protocol(tries=3, seeds=10, timing_episodes=1),
     ),
 }

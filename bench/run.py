@@ -94,6 +94,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="test (reported goals), tune (held-out tuning goals) or train_side (goals from the training "
                         "side of a half-side task: the in-distribution control, never reported)")
     p.add_argument("--max-episodes", type=int, default=None, help="train on at most N episodes")
+    p.add_argument("--tf32", action="store_true", help="CUDA: allow TF32 matrix products and convolutions "
+                   "(default off: fp32, CPU-equal to tolerance; methods.numerics)")
+    p.add_argument("--deterministic", action="store_true",
+                   help="CUDA: deterministic algorithms only (bit-identical reruns on one device; slower)")
     return p
 
 
@@ -231,6 +235,7 @@ def run(a) -> dict:
     from methods.accel import accelerate, backends
     from methods.checkpoint import to_jsonable
     from methods.guidance import GuideFileError
+    from methods.numerics import current as numerics_now
     from bench.problem import planning_problem
     from bench.tasks import get_task
     from methods import registry
@@ -309,6 +314,7 @@ def run(a) -> dict:
         "git": git_commit(),
         "machine": machine(a.device),
         "versions": versions(),
+        "numerics": numerics_now(),
         "wall_s": {"train_or_load": train_info["wall_s"], "evaluate": eval_s,
                    "total": time.perf_counter() - t_start},
     }
@@ -343,6 +349,9 @@ def main(argv: list[str] | None = None) -> int:
             import torch
 
             torch.set_num_threads(a.threads)
+        from methods.numerics import Numerics
+
+        Numerics(tf32=a.tf32, deterministic=a.deterministic).apply()
         from bench.data import DataError
 
         try:

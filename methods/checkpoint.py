@@ -409,9 +409,10 @@ def save_run_checkpoint(run_dir: str | os.PathLike, step: int, groups: Mapping[s
     return folder
 
 
-def keep_checkpoint(folder: str | os.PathLike) -> None:
-    """Exempt one checkpoint folder from pruning (a finished run's last step)."""
-    _atomic_write_text(Path(folder) / KEEP_FILE, "kept: the step a finished training run ended at\n")
+def keep_checkpoint(folder: str | os.PathLike,
+                    why: str = "kept: the step a finished training run ended at") -> None:
+    """Exempt one checkpoint folder from pruning (a finished run's last step, a learning curve's point)."""
+    _atomic_write_text(Path(folder) / KEEP_FILE, why + "\n")
 
 
 def checkpoint_step(folder: str | os.PathLike) -> int | None:

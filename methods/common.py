@@ -44,7 +44,7 @@ from torch import nn
 from methods.backbone import Normalizer, make_loss_weights
 from methods.base import EpisodeBatch, Plan, PlanningProblem
 from methods.dynamics import InverseDynamics
-from methods.planner import DiffusionPlanner, DiffusionPlannerConfig
+from methods.planner import DiffusionInputs, DiffusionPlanner, DiffusionPlannerConfig
 from methods.training import WindowDataset
 
 __all__ = [
@@ -368,11 +368,15 @@ class StateDiffusionPlanner(DiffusionPlanner):
     def train_inpaint(self, batch: Mapping[str, torch.Tensor]) -> dict:
         return {0: batch["s"][:, 0]}
 
+    def diffusion_inputs(self, batch) -> DiffusionInputs:
+        states = batch["s"]
+        return DiffusionInputs(states, self.train_condition(batch), self.train_inpaint(batch),
+                               tuple(range(states.shape[-1])), ())
+
     def loss(self, batch):
         states = batch["s"]
-        total, logs = self.diffusion.compute_loss(
-            states, self.train_condition(batch), self.train_inpaint(batch), batch=batch
-        )
+        d = self.diffusion_inputs(batch)
+        total, logs = self.diffusion.compute_loss(d.x0, d.cond, d.inpaint, batch=batch)
         inv = inverse_dynamics_loss(self.inv_dyn, states, batch["a"], batch["valid"])
         total = total + self.config.inv_dyn_weight * inv
         logs = {**logs, "inverse_dynamics_loss": inv.detach(), "loss": total.detach()}

@@ -90,7 +90,7 @@ from methods.common import (
 )
 from methods.dynamics import DynamicsModel, InverseDynamics, dynamics_consistent_actions
 from methods.guidance import ComposedGuide, TrajectoryView, UserGuide, goal_spec, interaction_spec, load_guide_file
-from methods.planner import DiffusionPlanner, DiffusionPlannerConfig
+from methods.planner import DiffusionInputs, DiffusionPlanner, DiffusionPlannerConfig
 
 __all__ = ["DexHandDiff", "DexHandDiffConfig", "GUIDES", "VARIANTS"]
 
@@ -252,7 +252,7 @@ class DexHandDiff(DiffusionPlanner):
         guide.bind(self.problem, unnormalize_obs=sn.unnormalize, unnormalize_actions=an.unnormalize,
                    normalize_obs=sn.normalize, normalize_actions=an.normalize)
         if guide.validated_for != self.problem.task_id:
-            guide.validate(self.problem, horizon=8, dyn_model=self._dyn_fn)
+            guide.validate(self.problem, horizon=8, dyn_model=self._dyn_fn, device=model_device(self))
         return guide
 
     def reset(self) -> None:
@@ -298,14 +298,20 @@ class DexHandDiff(DiffusionPlanner):
         finally:
             self.dynamics.train(was)
 
-    def loss(self, batch):
-        c = self.config
-        s, a, valid = batch["s"], batch["a"], batch["valid"]
-        x = self._x(s, a)
+    def diffusion_inputs(self, batch) -> DiffusionInputs:
+        s, a = batch["s"], batch["a"]
         inpaint = {0: (self.state_slice, s[:, 0])}
         if self.goal_dims:  # "-disc.": the model learns p(tau | s_0, goal dims of the last state)
             inpaint[-1] = ([self.state_slice.start + d for d in self.goal_dims], s[:, -1, self.goal_dims])
-        total, logs = self.diffusion.compute_loss(x, None, inpaint, batch=batch)
+        states = tuple(range(self.state_slice.start, self.state_slice.stop))
+        actions = tuple(range(self.action_dim)) if self.config.joint else ()
+        return DiffusionInputs(self._x(s, a), None, inpaint, states, actions)
+
+    def loss(self, batch):
+        c = self.config
+        s, a, valid = batch["s"], batch["a"], batch["valid"]
+        d = self.diffusion_inputs(batch)
+        total, logs = self.diffusion.compute_loss(d.x0, d.cond, d.inpaint, batch=batch)
         logs = dict(logs)
         mask = valid[:, :-1].to(s.dtype)
         denom = (mask.sum() * s.shape[-1]).clamp_min(1.0)

@@ -41,7 +41,7 @@ from methods.common import (
     model_device,
     resolve_horizon,
 )
-from methods.planner import DiffusionPlanner, DiffusionPlannerConfig
+from methods.planner import DiffusionInputs, DiffusionPlanner, DiffusionPlannerConfig
 
 __all__ = ["DiffusionPolicyConfig", "DiffusionPolicy"]
 
@@ -105,8 +105,12 @@ class DiffusionPolicy(DiffusionPlanner):
             conds.append(torch.cat([c, c[-1:]]))
         return NamedWindows({"a": acts, "global_cond": conds}, self.config.horizon, device=device)
 
+    def diffusion_inputs(self, batch) -> DiffusionInputs:
+        return DiffusionInputs(batch["a"], batch["global_cond"][:, 0], None, (), tuple(range(batch["a"].shape[-1])))
+
     def loss(self, batch):
-        return self.diffusion.compute_loss(batch["a"], batch["global_cond"][:, 0], batch=batch)
+        d = self.diffusion_inputs(batch)
+        return self.diffusion.compute_loss(d.x0, d.cond, d.inpaint, batch=batch)
 
     # ---- inference ------------------------------------------------------------------------------------------
     def global_condition(self, obs: torch.Tensor, goal: torch.Tensor, history: torch.Tensor | None) -> torch.Tensor:

@@ -160,3 +160,21 @@ class DiffusionPlanner(Planner):
         schedule = DiffusionConfig(num_train_timesteps=c.n_diffusion_steps, beta_schedule=c.beta_schedule,
                                    prediction_type=c.prediction_type, cond_drop_prob=cond_drop_prob)
         return GaussianDiffusion(unet, schedule, loss_weights=loss_weights)
+
+    def diffusion_inputs(self, batch: Any) -> DiffusionInputs:
+        """What the denoiser is trained on for a training batch (``training_data(...)[idx]``): the clean
+        trajectory x0, the FiLM condition, the inpainted entries, and which channels are states or actions. The
+        training gates (``bench.diagnostics.gates``) read a model through this, so it must be what ``loss`` uses."""
+        raise NotImplementedError(f"{type(self).__name__} does not expose its diffusion inputs")
+
+
+@dataclass(frozen=True)
+class DiffusionInputs:
+    """One batch as the denoiser sees it in training: ``x0`` (B, H, D), ``cond`` (B, C) or None, ``inpaint`` (an
+    ``InpaintSpec``: entries pinned to their clean values), and the channel indices of states and of actions."""
+
+    x0: torch.Tensor
+    cond: torch.Tensor | None
+    inpaint: Any
+    state_channels: tuple[int, ...]
+    action_channels: tuple[int, ...]

@@ -13,8 +13,8 @@
   groups ``model`` (the module's state_dict), ``ema`` and whatever ``extra_groups`` adds (e.g. ``normalizer``);
   ``optimizer.pt``; ``training_state.pt`` (step, CPU/CUDA global RNG states, the batch generator state).
 * resume (default): if ``run_dir`` has a checkpoint, it is validated against ``meta`` and the training config
-  (every field but ``steps``, ``log_every``, ``checkpoint_every``, ``keep_checkpoints``, ``progress`` -- so a run can be
-  extended), everything above is restored and training continues: N steps + resume to 2N gives bit-identical weights
+  (every field but ``steps``, ``log_every``, ``checkpoint_every``, ``keep_checkpoints``, ``keep_steps``,
+  ``progress`` -- so a run can be extended), everything above is restored and training continues: N steps + resume to 2N gives bit-identical weights
   to an uninterrupted 2N-step run (same device and kernels). ``metrics.jsonl`` rows after the resumed step are
   dropped so the log has no duplicates.
 * a NaN/inf loss raises ``NonFiniteLossError`` naming the step, *before* the optimiser step; nothing is saved after
@@ -45,9 +45,11 @@ from torch import nn
 
 from methods.accel import train as fast_train
 from methods.backbone.ema import EMA
+from methods.rng import cuda_rng_states, restore_cuda_rng_states
 from methods.checkpoint import (
     CheckpointError,
     CheckpointMeta,
+    keep_checkpoint,
     latest_checkpoint,
     load_checkpoint,
     save_run_checkpoint,
@@ -71,7 +73,8 @@ METRICS_FILE = "metrics.jsonl"
 # training-config fields that may differ between a run and its resumption (also left out of a preset's checkpoint
 # key): the run's length and bookkeeping, and the speed options, which do not change the result beyond round-off
 SPEED_OPTIONS = fast_train.SPEED_OPTIONS
-RESUMABLE_CHANGES = ("steps", "log_every", "checkpoint_every", "keep_checkpoints", "progress", *SPEED_OPTIONS)
+RESUMABLE_CHANGES = ("steps", "log_every", "checkpoint_every", "keep_checkpoints", "keep_steps", "progress",
+                     *SPEED_OPTIONS)
 
 
 @dataclass
@@ -86,6 +89,9 @@ class TrainConfig:
     log_every: int = 100
     checkpoint_every: int = 10_000
     keep_checkpoints: int = 2
+    # checkpoints of these steps are never pruned (a learning curve's points: e.g. 1k, 3k, 10k, 30k); they must be
+    # multiples of checkpoint_every to be saved at all
+    keep_steps: tuple[int, ...] = ()
     seed: int = 0
     progress: bool = True
     # ---- speed options (methods.accel.train): the defaults are the plain eager loop
@@ -99,6 +105,10 @@ class TrainConfig:
 
     def __post_init__(self):
         fast_train.check_speed_options(self)
+        off = [s for s in self.keep_steps if s % self.checkpoint_every]
+        if off:
+            raise ValueError(f"keep_steps {off} are not multiples of checkpoint_every ({self.checkpoint_every}), "
+                             "so no checkpoint would be saved there")
 
 
 class NonFiniteLossError(RuntimeError):
@@ -255,16 +265,16 @@ def make_windows(episodes: Sequence[Any], horizon: int, *, pad: bool = True, dev
 # ---------------------------------------------------------------------------------------------------------------
 def _rng_state(sampler: BatchSampler) -> dict:
     state = {"torch_cpu": torch.get_rng_state(), "sampler": sampler.state()}
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        state["torch_cuda"] = torch.cuda.get_rng_state_all()
+    cuda = cuda_rng_states()
+    if cuda is not None:
+        state["torch_cuda"] = cuda
     return state
 
 
 def _set_rng_state(state: Mapping, sampler: BatchSampler) -> None:
     torch.set_rng_state(state["torch_cpu"].cpu())
     sampler.set_state(state["sampler"])
-    if "torch_cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all([s.cpu() for s in state["torch_cuda"]])
+    restore_cuda_rng_states(state.get("torch_cuda"))
 
 
 def _to_float(v: Any) -> float:
@@ -491,6 +501,8 @@ def train(
 
                 if save_now:
                     last_ckpt = guard.last_checkpoint = save()
+                    if step in config.keep_steps:
+                        keep_checkpoint(last_ckpt, f"kept: step {step} is one of the run's keep_steps")
     finally:
         bar.close()
         if writer is not None:

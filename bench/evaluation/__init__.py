@@ -70,6 +70,13 @@ def horizons_for(task, train_horizon: int | None = None, plan_horizon: int | Non
     return Horizons(ph, min(re, ph))
 
 
+def noise_generator(seed: int) -> torch.Generator:
+    """The sampling noise of a protocol batch: always a CPU generator, whatever device the planner runs on
+    (diffusers draws on the CPU and moves the noise), so a CUDA cell and a CPU cell of the same seeds sample the
+    same noise and differ only by kernel numerics, and a sweep worker and `bench.run` agree."""
+    return torch.Generator(device="cpu").manual_seed(int(seed))
+
+
 def episode_seed(try_idx: int, seed_idx: int, split: str = "test") -> int:
     if not 0 <= seed_idx < SEEDS_PER_TRY:
         raise ValueError(f"seed index must be in [0, {SEEDS_PER_TRY})")
@@ -264,7 +271,7 @@ def measure_control_frequency(planner, task, cfg: EvalConfig, try_idx: int = 0) 
     out = []
     for i in range(cfg.timing_episodes):
         seed = episode_seed(try_idx + i, TIMING_SEED_OFFSET, cfg.split)
-        gen = torch.Generator(device=device).manual_seed(seed)
+        gen = noise_generator(seed)
         env = task.make_env(rule=cfg.rule, goal_side=GOAL_SIDE[cfg.split])
         o, info = env.reset(seed=seed)
         env.close()
@@ -305,11 +312,10 @@ def evaluate(planner, task, cfg: EvalConfig, *, scale: np.ndarray | None = None,
     planner.eval()
     try:
         records, per_try = [], []
-        device = torch.device(cfg.device)
         for t in range(cfg.tries):
             seeds = [episode_seed(t, i, cfg.split) for i in range(cfg.seeds)]
             gseed = generator_seed(t, cfg.seeds, cfg.split)
-            gen = torch.Generator(device=device).manual_seed(gseed)
+            gen = noise_generator(gseed)
             meta = {"task": task.id, "method": method_id, "try": t}
             res = run_batch(planner, task, seeds, cfg, scale=scale, generator=gen, meta=meta)
             for i, r in enumerate(res.records):
@@ -343,4 +349,4 @@ def evaluate(planner, task, cfg: EvalConfig, *, scale: np.ndarray | None = None,
 
 
 __all__ = ["EVAL_SEED_BASE", "EvalConfig", "EvalResult", "Horizons", "TASK_HORIZONS", "episode_seed", "evaluate",
-           "generator_seed", "horizons_for", "measure_control_frequency", "run_batch"]
+           "generator_seed", "horizons_for", "measure_control_frequency", "noise_generator", "run_batch"]

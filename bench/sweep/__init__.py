@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import fcntl
-import os
 import sys
 import time
 from contextlib import contextmanager
@@ -35,12 +34,12 @@ SPEED_FLAGS = ("denoiser", "guide_backend", "unet_layout")  # how jobs run, neve
 
 
 def make_jobs(plan: SweepPlan, store, preset, *, ckpt_dir, data_source, data_root, device, workers,
-              speed=None) -> tuple:
+              speed=None, numerics=None) -> tuple:
     from bench.evaluation.cell import default_ckpt_dir, is_trained
 
     base = {"preset": preset.name, "data_source": data_source, "data_root": data_root,
             "ckpt_dir": str(default_ckpt_dir(ckpt_dir)), "device": device, "workers": workers,
-            **{k: v for k, v in (speed or {}).items() if v is not None}}
+            "numerics": dict(numerics or {}), **{k: v for k, v in (speed or {}).items() if v is not None}}
     todo = [c for c in plan.cells if not store.has(c.key)]
     needed = {c.model_key for c in todo}
     train = []
@@ -127,7 +126,7 @@ def store_lock(store):
 
 
 def run_sweep(tables, preset, *, store, executor, ckpt_dir=None, data_source="auto", data_root=None, device="cpu",
-              workers=1, progress=True, log=None, speed=None) -> dict:
+              workers=1, progress=True, log=None, speed=None, numerics=None) -> dict:
     """Train what is missing and evaluate every cell of `tables` not in `store`. `speed`: {"denoiser",
     "guide_backend", "unet_layout"} for the jobs (None: the defaults); the denoiser is part of a cell's key where
     it changes results (`plan.denoiser_spec`)."""
@@ -151,7 +150,8 @@ def run_sweep(tables, preset, *, store, executor, ckpt_dir=None, data_source="au
         keys = {c.key for c in plan.cells}
         done0 = sum(store.has(k) for k in keys)
         train, evals = make_jobs(plan, store, preset, ckpt_dir=ckpt_dir, data_source=data_source,
-                                 data_root=data_root, device=device, workers=workers, speed=speed)
+                                 data_root=data_root, device=device, workers=workers, speed=speed,
+                                 numerics=numerics)
         log(f"{len(plan.cells)} cells ({done0} already done), {len(plan.model_of)} models "
             f"({len(train)} to train), {len(evals)} eval jobs on {executor.name} x{workers}")
         bar = tqdm(total=len(keys), initial=done0, desc="cells", unit="cell", disable=not progress, dynamic_ncols=True)
@@ -202,10 +202,14 @@ def _parser():
     p.add_argument("--methods", default=None, help="comma-separated method ids: run only these entries")
     p.add_argument("--tasks", default=None, help="comma-separated task ids: run only these entries")
     p.add_argument("--executor", default="local", help=f"one of {', '.join(EXECUTORS)}")
-    p.add_argument("--workers", type=int, default=None, help="parallel jobs (default: the CPU count)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="parallel jobs (default: the CPU count; with --device cuda and the local executor, the GPU "
+                        "count, one worker pinned to each GPU)")
     p.add_argument("--threads", type=int, default=1, help="torch threads per job (default 1)")
     p.add_argument("--ray-address", default=None, help="join this Ray cluster (default: start a local one, whatever RAY_ADDRESS says)")
-    p.add_argument("--gpus-per-job", type=float, default=0.0, help="Ray: GPUs each job asks for")
+    p.add_argument("--gpus-per-job", type=float, default=None,
+                   help="Ray: GPUs each job asks for (default 1 with --device cuda, 0 on the CPU; "
+                        "bench.sweep.placement)")
     p.add_argument("--store", default=None, help="results store (default $DEXBENCH_HOME/store)")
     p.add_argument("--ckpt-dir", default=None,
                    help="model folders (default $DEXBENCH_HOME/checkpoints); with --executor ray each node uses "
@@ -220,6 +224,10 @@ def _parser():
     p.add_argument("--unet-layout", default=None, choices=["channels_first", "time_major"],
                    help="training speed option: time_major trains the same model key ~1.5x faster on a CPU "
                         "(float-rounding equal, not bit for bit)")
+    p.add_argument("--tf32", action="store_true", help="CUDA: allow TF32 matrix products and convolutions "
+                   "(default off: fp32, CPU-equal to tolerance; methods.numerics)")
+    p.add_argument("--deterministic", action="store_true",
+                   help="CUDA: deterministic algorithms only (bit-identical reruns on one device; slower)")
     p.add_argument("--out", default=None, help="where tables go (default results/<preset>/)")
     p.add_argument("--dry-run", action="store_true", help="print the plan (cells, models, skips) and stop")
     p.add_argument("--no-render", action="store_true")
@@ -267,11 +275,10 @@ def main(argv=None) -> int:
             raise SweepError("--methods / --tasks leave no entries in the chosen tables")
         if a.data_source not in ("auto", "dapg", "minari"):
             raise SweepError(f"unknown data source {a.data_source!r}; valid: auto, dapg, minari")
+        if a.threads <= 0:
+            raise SweepError("--threads must be positive")
         if a.device not in ("cpu", "cuda"):
             raise SweepError(f"unknown device {a.device!r}; valid: cpu, cuda")
-        workers = a.workers if a.workers is not None else (os.cpu_count() or 1)
-        if workers <= 0 or a.threads <= 0:
-            raise SweepError("--workers and --threads must be positive")
         store = Store(a.store or dexbench_home() / "store")
         out = Path(a.out) if a.out else Path(__file__).resolve().parents[2] / "results" / preset.name
         if a.dry_run:
@@ -284,15 +291,23 @@ def main(argv=None) -> int:
             for (m, t, g, _), why in plan.skipped.items():
                 print(f"  skip {m} on {t}: {why}")
             return 0
+        from bench.sweep.placement import PlacementError, resolve
+
+        try:  # before anything is scheduled: no CUDA, or GPUs asked for that the jobs cannot get, end here
+            place = resolve(a.device, a.executor, workers=a.workers, gpus_per_job=a.gpus_per_job)
+        except PlacementError as e:
+            raise SweepError(str(e)) from None
+        workers = place.workers
         try:
             ex = make_executor(a.executor, workers=workers, threads=a.threads, address=a.ray_address,
-                               gpus_per_job=a.gpus_per_job, shared_ckpt_dir=a.ckpt_dir)
+                               gpus_per_job=place.gpus_per_job, shared_ckpt_dir=a.ckpt_dir, gpu_ids=place.gpu_ids)
         except ExecutorError as e:
             raise SweepError(str(e)) from None
         try:
             res = run_sweep(tables, preset, store=store, executor=ex, ckpt_dir=a.ckpt_dir,
                             data_source=a.data_source, data_root=a.data_root, device=a.device, workers=workers,
                             progress=not a.quiet,
+                            numerics={"tf32": a.tf32, "deterministic": a.deterministic},
                             speed={"denoiser": a.denoiser, "guide_backend": a.guide_backend,
                                    "unet_layout": a.unet_layout})
         finally:

@@ -6,10 +6,12 @@ stop the others; its error comes back as a string with the job's description.
 
 * `local` with 1 worker: jobs run one after the other in this process.
 * `local` with N > 1 workers: a spawn-context process pool; each worker uses `threads` torch threads (default 1:
-  on a CPU two busy processes with two threads each thrash) and is killed by the kernel if the sweep dies.
+  on a CPU two busy processes with two threads each thrash) and is killed by the kernel if the sweep dies. On
+  CUDA each worker is pinned to one GPU of `gpu_ids` (`CUDA_VISIBLE_DEVICES`).
 * `ray`: `ray.init(address=...)` joins an existing cluster (`auto`, `ray://host:10001` or `host:6379`), or starts a
   local one with `workers` CPUs when no address is given; each job asks for `num_cpus=threads` and
-  `num_gpus=gpus_per_job` (set it to use the cluster's GPUs; `--device cuda` then runs models there).
+  `num_gpus=gpus_per_job` (`bench.sweep.placement`: 1 by default with `--device cuda`, refused when no node has
+  that many GPUs).
   Its nodes need share no disk: jobs write models into their own node's `$DEXBENCH_HOME/checkpoints` (or the
   `shared_ckpt_dir` every node sees), a training job returns its model as a bundle (`bench.sweep.transport`),
   the driver keeps a copy and puts it into Ray's object store, and the model's evaluation jobs start once it is
@@ -42,6 +44,15 @@ def _call(kind: str, job: dict, threads: int, bundle: dict | None = None):
     return run_job(kind, {**job, "bundle": bundle} if bundle is not None else job)
 
 
+def _pin_gpu(pins) -> None:
+    """Process-pool initializer: take one GPU id (None: leave the environment alone) before torch is imported."""
+    import os
+
+    gpu = pins.get()
+    if gpu is not None:
+        os.environ["CUDA_VISIBLE_DEVICES"] = str(gpu)
+
+
 def _format_error(e: BaseException) -> str:
     last = traceback.format_exception_only(type(e), e)[-1].strip()
     return last
@@ -50,10 +61,10 @@ def _format_error(e: BaseException) -> str:
 class LocalExecutor:
     name = "local"
 
-    def __init__(self, workers: int = 1, threads: int = 1):
+    def __init__(self, workers: int = 1, threads: int = 1, gpu_ids: tuple[int, ...] = ()):
         if workers <= 0 or threads <= 0:
             raise ExecutorError("workers and threads must be positive")
-        self.workers, self.threads = workers, threads
+        self.workers, self.threads, self.gpu_ids = workers, threads, tuple(gpu_ids)
 
     def run(self, jobs: list[tuple[str, dict]], poll: Callable[[], None] = lambda: None) -> Iterator:
         if self.workers == 1:
@@ -76,7 +87,12 @@ class LocalExecutor:
                 torch.set_num_threads(before)
             return
         ctx = mp.get_context("spawn")
-        with cf.ProcessPoolExecutor(max_workers=min(self.workers, max(len(jobs), 1)), mp_context=ctx) as pool:
+        n = min(self.workers, max(len(jobs), 1))
+        pins = ctx.Queue()
+        for i in range(n):  # worker i is pinned to GPU gpu_ids[i % len]: one CUDA context per device
+            pins.put(self.gpu_ids[i % len(self.gpu_ids)] if self.gpu_ids else None)
+        with cf.ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_pin_gpu,
+                                    initargs=(pins,)) as pool:
             futs = {pool.submit(_call, kind, job, self.threads): i for i, (kind, job) in enumerate(jobs)}
             pending = set(futs)
             while pending:
@@ -134,6 +150,13 @@ class RayExecutor:
         except (ConnectionError, RuntimeError, ValueError) as e:
             where = f"at {address}" if address else "locally"
             raise ExecutorError(f"cannot start or reach a Ray cluster {where}: {str(e).splitlines()[0]}") from None
+        from bench.sweep.placement import PlacementError, check_ray_gpus
+
+        try:  # a request no node can meet would leave every task pending, and ray.wait waiting, forever
+            check_ray_gpus(ray.cluster_resources(), gpus_per_job)
+        except PlacementError as e:
+            self.close()
+            raise ExecutorError(str(e)) from None
 
     def run(self, jobs: list[tuple[str, dict]], poll: Callable[[], None] = lambda: None) -> Iterator:
         """Training jobs and the evaluations of models that need none start at once; a model's evaluations start
@@ -202,9 +225,9 @@ class RayExecutor:
 
 
 def make_executor(name: str, *, workers: int = 1, threads: int = 1, address: str | None = None,
-                  gpus_per_job: float = 0.0, shared_ckpt_dir: str | None = None):
+                  gpus_per_job: float = 0.0, shared_ckpt_dir: str | None = None, gpu_ids: tuple[int, ...] = ()):
     if name == "local":
-        return LocalExecutor(workers, threads)
+        return LocalExecutor(workers, threads, gpu_ids)
     if name == "ray":
         return RayExecutor(address, workers, threads, gpus_per_job, shared_ckpt_dir)
     raise ExecutorError(f"unknown executor {name!r}; valid executors: {', '.join(EXECUTORS)}")

@@ -65,13 +65,12 @@ def train_job(job: dict) -> dict:
 def run_try(planner, task, cfg, try_idx: int, *, scale=None, method_id: str = "") -> dict:
     """One try of the protocol: `cfg.seeds` lock-step episodes seeded as `evaluate` seeds try `try_idx`."""
     import numpy as np
-    import torch
 
-    from bench.evaluation import episode_seed, generator_seed, run_batch
+    from bench.evaluation import episode_seed, generator_seed, noise_generator, run_batch
 
     seeds = [episode_seed(try_idx, i, cfg.split) for i in range(cfg.seeds)]
     gseed = generator_seed(try_idx, cfg.seeds, cfg.split)
-    gen = torch.Generator(device=torch.device(cfg.device)).manual_seed(gseed)
+    gen = noise_generator(gseed)
     res = run_batch(planner, task, seeds, cfg, scale=scale, generator=gen,
                     meta={"task": task.id, "method": method_id, "try": try_idx})
     for i, r in enumerate(res.records):
@@ -86,11 +85,20 @@ def run_try(planner, task, cfg, try_idx: int, *, scale=None, method_id: str = ""
                         "generator_seed": gseed}}
 
 
+def cell_eval_config(prep, cell: dict, device: str):
+    """A cell's protocol settings: the preset's, the table's overrides (``cell["eval"]``) and the job's device (the
+    model is there, and the record must say so)."""
+    from bench.evaluation.cell import eval_config_for
+
+    return eval_config_for(prep.task, prep.preset, prep.planner.config, progress=False,
+                           **{"device": device, **cell["eval"]})
+
+
 def eval_job(job: dict) -> dict:
     """Evaluate `job["cells"]` (dicts with key, try, spec); returns ``{"records": [[key, record], ...]}``."""
-    from bench.evaluation.cell import eval_config_for
     from bench.data import state_scale
     from bench.evaluation import measure_control_frequency
+    from methods.numerics import current as numerics_now
     from methods.provenance import git_commit, machine, versions
     from bench.sweep.store import FORMAT_VERSION
     from bench.sweep.plan import denoiser_spec, sampling_settings
@@ -129,7 +137,7 @@ def eval_job(job: dict) -> dict:
     setup_s = time.perf_counter() - t0
     records = []
     for cell in todo:
-        cfg = eval_config_for(prep.task, prep.preset, prep.planner.config, progress=False, **cell["eval"])
+        cfg = cell_eval_config(prep, cell, job.get("device", "cpu"))
         prep.planner.eval()
         t1 = time.perf_counter()
         out = run_try(prep.planner, prep.task, cfg, cell["try"], scale=scale, method_id=job["method"])
@@ -147,6 +155,7 @@ def eval_job(job: dict) -> dict:
             "concurrent_workers": job.get("workers", 1),
             **{f"{k}_backend": v for k, v in backends(prep.planner).items()},
             "git": git_commit(), "machine": machine(job.get("device", "cpu")), "versions": versions(),
+            "numerics": numerics_now(),
         }
         records.append([cell["key"], to_jsonable(record)])
     return {"records": records}
@@ -156,6 +165,9 @@ JOBS = {"train": train_job, "eval": eval_job}
 
 
 def run_job(kind: str, job: dict):
+    from methods.numerics import Numerics
+
+    Numerics(**job.get("numerics", {})).apply()
     return JOBS[kind](job)
 
 

@@ -81,21 +81,25 @@ def evaluate(predict, n_episodes: int, env=None, seed0: int = 0) -> dict:
 def _rng_state(model) -> dict:
     import torch
 
+    from methods.rng import cuda_rng_states
+
     out = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
            "action_space": model.action_space.np_random.bit_generator.state}
-    if torch.cuda.is_available():
-        out["torch_cuda"] = torch.cuda.get_rng_state_all()
+    cuda = cuda_rng_states()
+    if cuda is not None:
+        out["torch_cuda"] = cuda
     return out
 
 
 def _set_rng_state(model, s: dict) -> None:
     import torch
 
+    from methods.rng import restore_cuda_rng_states
+
     random.setstate(s["python"])
     np.random.set_state(s["numpy"])
     torch.set_rng_state(s["torch"])
-    if "torch_cuda" in s and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(s["torch_cuda"])
+    restore_cuda_rng_states(s.get("torch_cuda"))
     model.action_space.np_random.bit_generator.state = s["action_space"]
 
 

@@ -225,7 +225,8 @@ class UserGuide:
         return out
 
     def validate(self, problem: PlanningProblem, *, horizon: int = 8, batch: int = 3,
-                 dyn_model: Callable | None = None, grad_wrt: str = "either", calls: int = 1, **kwargs) -> None:
+                 dyn_model: Callable | None = None, grad_wrt: str = "either", calls: int = 1,
+                 device: torch.device | str = "cpu", **kwargs) -> None:
         """Run ``guidance_fn`` on a dummy normalised batch: must return a finite ``(batch,)`` float tensor that
         is differentiable w.r.t. the planned states and/or actions (finite gradient), and leave its inputs
         unchanged (values and version counters). ``grad_wrt="both"`` (LLM-written files) is stricter: the gradient
@@ -233,18 +234,19 @@ class UserGuide:
         on the dummy batch, e.g. a phase-gated dynamics term). ``calls`` > 1 evaluates it again with the scaling
         factors the earlier calls set (the cached path of adaptive scales). ``goal`` defaults to zeros and
         ``goal_normed_dims`` / ``goal_normed`` to ``problem.goal_inpaint(goal)`` (the planner always passes
-        them). The scaling factors it sets are discarded."""
+        them). The scaling factors it sets are discarded. ``device``: where the dummy batch lives (the planner's
+        device, so a guide that calls ``dyn_model`` meets the model's weights there)."""
         if grad_wrt not in ("either", "both"):
             raise ValueError(f"grad_wrt must be 'either' or 'both', got {grad_wrt!r}")
         if self.self_obj is None:
             self.bind(problem)
         g = torch.Generator().manual_seed(0)
-        s = (torch.rand(batch, horizon, problem.obs_dim, generator=g) * 2 - 1).requires_grad_(True)
-        a = (torch.rand(batch, horizon, problem.action_dim, generator=g) * 2 - 1).requires_grad_(True)
+        s = (torch.rand(batch, horizon, problem.obs_dim, generator=g) * 2 - 1).to(device).requires_grad_(True)
+        a = (torch.rand(batch, horizon, problem.action_dim, generator=g) * 2 - 1).to(device).requires_grad_(True)
         if dyn_model is None:
             def dyn_model(states, actions):  # a stand-in with the real model's signature
                 return states + 0.0 * actions.sum(-1, keepdim=True)
-        kwargs.setdefault("goal", torch.zeros(batch, problem.goal_dim))
+        kwargs.setdefault("goal", torch.zeros(batch, problem.goal_dim, device=device))
         if "goal_normed_dims" not in kwargs or "goal_normed" not in kwargs:  # the planner always passes them
             try:
                 dims, values = problem.goal_inpaint(kwargs["goal"])

@@ -130,7 +130,7 @@ def test_roles_name_the_right_quantities():
 
 
 def test_presets_and_horizons():
-    assert set(PRESETS) == {"smoke", "quick", "cpu", "paper"}
+    assert set(PRESETS) == {"smoke", "quick", "cpu", "paper", "lean"}
     paper = get_preset("paper")
     assert paper.train.steps == 500_000 and paper.train.batch_size == 256 and paper.train.lr == 2e-4
     assert paper.planner == {"dim": 32, "dim_mults": (1, 2, 4, 8), "horizon": 32, "n_diffusion_steps": 20}
@@ -139,7 +139,10 @@ def test_presets_and_horizons():
     assert smoke.planner["dim"] == 8 and smoke.planner["horizon"] == 8 and smoke.protocol.max_episode_steps
     # the checkpoint identity ignores resumable fields (raising steps continues a run)
     assert "steps" not in smoke.key()["train"] and smoke.key()["name"] == "smoke"
-    with pytest.raises(UnknownPresetError, match="valid presets: smoke, quick, cpu, paper"):
+    lean = get_preset("lean")  # trained to the gates: its curve's checkpoints are kept, and stay out of the key
+    assert lean.train.keep_steps and all(s % lean.train.checkpoint_every == 0 for s in lean.train.keep_steps)
+    assert "keep_steps" not in lean.key()["train"] and lean.planner["horizon"] == 16
+    with pytest.raises(UnknownPresetError, match="valid presets: smoke, quick, cpu, paper, lean"):
         get_preset("huge")
 
     assert horizons_for(get_task("door_open30")) == TASK_HORIZONS["door"]

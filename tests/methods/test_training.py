@@ -383,3 +383,17 @@ def test_in_place_relus_change_no_number(cls, in_dims, training):
         y.pow(2).sum().backward()
         results.append([y.detach(), xa.grad, xb.grad] + [p.grad.clone() for p in model.parameters()])
     assert all(torch.equal(u, v) for u, v in zip(*results))
+
+
+def test_keep_steps_survive_pruning_and_are_resumable_changes(tmp_path):
+    """A learning curve's checkpoints (keep_steps) are never pruned; adding them to a run in progress is allowed."""
+    data = WindowDataset(toy_episodes(), H)
+    train(toy_module(), data, small_train_config(steps=20, checkpoint_every=5, keep_checkpoints=1), tmp_path, meta())
+    res = train(toy_module(), data, small_train_config(steps=40, checkpoint_every=5, keep_checkpoints=1,
+                                                       keep_steps=(25, 35)), tmp_path, meta())
+    assert res.resumed_from == 20
+    kept = sorted(p.name for p in (tmp_path / "checkpoints").glob("step_*"))
+    assert kept == ["step_00000025", "step_00000035", "step_00000040"]
+    assert "keep_steps" in (tmp_path / "checkpoints" / "step_00000025" / "KEEP").read_text()
+    with pytest.raises(ValueError, match="not multiples of checkpoint_every"):
+        small_train_config(checkpoint_every=10, keep_steps=(15,))

@@ -28,7 +28,8 @@ from tests import _dexhanddiff_toy as toy
 TINY = dict(horizon=8, dim=8, dim_mults=(1, 2), dynamics_hidden=32)
 FAST = dict(adam_impl="fused", compile=True, compile_backend="aot_eager", sync_every=4)
 ORIGINAL_TRAIN_FIELDS = ("steps", "batch_size", "lr", "grad_clip_norm", "ema_decay", "ema_update_every",
-                         "ema_start_step", "log_every", "checkpoint_every", "keep_checkpoints", "seed", "progress")
+                         "ema_start_step", "log_every", "checkpoint_every", "keep_checkpoints", "keep_steps", "seed",
+                         "progress")
 
 
 @pytest.fixture(scope="module")
@@ -260,7 +261,7 @@ def test_speed_options_stay_out_of_checkpoint_keys():
     for preset in PRESETS.values():
         key = preset.key()
         assert set(key["train"]) == set(ORIGINAL_TRAIN_FIELDS) - {
-            "steps", "log_every", "checkpoint_every", "keep_checkpoints", "progress"}
+            "steps", "log_every", "checkpoint_every", "keep_checkpoints", "keep_steps", "progress"}
         fast = dataclasses.replace(preset, train=fast_train.with_speed_options(preset.train, **FAST))
         assert fast.key() == key
 

@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# One door model of the `lean` preset trained in stages; at each stage it is evaluated on its training goal
+# (open 90, tune seeds, 1 try x 10) and put through the training gates, so every number is a point of a curve.
+# Resumable: a stage whose gates record exists is skipped, and training resumes from the last checkpoint.
+#   scripts/lean_curve.sh METHOD            (STAGES="1000 3000 10000 ..." to choose the points)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+METHOD=${1:?usage: scripts/lean_curve.sh METHOD}
+STAGES=${STAGES:-"1000 3000 10000 20000 30000 45000 60000"}
+PY=${PY:-.venv/bin/python}
+OUT=${OUT:-results/lean/curve/$METHOD}
+mkdir -p "$OUT"
+for S in $STAGES; do
+  [ -f "$OUT/gates_$S.json" ] && continue
+  $PY -m bench.run --method "$METHOD" --task door_open90 --preset lean --train-steps "$S" --split tune --tries 1 \
+    --seeds 10 --threads 1 --unet-layout time_major --data-source dapg --out "$OUT/eval_$S"
+  $PY -m bench.diagnostics.gates --method "$METHOD" --task door_open90 --preset lean --step "$S" --threads 1 \
+    --data-source dapg --out "$OUT/gates_$S.json" || true   # exit 1 = the model fails a gate: recorded, go on
+done
