@@ -13,7 +13,10 @@ ifeq ($(PRESET),smoke)
 DATA_ARGS ?= --data-root $(SMOKE_DATA)
 TABLE_DEPS = data-smoke
 endif
-SWEEP = $(PY) -m bench.sweep --preset $(PRESET) --executor $(EXECUTOR) --workers $(WORKERS) $(DATA_ARGS) $(SPEED)
+# DEVICE=cuda: the tables and benchmarks on a GPU
+DEVICE ?= cpu
+SWEEP = $(PY) -m bench.sweep --preset $(PRESET) --executor $(EXECUTOR) --workers $(WORKERS) --device $(DEVICE) \
+	$(DATA_ARGS) $(SPEED)
 
 .PHONY: install test test-fast tasks data-door data-smoke quick quick-train clean table1 table2 table3 table4 ablation \
 	efficiency efficiency-table door-curve tables data-door-full door-cpu gpu-smoke
@@ -82,10 +85,9 @@ gpu-smoke:
 
 # The efficiency table from trained models: one worker, so no two cells share the cores while they are timed.
 efficiency-table: $(TABLE_DEPS)
-	$(PY) -m bench.sweep efficiency --preset $(PRESET) --executor $(EXECUTOR) --workers 1 $(DATA_ARGS)
+	$(PY) -m bench.sweep efficiency --preset $(PRESET) --executor $(EXECUTOR) --workers 1 --device $(DEVICE) $(DATA_ARGS)
 
 # Speed benchmarks at the paper's model size (control Hz per task and sampler, peers, training throughput).
-DEVICE ?= cpu
 efficiency:
 	$(PY) -m bench.perf.efficiency --device $(DEVICE) --compile --repeats 3 --horizons both --peers --train --json results/benchmarks/efficiency_$(DEVICE).json
 

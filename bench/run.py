@@ -30,6 +30,7 @@ from methods.provenance import dexbench_home, git_commit, machine, versions  # n
 SAMPLERS = ("ddpm", "ddim", "dpmsolver++")
 DATA_SOURCES = ("auto", "dapg", "minari")
 DEVICES = ("cpu", "cuda")
+CPU_ONLY_SPEED = ("gemm", "time_major")  # --denoiser gemm, --unet-layout time_major: faster on a CPU only
 SPLITS = ("test", "tune", "train_side")  # bench.evaluation.EVAL_SEED_BASE's keys, without importing torch to check
 
 
@@ -201,10 +202,15 @@ def _validate(a) -> None:
         if problems:
             raise UserError(f"guidance file {a.guide} refused: " + "; ".join(p.format(a.guide) for p in problems))
     if a.device == "cuda":
-        import torch
+        from bench.sweep.placement import cuda_status
 
-        if not torch.cuda.is_available():
-            raise UserError("--device cuda: no CUDA device is available")
+        n, why = cuda_status()
+        if n == 0:
+            raise UserError(f"--device cuda: {why}")
+        for flag, value in (("--denoiser", a.denoiser), ("--unet-layout", a.unet_layout)):
+            if value in CPU_ONLY_SPEED:
+                raise UserError(f"{flag} {value} is a CPU speed path (convolutions as CPU matrix products); on "
+                                f"CUDA leave it out (denoiser jit or inductor, layout channels_first)")
     a.planner_overrides = parse_overrides(a.overrides, a.method, a.task)
 
 
@@ -232,7 +238,7 @@ def run(a) -> dict:
     from bench.evaluation.cell import MethodUnavailable, prepare
     from bench.data import state_scale
     from bench.evaluation import evaluate
-    from methods.accel import accelerate, backends
+    from methods.accel import accelerate, effective_backends
     from methods.checkpoint import to_jsonable
     from methods.guidance import GuideFileError
     from methods.numerics import current as numerics_now
@@ -309,7 +315,7 @@ def run(a) -> dict:
         "summary": res.summary,
         "per_try": res.per_try,
         "timing": res.timing,
-        **{f"{k}_backend": v for k, v in backends(planner).items()},
+        **{f"{k}_backend": v for k, v in effective_backends(planner, a.device).items()},
         "episodes": res.records,
         "git": git_commit(),
         "machine": machine(a.device),

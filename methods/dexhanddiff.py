@@ -434,6 +434,7 @@ class DexHandDiff(DiffusionPlanner):
              guide: str | Path | UserGuide | None = None) -> Plan:
         c = self.config
         dev = model_device(self)
+        out_device = obs.device if isinstance(obs, torch.Tensor) else None  # Plan tensors go back to the caller's
         obs, goal = batch_inputs(obs, goal, self.problem, dev)
         b = obs.shape[0]
         h = resolve_horizon(horizon, c.plan_horizon, c.horizon, self.diffusion.model)
@@ -483,4 +484,6 @@ class DexHandDiff(DiffusionPlanner):
         finally:
             if switch:
                 self.train(was_training)
+        if out_device is not None:
+            actions, states = actions.to(out_device), states.to(out_device)
         return Plan(actions=actions, states=states, info=info)

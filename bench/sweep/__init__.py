@@ -279,6 +279,9 @@ def main(argv=None) -> int:
             raise SweepError("--threads must be positive")
         if a.device not in ("cpu", "cuda"):
             raise SweepError(f"unknown device {a.device!r}; valid: cpu, cuda")
+        if a.device == "cuda" and (a.denoiser == "gemm" or a.unet_layout == "time_major"):
+            raise SweepError("--denoiser gemm and --unet-layout time_major are CPU speed paths; on CUDA leave them "
+                             "out")
         store = Store(a.store or dexbench_home() / "store")
         out = Path(a.out) if a.out else Path(__file__).resolve().parents[2] / "results" / preset.name
         if a.dry_run:

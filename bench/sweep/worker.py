@@ -102,7 +102,7 @@ def eval_job(job: dict) -> dict:
     from methods.provenance import git_commit, machine, versions
     from bench.sweep.store import FORMAT_VERSION
     from bench.sweep.plan import denoiser_spec, sampling_settings
-    from methods.accel import backends
+    from methods.accel import backends, effective_backends
     from methods.checkpoint import to_jsonable
 
     todo = job["cells"]
@@ -153,7 +153,7 @@ def eval_job(job: dict) -> dict:
             "summary": out["summary"], "episodes": out["episodes"], "timing": to_jsonable(timing),
             "wall_s": {"setup": setup_s, "cell": time.perf_counter() - t1},
             "concurrent_workers": job.get("workers", 1),
-            **{f"{k}_backend": v for k, v in backends(prep.planner).items()},
+            **{f"{k}_backend": v for k, v in effective_backends(prep.planner, job.get("device", "cpu")).items()},
             "git": git_commit(), "machine": machine(job.get("device", "cpu")), "versions": versions(),
             "numerics": numerics_now(),
         }

@@ -55,6 +55,15 @@ def accelerate(planner: nn.Module, *, denoiser: str | None = None, guide: str | 
     return planner
 
 
+def effective_backends(planner: nn.Module, device: str = "cpu") -> dict:
+    """What actually runs on `device`: ``backends(planner)``, with the ``graph`` guide reported as ``eager`` off
+    the CPU (``GraphGuide`` falls back to autograd for CUDA inputs)."""
+    got = backends(planner)
+    if got.get("guide") == "graph" and str(device) != "cpu":
+        got["guide"] = "eager"
+    return got
+
+
 def guide_graphs(planner: nn.Module):
     """The planner's captured guide graphs (a ``guide_graph.GuideGraphs``; None before ``accelerate``)."""
     wrapper = planner.__dict__.get("_accel_guide")
@@ -70,4 +79,4 @@ def backends(planner: nn.Module) -> dict:
     return {"denoiser": "eager" if _diffusions(planner) else None, "guide": "eager"}
 
 
-__all__ = ["DENOISERS", "GUIDES", "accelerate", "backends", "guide_graphs"]
+__all__ = ["DENOISERS", "GUIDES", "accelerate", "backends", "effective_backends", "guide_graphs"]

@@ -73,7 +73,7 @@ class GemmConv1d(nn.Module):
         self.c_out = conv.out_channels
         w = conv.weight.detach()  # (C_out, C_in, k)
         self.register_buffer("weight_kc", w.permute(2, 1, 0).contiguous())  # (k, C_in, C_out): taps slice whole
-        b = conv.bias.detach().clone() if conv.bias is not None else torch.zeros(self.c_out, dtype=w.dtype)
+        b = conv.bias.detach().clone() if conv.bias is not None else torch.zeros(self.c_out, dtype=w.dtype, device=w.device)
         self.register_buffer("bias", b)
 
     def _taps(self, length: int) -> tuple[int, int, int]:
@@ -124,7 +124,7 @@ class GemmConvTranspose1d(nn.Module):
         self.c_out = conv.out_channels
         w = conv.weight.detach()  # (C_in, C_out, k)
         self.register_buffer("weight", w.reshape(w.shape[0], -1).contiguous())  # (C_in, C_out * k)
-        b = conv.bias.detach().clone() if conv.bias is not None else torch.zeros(self.c_out, dtype=w.dtype)
+        b = conv.bias.detach().clone() if conv.bias is not None else torch.zeros(self.c_out, dtype=w.dtype, device=w.device)
         self.register_buffer("bias", b)
 
     def uses_gemm(self, shape) -> bool:
@@ -161,7 +161,7 @@ class TimeMajorConv(nn.Module):
         # C_out), so a range of taps is one slice
         self.register_buffer("weight", w.reshape(w.shape[0], -1).contiguous() if self.transposed
                              else w.permute(2, 1, 0).contiguous())
-        b = conv.bias.detach().clone() if conv.bias is not None else torch.zeros(self.c_out, dtype=w.dtype)
+        b = conv.bias.detach().clone() if conv.bias is not None else torch.zeros(self.c_out, dtype=w.dtype, device=w.device)
         self.register_buffer("bias", b)
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:

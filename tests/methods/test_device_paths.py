@@ -131,3 +131,45 @@ def test_numerics_policy_is_applied_and_read_back(monkeypatch):
     finally:
         torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = before[:2]
         torch.use_deterministic_algorithms(before[2])
+
+
+def test_records_name_the_guide_backend_that_runs():
+    """The captured guide graph is CPU-only (CUDA inputs fall back to autograd): a CUDA record says eager."""
+    from methods.accel import accelerate, effective_backends
+
+    planner = build_planner("dexhanddiff", toy.problem(), dim=8, dim_mults=(1, 2), horizon=8, n_diffusion_steps=4)
+    accelerate(planner)
+    assert effective_backends(planner, "cpu")["guide"] == "graph"
+    assert effective_backends(planner, "cuda")["guide"] == "eager"
+
+
+def test_gemm_conv_biases_live_with_the_weights():
+    from torch import nn
+
+    from methods.accel.gemm_conv import GemmConv1d
+
+    conv = nn.Conv1d(4, 8, 5, padding=2, bias=False, device="meta")
+    assert GemmConv1d(conv).bias.device.type == "meta"
+
+
+def test_cpu_speed_paths_are_refused_on_cuda(monkeypatch, capsys):
+    """--denoiser gemm and --unet-layout time_major are CPU paths: on CUDA they are refused with a reason (they
+    were accepted without a word)."""
+    from bench import run as bench_run
+    from bench.sweep import main as sweep_main
+
+    monkeypatch.setattr("bench.sweep.placement.cuda_status", lambda: (1, ""))
+    for flag in (["--denoiser", "gemm"], ["--unet-layout", "time_major"]):
+        rc = bench_run.main(["--method", "dexhanddiff", "--task", "door_open30", "--device", "cuda", *flag])
+        assert rc == 2 and "CPU speed path" in capsys.readouterr().err
+        assert sweep_main(["table1", "--preset", "smoke", "--device", "cuda", "--quiet", *flag]) == 2
+        assert "CPU speed paths" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU: the model on CUDA, the caller's obs on the CPU")
+def test_dexhanddiff_plans_come_back_on_the_callers_device():
+    planner = build_planner("dexhanddiff", toy.problem(), dim=8, dim_mults=(1, 2), horizon=8, n_diffusion_steps=4)
+    planner.fit_normalizers(toy.episodes(n=4))
+    planner.to("cuda")
+    plan = planner.plan(torch.zeros(2, toy.S), torch.full((2, 1), 0.5), generator=torch.Generator().manual_seed(0))
+    assert plan.actions.device.type == "cpu" and plan.states.device.type == "cpu"
