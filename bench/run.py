@@ -242,9 +242,12 @@ def run(a) -> dict:
     from methods.checkpoint import to_jsonable
     from methods.guidance import GuideFileError
     from methods.numerics import current as numerics_now
+    from bench.diagnostics.gates import stored_verdict
     from bench.problem import planning_problem
     from bench.tasks import get_task
     from methods import registry
+
+    from methods.checkpoint import CheckpointError
 
     t_start = time.perf_counter()
     if a.guide is not None:
@@ -269,7 +272,8 @@ def run(a) -> dict:
                        shipped_only=a.shipped)
     except MethodUnavailable as e:
         raise UserError(str(e)) from None
-    from methods.checkpoint import CheckpointError
+    except CheckpointError as e:  # e.g. a shipped model's files that do not parse
+        raise UserError(str(e)) from None
 
     try:
         train_info = prep.ensure_trained(a.device, a.retrain, _log)
@@ -306,6 +310,8 @@ def run(a) -> dict:
         "guide_file": guide_info,
         "predicts_states": bool(getattr(planner, "predicts_states", True)),
         "checkpoint": {"key": meta.key(), **train_info},
+        "gates": stored_verdict(prep.run_dir, train_info.get("loaded_step", train_info.get("step", 0)),
+                                train_info.get("shipped")),
         "dataset": {"id": data.dataset_id, "hash": data.dataset_hash, "episodes": len(data),
                     "source": a.data_source, "root": a.data_root},
         "problem": {"obs_dim": problem.obs_dim, "action_dim": problem.action_dim, "goal_dim": problem.goal_dim,

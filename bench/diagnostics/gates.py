@@ -193,18 +193,23 @@ def ema_window(train_cfg: dict, step: int) -> dict:
             "lag_steps": step - mean_step, "run_steps": step}
 
 
-def loss_curve(metrics_path: Path, step: int, cfg: GateConfig) -> dict:
+def loss_rows(metrics_path: Path, step: int) -> list[list[float]]:
+    """``[[step, diffusion loss], ...]`` up to `step` from a run's ``metrics.jsonl`` (empty when there is none)."""
     rows = []
-    if metrics_path.is_file():
-        for line in metrics_path.read_text().splitlines():
+    if Path(metrics_path).is_file():
+        for line in Path(metrics_path).read_text().splitlines():
             try:
                 r = json.loads(line)
             except json.JSONDecodeError:
                 continue
             if r.get("step", 0) <= step and "loss" in r:
-                rows.append((int(r["step"]), float(r.get("diffusion_loss", r["loss"]))))
+                rows.append([int(r["step"]), float(r.get("diffusion_loss", r["loss"]))])
+    return rows
+
+
+def loss_curve(rows: list, step: int, cfg: GateConfig, where: str = "") -> dict:
     if not rows:
-        return {"rows": [], "flat": None, "reason": f"no loss rows in {metrics_path}"}
+        return {"rows": [], "flat": None, "reason": f"no training log ({where or 'none given'})"}
     steps, loss = np.array([r[0] for r in rows]), np.array([r[1] for r in rows])
     width = max(cfg.flat_window * step, 1.0)
 
@@ -238,8 +243,8 @@ def verdict(errors: dict, floor: dict, curve: dict, k: int, cfg: GateConfig, cha
     return {"passes": not fails, "channel": channel, "noise_ratio": ratio, "failures": fails}
 
 
-def run_gates(planner, train_episodes, heldout_episodes, *, metrics_path: Path, step: int, train_cfg: dict,
-              cfg: GateConfig = GateConfig()) -> dict:
+def run_gates(planner, train_episodes, heldout_episodes, *, loss_log: list, step: int, train_cfg: dict,
+              cfg: GateConfig = GateConfig(), log_source: str = "") -> dict:
     """Every gate on a loaded planner (weights already in place); see the module docstring."""
     planner.eval()
     test = planner.diffusion_inputs(sample_windows(planner, heldout_episodes, cfg.windows, cfg.seed))
@@ -254,7 +259,7 @@ def run_gates(planner, train_episodes, heldout_episodes, *, metrics_path: Path, 
         floor[name] = float(per_channel[list(ch)].mean()) if ch else None
     floor["rank"] = int(planner.config.dim)
     channel = "state" if test.state_channels else "action"
-    curve = loss_curve(metrics_path, step, cfg)
+    curve = loss_curve(loss_log, step, cfg, log_source)
     out = {"kind": "dexbench.gates", "format_version": 1, "config": asdict(cfg), "step": step,
            "windows": {"test": int(test.x0.shape[0]), "fit": int(fit.x0.shape[0]),
                        "horizon": int(test.x0.shape[1]), "pinned_entries": int((~free[0]).sum())},
@@ -273,7 +278,7 @@ def gates_for(method: str, task: str, preset, *, step: int | None = None, weight
     from bench.presets import get_preset
     from bench.problem import env_family
     from bench.tasks import get_task
-    from methods.checkpoint import load_checkpoint, checkpoint_at
+    from methods.checkpoint import CheckpointError, checkpoint_at, load_checkpoint
 
     task_spec = get_task(task)
     preset_obj = get_preset(preset) if isinstance(preset, str) else preset
@@ -284,17 +289,58 @@ def gates_for(method: str, task: str, preset, *, step: int | None = None, weight
         raise ValueError(f"no held-out dataset is known for {family} tasks; pass --heldout DATASET_ID")
     prep = prepare(method, task_spec, preset_obj, data_source=data_source, data_root=data_root, ckpt_dir=ckpt_dir,
                    train=False, lazy_data=False)
-    ck_path = checkpoint_at(prep.run_dir, step)
+    try:
+        ck_path = checkpoint_at(prep.run_dir, step)
+    except CheckpointError:  # no local run: the shipped model of this key (EMA weights, no training log)
+        from bench.shipped import shipped_model, shipped_step
+
+        ck_path = shipped_model(prep.meta.key())
+        if ck_path is None or shipped_step(prep.meta.key()) != step or weights != "ema":
+            raise
     ck = load_checkpoint(ck_path, expected=prep.meta)
     prep.planner.load_state_dict(ck.group("ema" if weights == "ema" else "model"))
+    train_cfg = ck.config.get("train_config")
+    rows, source = loss_rows(prep.run_dir / "metrics.jsonl", step), str(prep.run_dir / "metrics.jsonl")
+    if train_cfg is None:  # a shipped folder keeps its training config (and loss curve) in provenance.json
+        prov = json.loads((ck_path / "provenance.json").read_text())
+        train_cfg, rows, source = prov["train"], prov.get("loss_curve") or rows, str(ck_path / "provenance.json")
     held = training_episodes(task_spec, data_source, data_root, dataset_id=heldout)
-    out = run_gates(prep.planner, prep.data, held, metrics_path=prep.run_dir / "metrics.jsonl", step=step,
-                    train_cfg=ck.config["train_config"], cfg=cfg)
+    out = run_gates(prep.planner, prep.data, held, loss_log=rows, step=step, train_cfg=train_cfg, cfg=cfg,
+                    log_source=source)
     out.update({"method": method, "task": task_spec.id, "preset": preset_obj.name, "weights": weights,
                 "model_key": prep.meta.key(), "checkpoint": str(ck_path),
                 "train_data": {"id": prep.data.dataset_id, "hash": prep.data.dataset_hash, "episodes": len(prep.data)},
                 "heldout_data": {"id": held.dataset_id, "hash": held.dataset_hash, "episodes": len(held)}})
+    if prep.run_dir.is_dir():  # beside the model, where its records and its shipped provenance find it
+        store_record(prep.run_dir, out)
     return out
+
+
+GATES_DIR = "gates"
+
+
+def store_record(run_dir: Path, rec: dict) -> Path:
+    path = Path(run_dir) / GATES_DIR / f"step_{int(rec['step']):08d}_{rec['weights']}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(rec, indent=1) + "\n")
+    return path
+
+
+def stored_verdict(run_dir: Path, step: int, shipped: Path | None = None) -> dict | None:
+    """The EMA gates verdict of `step` stored beside a model, or in a shipped model's provenance (None when the
+    gates were not run on it), in the short form records carry."""
+    if shipped is not None:
+        prov = Path(shipped) / "provenance.json"
+        got = json.loads(prov.read_text()).get("gates") if prov.is_file() else None
+        if got is not None:
+            return got
+    path = Path(run_dir) / GATES_DIR / f"step_{int(step):08d}_ema.json"
+    if not path.is_file():
+        return None
+    rec = json.loads(path.read_text())
+    return {"passes": rec["verdict"]["passes"], "failures": rec["verdict"]["failures"], "step": rec["step"],
+            "record": str(path), "per_t": [{k: r.get(k) for k in ("t", "state", "action", "ref_state", "bar")}
+                                          for r in rec["errors"]["per_t"]]}
 
 
 def summary(rec: dict) -> str:

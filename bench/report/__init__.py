@@ -285,6 +285,14 @@ def render_table(table, preset, store, out: Path, plan, n_boot: int = 2000) -> l
         which = ", ".join(f"{m} on {t}" for m, t in zip(part["method"], part["task"]))
         notes.append(f"- Skipped {which}: {reason}")
     notes += [f"- {n}." for n in plan.notes]
+    corrupt = store.unreadable(sorted({k for e in table.entries
+                                       for k in plan.entry_cells.get((table.name, e.row, e.col)) or ()}))
+    if corrupt:
+        names = ", ".join(f"`{p}`" for p in dict.fromkeys(corrupt))
+        notes.append(f"- {len(set(corrupt))} stored cell file(s) do not parse and count as not run (a sweep redoes "
+                     f"them): {names}.")
+        print(f"warning: {table.name}: {len(set(corrupt))} stored cell file(s) do not parse and count as not run: "
+              f"{names}", file=sys.stderr)
     stats = []
     if table.metric != "control_hz" and summary["ci_low"].notna().any():
         d = DIGITS[table.metric]

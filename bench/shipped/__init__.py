@@ -63,14 +63,21 @@ def load_summary(folder: Path):
 def find_by_identity(preset, meta_without_data, family: str) -> Path | None:
     """A shipped model of this method, training config and preset trained on `family`'s data (any dataset id
     and hash): for machines without the dataset. None when there is none; an error when two would match."""
-    from methods.checkpoint import to_jsonable
+    from methods.checkpoint import CheckpointError, to_jsonable
 
     want = {"method_id": meta_without_data.method_id, "method_config": to_jsonable(meta_without_data.method_config),
             "preset": to_jsonable(preset.key())}
     root = shipped_root(preset.name)
     hits = []
     for cfg in sorted(root.glob("*/config.json")) if root.is_dir() else ():
-        c = json.loads(cfg.read_text())
+        try:
+            c = json.loads(cfg.read_text())
+        except (OSError, ValueError) as e:
+            raise CheckpointError(f"shipped model {cfg.parent}: {cfg.name} does not parse ({e}); it is truncated or "
+                                  f"modified: restore it (git checkout -- {cfg}) or remove the folder") from None
+        if not isinstance(c, dict):
+            raise CheckpointError(f"shipped model {cfg.parent}: {cfg.name} is not a JSON object; restore it "
+                                  f"(git checkout -- {cfg}) or remove the folder")
         if all(c.get(k) == v for k, v in want.items()) and f"/{family}/" in str(c.get("dataset_id")) \
                 and _complete(cfg.parent):
             hits.append(cfg.parent)
@@ -114,10 +121,14 @@ def export(prep, *, command: str | None = None, force: bool = False, compute_not
     marker = prep.run_dir / "TRAINED.json"
     if marker.is_file():
         trained = {k: v for k, v in json.loads(marker.read_text()).items() if k != "meta"}
+    from bench.diagnostics.gates import loss_rows, stored_verdict
+
     (out / PROVENANCE_FILE).write_text(json.dumps({
         "method": prep.method, "task_family": prep.task.train_data, "preset": prep.preset.name,
         "train": ck.config.get("train_config") or dataclasses.asdict(prep.preset.train), "step": ck.step,
         "training_run": trained, "compute_note": compute_note,
+        "gates": stored_verdict(prep.run_dir, ck.step), "loss_curve": loss_rows(prep.run_dir / "metrics.jsonl",
+                                                                                  ck.step),
         "exported_from": str(src), "git": git_commit(), "machine": machine("cpu"), "command": command},
         indent=1, default=str) + "\n")
     big = [f"{p.name} ({p.stat().st_size / 2**20:.1f} MiB)" for p in out.iterdir() if p.stat().st_size > MAX_FILE_BYTES]

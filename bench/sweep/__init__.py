@@ -148,6 +148,9 @@ def run_sweep(tables, preset, *, store, executor, ckpt_dir=None, data_source="au
         for (method, task, guide, _), why in plan.skipped.items():
             log(f"skip {method} on {task}{' with ' + guide if guide else ''}: {why}")
         keys = {c.key for c in plan.cells}
+        bad = store.unreadable(sorted(keys))
+        if bad:
+            log(f"{len(bad)} stored cell file(s) do not parse and are redone: {', '.join(map(str, bad))}")
         done0 = sum(store.has(k) for k in keys)
         train, evals = make_jobs(plan, store, preset, ckpt_dir=ckpt_dir, data_source=data_source,
                                  data_root=data_root, device=device, workers=workers, speed=speed,
@@ -235,6 +238,21 @@ def _parser():
     return p
 
 
+def stored_methods(store, table, preset_name: str) -> list[str]:
+    """Registered methods the table does not list but the store has cells of, on the table's tasks and preset."""
+    from methods.registry import METHODS
+
+    listed, tasks = {e.method for e in table.entries}, {e.task for e in table.entries}
+    found = set()
+    for key in store.keys():
+        spec = (store.get(key) or {}).get("spec") or {}
+        m = spec.get("method")
+        if m in METHODS and m not in listed and spec.get("task") in tasks and \
+                (spec.get("preset") or {}).get("name") == preset_name:
+            found.add(m)
+    return sorted(found)
+
+
 def _check_ids(methods, tasks) -> None:
     from bench.tasks import UnknownTaskError, get_task
     from methods import registry
@@ -257,7 +275,7 @@ def main(argv=None) -> int:
         from bench.sweep.executors import ExecutorError, make_executor
         from bench.presets import UnknownPresetError, get_preset
         from bench.sweep.store import Store
-        from bench.tables import UnknownTableError, get_table
+        from bench.tables import UnknownTableError, get_table, with_methods
 
         try:
             tables = [get_table(t) for t in a.tables]
@@ -267,9 +285,12 @@ def main(argv=None) -> int:
         methods = list(dict.fromkeys(a.methods.split(","))) if a.methods else None
         tasks = set(a.tasks.split(",")) if a.tasks else None
         _check_ids(methods, tasks)
+        store = Store(a.store or dexbench_home() / "store")
         # the tables are rendered whole (every cell the store has, the rest marked not run): running a few
-        # methods must not overwrite a table with fewer rows than the store holds
-        render = [restrict(t, None, tasks) for t in tables]
+        # methods must not overwrite a table with fewer rows than the store holds, and a method the table does not
+        # list (bc, a planner of one's own) keeps its row, whether asked for now or stored by an earlier sweep
+        render = [restrict(with_methods(t, [*(methods or ()), *stored_methods(store, t, preset.name)]), None, tasks)
+                  for t in tables]
         tables = [restrict(t, methods, tasks) for t in tables]
         if not any(t.entries for t in tables):
             raise SweepError("--methods / --tasks leave no entries in the chosen tables")
@@ -282,7 +303,6 @@ def main(argv=None) -> int:
         if a.device == "cuda" and (a.denoiser == "gemm" or a.unet_layout == "time_major"):
             raise SweepError("--denoiser gemm and --unet-layout time_major are CPU speed paths; on CUDA leave them "
                              "out")
-        store = Store(a.store or dexbench_home() / "store")
         out = Path(a.out) if a.out else Path(__file__).resolve().parents[2] / "results" / preset.name
         if a.dry_run:
             plan = plan_sweep(tables, preset, data_source=a.data_source, data_root=a.data_root, device=a.device,

@@ -90,6 +90,10 @@ class Store:
         """Files in the store that do not hold a valid record under their own key."""
         return [self.path(k) for k in self.keys() if self.get(k) is None]
 
+    def unreadable(self, keys) -> list[Path]:
+        """Of `keys`, the cells whose file exists but does not hold a valid record (read as not done)."""
+        return [self.path(k) for k in keys if self.path(k).exists() and self.get(k) is None]
+
     def clean_temporaries(self) -> int:
         """Remove temp files left by writers that were killed mid-write (never read as results)."""
         n = 0

@@ -37,9 +37,10 @@ def test_loss_curve_tells_flat_from_falling(tmp_path):
     falling.write_text("".join(json.dumps({"step": s, "loss": 1.0, "diffusion_loss": 1.0 / s ** 0.5}) + "\n"
                                for s in range(100, 10_001, 100)))
     cfg = gates.GateConfig()
-    assert gates.loss_curve(flat, 10_000, cfg)["flat"] is True
-    assert gates.loss_curve(falling, 10_000, cfg)["flat"] is False
-    assert gates.loss_curve(tmp_path / "none.jsonl", 10_000, cfg)["flat"] is None
+    assert gates.loss_curve(gates.loss_rows(flat, 10_000), 10_000, cfg)["flat"] is True
+    assert gates.loss_curve(gates.loss_rows(falling, 10_000), 10_000, cfg)["flat"] is False
+    assert gates.loss_rows(tmp_path / "none.jsonl", 10_000) == []
+    assert gates.loss_curve([], 10_000, cfg)["flat"] is None
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +93,7 @@ def test_run_gates_fails_a_model_that_ignores_its_input(toy_planner, tmp_path):
     mean = fit.x0.mean(0)
     try:
         _with_network(planner, lambda x, t, cond=None, cond_mask=None: mean.expand_as(x).clone())
-        rec = gates.run_gates(planner, train, held, metrics_path=metrics, step=1000,
+        rec = gates.run_gates(planner, train, held, loss_log=gates.loss_rows(metrics, 1000), step=1000,
                               train_cfg={"ema_decay": 0.995, "ema_update_every": 5, "ema_start_step": 100},
                               cfg=gates.GateConfig(windows=256, fit_windows=2000))
     finally:

@@ -56,3 +56,21 @@ def test_export_then_evaluate_without_training_or_data(data_root, tmp_path, monk
     with pytest.raises(DataError):
         prepare("diffuser", "door_open30", "smoke", data_source="dapg", data_root=tmp_path / "no_data",
                 ckpt_dir=tmp_path / "ckpt_d", lazy_data=True)
+
+
+def test_a_shipped_config_that_does_not_parse_is_one_clear_line(tmp_path, monkeypatch, capsys):
+    """`bench.run --shipped` over a truncated config.json ended in a raw JSONDecodeError traceback; now it names
+    the file and how to restore it, like a damaged model.safetensors does."""
+    from bench import run as bench_run
+    from bench import shipped
+
+    monkeypatch.setattr(shipped, "REPO", tmp_path / "repo")
+    bad = tmp_path / "repo" / "results" / "cpu" / "models" / "0123456789abcdef"
+    bad.mkdir(parents=True)
+    (bad / "config.json").write_text('{"key": "0123456789abcdef", "method_id": "dexhan')
+    (bad / "summary.json").write_text("{}")
+    rc = bench_run.main(["--method", "dexhanddiff", "--task", "door_open90", "--preset", "cpu", "--shipped",
+                         "--tries", "1", "--seeds", "1"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err
+    assert "config.json does not parse" in err and str(bad) in err

@@ -97,3 +97,19 @@ def _local():
     from bench.sweep.executors import LocalExecutor
 
     return LocalExecutor(1)
+
+
+def test_the_table_the_sweep_writes_has_the_new_methods_row(data_root, tmp_path):
+    """What the CLI writes, not only the spec: `--methods bc,diffusion_policy` puts a bc row into table1.md/.csv
+    beside diffusion_policy's (it was missing), and a later sweep of the table's own methods keeps it."""
+    from bench.sweep import main as sweep_main
+
+    base = ["table1", "--preset", "smoke", "--tasks", "door_open30", "--quiet", "--threads", "1", "--workers", "1",
+            "--data-source", "dapg", "--data-root", str(data_root), "--ckpt-dir", str(tmp_path / "ckpt"),
+            "--store", str(tmp_path / "store"), "--out", str(tmp_path / "out")]
+    assert sweep_main([*base, "--methods", "bc,diffusion_policy"]) == 0
+    for name in ("table1.md", "table1.csv"):
+        text = (tmp_path / "out" / name).read_text()
+        assert f"bc {NOT_IN_PAPER}" in text and "Diffusion Policy" in text, text
+    assert sweep_main([*base, "--methods", "diffusion_policy"]) == 0  # bc is not asked for: its stored row stays
+    assert f"bc {NOT_IN_PAPER}" in (tmp_path / "out" / "table1.md").read_text()

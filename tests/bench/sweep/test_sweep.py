@@ -497,3 +497,28 @@ def test_restricted_table_recomputes_the_papers_average_over_the_rows_shown():
     assert "recomputed over the 4 rows shown" in half.note
     t1 = restrict(get_table("table1"), tasks=["door_open30"])  # table 1 averages each method over the goals
     assert t1.paper_average["DexHandDiff"] == t1.entry("DexHandDiff", t1.cols[0]).paper[0]
+
+
+def test_a_corrupt_stored_cell_is_named_and_redone(data_root, tmp_path, capsys):
+    """A cell file that does not parse was rendered as "not run" without a word: the table's notes and the report
+    name it, and the sweep says it redoes it (and does)."""
+    from bench.report import main as report_main
+    from bench.sweep import main as sweep_main
+    from bench.sweep.store import Store
+
+    args = ["table1", "--preset", "smoke", "--methods", "diffuser", "--tasks", "door_open30", "--quiet",
+            "--threads", "1", "--workers", "1", "--data-source", "dapg", "--data-root", str(data_root),
+            "--ckpt-dir", str(tmp_path / "ckpt"), "--store", str(tmp_path / "store"), "--out", str(tmp_path / "out")]
+    assert sweep_main(args) == 0
+    store = Store(tmp_path / "store")
+    (key,) = store.keys()
+    store.path(key).write_text('{"key": "' + key + '", "episodes": [')
+    capsys.readouterr()
+    assert report_main(["table1", "--preset", "smoke", "--methods", "diffuser", "--tasks", "door_open30",
+                        "--store", str(tmp_path / "store"), "--out", str(tmp_path / "out"), "--data-source", "dapg",
+                        "--data-root", str(data_root)]) == 0
+    assert str(store.path(key)) in capsys.readouterr().err
+    assert str(store.path(key)) in (tmp_path / "out" / "table1.md").read_text()
+    assert sweep_main(args) == 0
+    assert "do not parse and are redone" in capsys.readouterr().err
+    assert store.get(key) is not None

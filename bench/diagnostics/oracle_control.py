@@ -1,0 +1,119 @@
+"""The door oracle's positive control: can *any* controller stop the door at the goal from the oracle's trigger?
+
+    python -m bench.diagnostics.oracle_control [--goals 40 60] [--seeds 10] [--margins 2 5 10 15 20 30]
+        [--holds last freeze] [--out FILE]
+
+The model-side oracle pins every later plan's door state at the goal once the observed hinge passes a trigger
+(``bench.guidance_diag oracle``). Whether such pinning *can* succeed depends on the door, not on the model: the
+demonstrations swing the door at hundreds of degrees per second, so a hand that stops late still carries the door
+past the goal. This control runs the demonstrator itself (the DAPG expert, deterministic mean actions: the data's
+policy) on held-out goals and tune seeds, and at the trigger (observed hinge >= goal - margin) switches to a
+scripted hold for the rest of the episode:
+
+* ``last``: repeat the last commanded action (the PD targets stay where they were);
+* ``freeze``: command the hand's current joint positions (the PD targets jump to where the hand is).
+
+It reports, per margin and hold, the final hinge against the goal, how many doors end within the task's 10 degree
+tolerance and how many meet the task's success rule (held within tolerance over the last 10 steps). A trigger
+where a scripted hold succeeds in most episodes is a valid oracle trigger; one where it fails says the oracle, not
+the model, could not succeed.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from bench.tasks.door import OBS_HINGE
+
+
+def hold_action(env, mode: str, last: np.ndarray) -> np.ndarray:
+    """The action of a scripted hold: `last` repeated, or the current joint positions as PD targets."""
+    if mode == "last":
+        return last
+    u = env.unwrapped
+    q = u.data.qpos[u.model.actuator_trnid[:, 0]]
+    return np.clip((q - u.act_mean) / u.act_rng, -1.0, 1.0)
+
+
+def rollout(task, policy, seed: int, margin_rad: float | None, mode: str) -> dict:
+    """One episode: the expert until the trigger (None: never), then the hold."""
+    env = task.make_env()
+    try:
+        obs, info = env.reset(seed=seed)
+        goal = info["goal"]
+        hinges, obs_seq, trigger_step = [], [obs], None
+        action = np.zeros(env.action_space.shape)
+        for t in range(task.max_episode_steps):
+            if trigger_step is None and margin_rad is not None and obs[OBS_HINGE] >= goal["angle"] - margin_rad:
+                trigger_step = t
+            if trigger_step is None:
+                action = np.clip(policy.mean_action(obs), -1.0, 1.0)
+            else:
+                action = hold_action(env, mode, action)
+            obs, _, term, trunc, info = env.step(action)
+            obs_seq.append(obs)
+            hinges.append(float(obs[OBS_HINGE]))
+            if term or trunc:
+                break
+        obs_arr = np.asarray(obs_seq)
+        return {"seed": seed, "trigger_step": trigger_step, "final_hinge_deg": math.degrees(hinges[-1]),
+                "max_hinge_deg": math.degrees(max(hinges)), "goal_deg": math.degrees(goal["angle"]),
+                "success": bool(task.rule.evaluate(obs_arr, goal))}
+    finally:
+        env.close()
+
+
+def control(goals_deg, seeds: int, margins_deg, holds, dapg_dir=None, log=print) -> dict:
+    from bench.evaluation import episode_seed
+    from bench.tasks import get_task
+    from data_collection.dapg import load_policy
+
+    policy = load_policy("door", dapg_dir)
+    rows = []
+    for g in goals_deg:
+        task = get_task(f"door_open@{g:g}")
+        settings = [(None, "none")] + [(m, h) for m in margins_deg for h in holds]
+        for margin, mode in settings:
+            eps = [rollout(task, policy, episode_seed(0, i, "tune"), None if margin is None else math.radians(margin),
+                           mode) for i in range(seeds)]
+            err = np.array([e["final_hinge_deg"] - g for e in eps])
+            row = {"goal_deg": g, "margin_deg": margin, "hold": mode, "episodes": eps,
+                   "within_10deg": int(np.sum(np.abs(err) <= 10.0)), "success": int(sum(e["success"] for e in eps)),
+                   "n": len(eps), "final_minus_goal_deg_median": float(np.median(err)),
+                   "final_minus_goal_deg_p10_p90": [float(np.percentile(err, 10)), float(np.percentile(err, 90))]}
+            rows.append(row)
+            log(f"goal {g:g}  margin {margin if margin is not None else '-':>4}  hold {mode:6s}: "
+                f"within 10 deg {row['within_10deg']}/{row['n']}, success {row['success']}/{row['n']}, "
+                f"final - goal median {row['final_minus_goal_deg_median']:+.1f} deg")
+    return {"kind": "dexbench.oracle_control", "format_version": 1, "policy": {"sha256": policy.sha256},
+            "split": "tune", "rows": rows}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.diagnostics.oracle_control",
+                                description=__doc__.split("\n\n")[0])
+    p.add_argument("--goals", type=float, nargs="+", default=[40.0, 60.0])
+    p.add_argument("--seeds", type=int, default=10)
+    p.add_argument("--margins", type=float, nargs="+", default=[2.0, 5.0, 10.0, 15.0, 20.0, 30.0])
+    p.add_argument("--holds", nargs="+", default=["last", "freeze"], choices=["last", "freeze"])
+    p.add_argument("--dapg-dir", default=None)
+    p.add_argument("--out", default=None)
+    a = p.parse_args(argv)
+    from methods.provenance import git_commit
+
+    rec = control(a.goals, a.seeds, a.margins, a.holds, a.dapg_dir)
+    rec.update({"git": git_commit(), "command_line": " ".join(["python", "-m", "bench.diagnostics.oracle_control",
+                                                                *(argv if argv is not None else sys.argv[1:])])})
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(json.dumps(rec, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
