@@ -24,7 +24,9 @@ The presets:
   1000 steps) is a small part of the run. The paper does not give the U-Net's width; `lean` widens the first level
   to 64 channels, because the output head maps `dim` channels onto the 67-dim door transition, so with dim 32 every
   planned step lies in a 32-dim subspace whose floor (0.0100 on the door states) sits at the gate's threshold. At
-  (1, 1, 2) the wider net costs about what dim 32 at (1, 2, 4) does. Checkpoints of the curve's steps are kept.
+  (1, 1, 2) the wider net costs about what dim 32 at (1, 2, 4) does. Adam at 1e-3, not the paper's 2e-4: at 3000
+  steps its held-out state x0 error was 17-23 % lower at every noise level (`results/lean/lr_probe/`). Checkpoints
+  of the curve's steps are kept.
 The planning horizon and replanning period are per task (`bench.evaluation.TASK_HORIZONS`), capped at the preset's
 training horizon (a smoke model trained on 8-step windows plans 8 steps).
 """
@@ -123,8 +125,8 @@ PRESETS: dict[str, Preset] = {
     "lean": Preset(
         name="lean",
         description="trained to pass the training gates on a CPU: dim 64, (1,1,2), train horizon 16, batch 64, "
-                    "Adam 2e-4, K=20, EMA window 1000 steps, 60 000 steps, 3 tries x 10 seeds",
-        train=TrainConfig(steps=60_000, batch_size=64, lr=2e-4, ema_decay=0.995, ema_update_every=5,
+                    "Adam 1e-3, K=20, EMA window 1000 steps, 60 000 steps, 3 tries x 10 seeds",
+        train=TrainConfig(steps=60_000, batch_size=64, lr=1e-3, ema_decay=0.995, ema_update_every=5,
                           ema_start_step=500, log_every=100, checkpoint_every=1000, keep_checkpoints=2,
                           keep_steps=(1000, 3000, 10_000, 30_000, 60_000), seed=0, progress=False),
         planner={"dim": 64, "dim_mults": (1, 1, 2), "horizon": 16, "n_diffusion_steps": 20},
