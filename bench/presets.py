@@ -11,8 +11,8 @@
 The presets:
 - `smoke` checks the mechanics only: tiny models, seconds per method.
 - `quick` is a run of minutes on a CPU: the paper's architecture at fewer steps and a smaller batch. It is far from
-  trained. It keeps the paper's width on purpose: the U-Net's first level maps the 28-67-dim transition onto `dim`
-  channels, and a narrower net cannot even learn to copy its input (docs/protocol.md, section 7).
+  trained. It keeps the paper's width: the output head's rank (`dim`) bounds how well any step of the 28-67-dim
+  transition can be predicted (docs/protocol.md, section 7).
 - `cpu` keeps everything of `paper` but the step count, for reproducing the tables on a 2-core machine. Its 3000
   steps, the same for every method, let one session train the heaviest model (the joint DexHandDiff model, about an
   hour on 1-2 cores) and evaluate its cells. The timings are in `results/cpu/README.md`.

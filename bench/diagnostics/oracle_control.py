@@ -1,7 +1,7 @@
 """The door oracle's positive control: can *any* controller stop the door at the goal from the oracle's trigger?
 
     python -m bench.diagnostics.oracle_control [--goals 40 60] [--seeds 10] [--margins 2 5 10 15 20 30]
-        [--holds last freeze] [--out FILE]
+        [--holds last freeze] [--gains 1 0.3 0.1] [--slow-from 30] [--out FILE]
 
 The model-side oracle pins every later plan's door state at the goal once the observed hinge passes a trigger
 (``bench.guidance_diag oracle``). Whether such pinning *can* succeed depends on the door, not on the model: the
@@ -13,7 +13,9 @@ scripted hold for the rest of the episode:
 * ``last``: repeat the last commanded action (the PD targets stay where they were);
 * ``freeze``: command the hand's current joint positions (the PD targets jump to where the hand is).
 
-It reports, per margin and hold, the final hinge against the goal, how many doors end within the task's 10 degree
+A decelerating approach (``--gains`` below 1: within ``--slow-from`` degrees of the goal each action moves only
+that fraction of the way from the previous action to the expert's) tests the other design, a hinge profile that
+slows before the goal. It reports, per approach, margin and hold, the final hinge against the goal, how many doors end within the task's 10 degree
 tolerance and how many meet the task's success rule (held within tolerance over the last 10 steps). A trigger
 where a scripted hold succeeds in most episodes is a valid oracle trigger; one where it fails says the oracle, not
 the model, could not succeed.
@@ -40,8 +42,11 @@ def hold_action(env, mode: str, last: np.ndarray) -> np.ndarray:
     return np.clip((q - u.act_mean) / u.act_rng, -1.0, 1.0)
 
 
-def rollout(task, policy, seed: int, margin_rad: float | None, mode: str) -> dict:
-    """One episode: the expert until the trigger (None: never), then the hold."""
+def rollout(task, policy, seed: int, margin_rad: float | None, mode: str, gain: float = 1.0,
+            slow_rad: float = math.radians(30.0)) -> dict:
+    """One episode: the expert until the trigger (None: never), then the hold. With ``gain`` < 1 the approach
+    decelerates: once the hinge is within ``slow_rad`` of the goal, each action moves only ``gain`` of the way from
+    the previous one to the expert's (a low-pass filter that slows the hand and so the door it pushes)."""
     env = task.make_env()
     try:
         obs, info = env.reset(seed=seed)
@@ -52,7 +57,9 @@ def rollout(task, policy, seed: int, margin_rad: float | None, mode: str) -> dic
             if trigger_step is None and margin_rad is not None and obs[OBS_HINGE] >= goal["angle"] - margin_rad:
                 trigger_step = t
             if trigger_step is None:
-                action = np.clip(policy.mean_action(obs), -1.0, 1.0)
+                expert = np.clip(policy.mean_action(obs), -1.0, 1.0)
+                slowing = gain < 1.0 and t > 0 and obs[OBS_HINGE] >= goal["angle"] - slow_rad
+                action = action + gain * (expert - action) if slowing else expert
             else:
                 action = hold_action(env, mode, action)
             obs, _, term, trunc, info = env.step(action)
@@ -68,7 +75,8 @@ def rollout(task, policy, seed: int, margin_rad: float | None, mode: str) -> dic
         env.close()
 
 
-def control(goals_deg, seeds: int, margins_deg, holds, dapg_dir=None, log=print) -> dict:
+def control(goals_deg, seeds: int, margins_deg, holds, dapg_dir=None, log=print, gains=(1.0,),
+            slow_deg: float = 30.0) -> dict:
     from bench.evaluation import episode_seed
     from bench.tasks import get_task
     from data_collection.dapg import load_policy
@@ -77,17 +85,18 @@ def control(goals_deg, seeds: int, margins_deg, holds, dapg_dir=None, log=print)
     rows = []
     for g in goals_deg:
         task = get_task(f"door_open@{g:g}")
-        settings = [(None, "none")] + [(m, h) for m in margins_deg for h in holds]
-        for margin, mode in settings:
+        settings = [(None, "none", 1.0)] + [(m, h, k) for k in gains for m in margins_deg for h in holds]
+        for margin, mode, gain in settings:
             eps = [rollout(task, policy, episode_seed(0, i, "tune"), None if margin is None else math.radians(margin),
-                           mode) for i in range(seeds)]
+                           mode, gain, math.radians(slow_deg)) for i in range(seeds)]
             err = np.array([e["final_hinge_deg"] - g for e in eps])
-            row = {"goal_deg": g, "margin_deg": margin, "hold": mode, "episodes": eps,
+            row = {"goal_deg": g, "margin_deg": margin, "hold": mode, "approach_gain": gain, "slow_from_deg": slow_deg,
+                   "episodes": eps,
                    "within_10deg": int(np.sum(np.abs(err) <= 10.0)), "success": int(sum(e["success"] for e in eps)),
                    "n": len(eps), "final_minus_goal_deg_median": float(np.median(err)),
                    "final_minus_goal_deg_p10_p90": [float(np.percentile(err, 10)), float(np.percentile(err, 90))]}
             rows.append(row)
-            log(f"goal {g:g}  margin {margin if margin is not None else '-':>4}  hold {mode:6s}: "
+            log(f"goal {g:g}  gain {gain:.2f}  margin {margin if margin is not None else '-':>4}  hold {mode:6s}: "
                 f"within 10 deg {row['within_10deg']}/{row['n']}, success {row['success']}/{row['n']}, "
                 f"final - goal median {row['final_minus_goal_deg_median']:+.1f} deg")
     return {"kind": "dexbench.oracle_control", "format_version": 1, "policy": {"sha256": policy.sha256},
@@ -101,12 +110,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=10)
     p.add_argument("--margins", type=float, nargs="+", default=[2.0, 5.0, 10.0, 15.0, 20.0, 30.0])
     p.add_argument("--holds", nargs="+", default=["last", "freeze"], choices=["last", "freeze"])
+    p.add_argument("--gains", type=float, nargs="+", default=[1.0],
+                   help="approach gains (< 1: decelerate within --slow-from degrees of the goal)")
+    p.add_argument("--slow-from", type=float, default=30.0)
     p.add_argument("--dapg-dir", default=None)
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     from methods.provenance import git_commit
 
-    rec = control(a.goals, a.seeds, a.margins, a.holds, a.dapg_dir)
+    rec = control(a.goals, a.seeds, a.margins, a.holds, a.dapg_dir, gains=a.gains, slow_deg=a.slow_from)
     rec.update({"git": git_commit(), "command_line": " ".join(["python", "-m", "bench.diagnostics.oracle_control",
                                                                 *(argv if argv is not None else sys.argv[1:])])})
     if a.out:

@@ -98,6 +98,7 @@ def eval_job(job: dict) -> dict:
     """Evaluate `job["cells"]` (dicts with key, try, spec); returns ``{"records": [[key, record], ...]}``."""
     from bench.data import state_scale
     from bench.evaluation import measure_control_frequency
+    from bench.diagnostics.gates import stored_verdict
     from methods.numerics import current as numerics_now
     from methods.provenance import git_commit, machine, versions
     from bench.sweep.store import FORMAT_VERSION
@@ -150,6 +151,8 @@ def eval_job(job: dict) -> dict:
             "model_key": prep.model_key, "eval_config": to_jsonable(cfg), "guide_file": guide,
             "dataset": {"id": prep.data.dataset_id, "hash": prep.data.dataset_hash, "episodes": len(prep.data)},
             "train": {k: v for k, v in train_info.items() if k != "last_logs"},
+            "gates": stored_verdict(prep.run_dir, train_info.get("loaded_step", train_info.get("step", 0)),
+                                    train_info.get("shipped")),
             "summary": out["summary"], "episodes": out["episodes"], "timing": to_jsonable(timing),
             "wall_s": {"setup": setup_s, "cell": time.perf_counter() - t1},
             "concurrent_workers": job.get("workers", 1),

@@ -106,3 +106,34 @@ def test_run_gates_fails_a_model_that_ignores_its_input(toy_planner, tmp_path):
     assert rec["loss_curve"]["flat"] is True
     assert rec["rank_floor"]["rank"] == 8 and rec["rank_floor"]["state"] >= 0.0
     json.dumps(rec)  # the record is JSON
+
+
+def test_gates_are_stored_beside_the_model_and_reach_its_records(tmp_path, monkeypatch):
+    """`bench.diagnostics.gates` on a trained smoke model: the record is kept beside the model, `bench.run`'s
+    record carries the verdict, and an exported (shipped) model carries it in its provenance with the loss curve."""
+    from bench import run as bench_run
+    from bench import shipped
+    from bench.evaluation.cell import prepare
+    from data_collection import adroit
+    from tests.bench.test_run import DAPG_DIR
+
+    root = tmp_path / "data"
+    adroit.build_dapg("door", episodes=4, seed=0, root=root, dapg_dir=DAPG_DIR, workers=1, chunk_size=4,
+                      progress=False)
+    adroit.build_dapg("door", episodes=2, seed=1_000_000, root=root, dapg_dir=DAPG_DIR, workers=1, chunk_size=2,
+                      progress=False, dataset_id="dexbench/door/dapg-heldout-v0")
+    ckpt = tmp_path / "ckpt"
+    prep = prepare("dexhanddiff", "door_open30", "smoke", data_source="dapg", data_root=root, ckpt_dir=ckpt)
+    rec = gates.gates_for("dexhanddiff", "door_open30", "smoke", data_source="dapg", data_root=root, ckpt_dir=ckpt,
+                          cfg=gates.GateConfig(windows=64, fit_windows=200))
+    assert rec["verdict"]["passes"] is False and rec["heldout_data"]["episodes"] == 2
+    stored = gates.stored_verdict(prep.run_dir, 20)
+    assert stored is not None and stored["passes"] is False and len(stored["per_t"]) == 5
+    out = tmp_path / "runs"
+    assert bench_run.main(["--method", "dexhanddiff", "--task", "door_open30", "--preset", "smoke", "--data-source",
+                           "dapg", "--data-root", str(root), "--ckpt-dir", str(ckpt), "--out", str(out)]) == 0
+    (path,) = out.glob("*.json")
+    assert json.loads(path.read_text())["gates"]["failures"] == stored["failures"]
+    monkeypatch.setattr(shipped, "REPO", tmp_path / "repo")
+    prov = json.loads((shipped.export(prep) / "provenance.json").read_text())
+    assert prov["gates"]["passes"] is False and prov["loss_curve"][-1][0] == 20
