@@ -5,7 +5,8 @@ export HAND_DAPG_DIR
 
 PRESET ?= smoke
 EXECUTOR ?= local
-WORKERS ?= 2
+# WORKERS: parallel sweep jobs (default: bench.sweep's, one per CPU, or one per GPU with DEVICE=cuda)
+WORKERS ?=
 DEXBENCH_HOME ?= $(HOME)/.cache/dexbench
 SMOKE_DATA ?= $(DEXBENCH_HOME)/smoke-data
 # The smoke preset trains on tiny DAPG sets of its own (never the full datasets a real run uses).
@@ -15,7 +16,7 @@ TABLE_DEPS = data-smoke
 endif
 # DEVICE=cuda: the tables and benchmarks on a GPU
 DEVICE ?= cpu
-SWEEP = $(PY) -m bench.sweep --preset $(PRESET) --executor $(EXECUTOR) --workers $(WORKERS) --device $(DEVICE) \
+SWEEP = $(PY) -m bench.sweep --preset $(PRESET) --executor $(EXECUTOR) $(if $(WORKERS),--workers $(WORKERS)) --device $(DEVICE) \
 	$(DATA_ARGS) $(SPEED)
 
 .PHONY: install test test-fast tasks data-door data-smoke quick quick-train clean table1 table2 table3 table4 ablation \

@@ -7,7 +7,8 @@ set built first, and is recorded as ok / failed (with its error's last line) / s
 time:
 
 * ``methods``: every planner trained and evaluated (``bench.run``, 1 try x 2 seeds);
-* ``resume``: DexHandDiff trained 10 steps, then resumed to 20, against 20 uninterrupted steps (``bit_identical``);
+* ``resume``: DexHandDiff trained 10 steps, then resumed to 20, against 20 uninterrupted steps (``bit_identical``),
+  with the default numerics and with deterministic kernels (where it must be bit-identical);
 * ``samplers``, ``denoisers``, ``guide_backends``: the trained DexHandDiff model planned every way;
 * ``guide_file``: a guide file whose reward calls ``dyn_model`` (validated on the planner's device);
 * ``shipped``: the committed cpu-preset door model evaluated on this device and on the CPU (same seeds);
@@ -26,6 +27,7 @@ import argparse
 import contextlib
 import io
 import json
+import os
 import sys
 import tempfile
 import time
@@ -93,6 +95,23 @@ class Smoke:
                                              name=m)) for m in METHODS}
 
     def resume(self) -> dict:
+        """10 steps + resume to 20 against 20 uninterrupted, with the default numerics and with deterministic
+        kernels (which must be bit-identical)."""
+        from methods.numerics import Numerics
+
+        out = {}
+        try:
+            for label, numerics in (("default", Numerics()), ("deterministic", Numerics(deterministic=True))):
+                numerics.apply()
+                out[label] = self._resume_once(label)
+        finally:
+            Numerics().apply()
+        if not out["deterministic"]["bit_identical"]:
+            raise RuntimeError(f"with deterministic kernels the resumed run differs by "
+                               f"{out['deterministic']['max_abs_diff']:.3g}")
+        return {**out["default"], "deterministic": out["deterministic"]}
+
+    def _resume_once(self, label: str) -> dict:
         import torch
 
         from bench.evaluation.cell import prepare
@@ -100,17 +119,21 @@ class Smoke:
         from methods.checkpoint import latest_checkpoint, load_checkpoint
 
         preset = get_preset("smoke")
-        dirs = {}
+        dirs, resumed_from = {}, None
         for name, stages in (("split", (10, 20)), ("whole", (20,))):
             for steps in stages:
                 prep = prepare("dexhanddiff", "door_open30", preset.with_train_steps(steps), data_source="dapg",
-                               data_root=self.data_root, ckpt_dir=self.work / f"resume_{name}", device=self.device,
-                               train=True)
+                               data_root=self.data_root, ckpt_dir=self.work / f"resume_{label}_{name}",
+                               device=self.device, train=True)
+                if name == "split" and steps == 20:
+                    resumed_from = prep.train_info.get("resumed_from")
             dirs[name] = prep.run_dir
         a, b = (load_checkpoint(latest_checkpoint(dirs[n])).tensors for n in ("split", "whole"))
         same = all(torch.equal(a[k], b[k]) for k in a)
         worst = max(float((a[k].float() - b[k].float()).abs().max()) for k in a if a[k].is_floating_point())
-        return {"bit_identical": same, "max_abs_diff": worst}
+        if resumed_from != 10:
+            raise RuntimeError(f"the 20-step run did not resume from step 10 (resumed_from={resumed_from})")
+        return {"bit_identical": same, "max_abs_diff": worst, "resumed_from": resumed_from}
 
     def samplers(self) -> dict:
         return {s: self.brief(self.bench_run("--method", "dexhanddiff", "--task", "door_open30", "--tries", "1",
@@ -232,6 +255,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     device = a.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # before cuBLAS starts: the deterministic resume
     if device == "cuda" and not torch.cuda.is_available():
         from bench.sweep.placement import cuda_status
 

@@ -268,15 +268,13 @@ def film_episode(planner, task, cfg, *, try_idx: int = 0, seed_index: int = 0, p
                  meta: dict | None = None) -> Film:
     """Run try `try_idx` of the evaluation (all `cfg.seeds` episodes, as `bench.evaluation.evaluate`) and film
     episode `seed_index`. `plan_index` None: every step; K: plan K's segment only."""
-    import torch
-
-    from bench.evaluation import episode_seed, generator_seed, run_batch
+    from bench.evaluation import episode_seed, generator_seed, noise_generator, run_batch
 
     if not 0 <= seed_index < cfg.seeds:
         raise ValueError(f"seed index {seed_index} is outside the batch of {cfg.seeds} seeds")
     seeds = [episode_seed(try_idx, i, cfg.split) for i in range(cfg.seeds)]
     gseed = generator_seed(try_idx, cfg.seeds, cfg.split)
-    gen = torch.Generator(device=torch.device(cfg.device)).manual_seed(gseed)
+    gen = noise_generator(gseed)  # the evaluation's noise stream, on every device
     rec = _Recorder(task, seed_index, plan_index, scale, width, height, camera)
     was_training = planner.training
     planner.eval()

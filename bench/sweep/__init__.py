@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import fcntl
+import os
 import sys
 import time
 from contextlib import contextmanager
@@ -144,7 +145,7 @@ def run_sweep(tables, preset, *, store, executor, ckpt_dir=None, data_source="au
         if unknown:
             raise SweepError(f"unknown speed option(s) {', '.join(unknown)}; valid: {', '.join(SPEED_FLAGS)}")
         plan = plan_sweep(tables, preset, data_source=data_source, data_root=data_root, device=device,
-                          denoiser=speed.get("denoiser"))
+                          denoiser=speed.get("denoiser"), numerics=numerics)
         for (method, task, guide, _), why in plan.skipped.items():
             log(f"skip {method} on {task}{' with ' + guide if guide else ''}: {why}")
         keys = {c.key for c in plan.cells}
@@ -316,6 +317,9 @@ def main(argv=None) -> int:
             return 0
         from bench.sweep.placement import PlacementError, resolve
 
+        numerics = {"tf32": a.tf32, "deterministic": a.deterministic}
+        if a.deterministic:  # cuBLAS reads it when it first starts in a process: before any job runs
+            os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
         try:  # before anything is scheduled: no CUDA, or GPUs asked for that the jobs cannot get, end here
             place = resolve(a.device, a.executor, workers=a.workers, gpus_per_job=a.gpus_per_job)
         except PlacementError as e:
@@ -330,7 +334,7 @@ def main(argv=None) -> int:
             res = run_sweep(tables, preset, store=store, executor=ex, ckpt_dir=a.ckpt_dir,
                             data_source=a.data_source, data_root=a.data_root, device=a.device, workers=workers,
                             progress=not a.quiet,
-                            numerics={"tf32": a.tf32, "deterministic": a.deterministic},
+                            numerics=numerics,
                             speed={"denoiser": a.denoiser, "guide_backend": a.guide_backend,
                                    "unet_layout": a.unet_layout})
         finally:
@@ -343,7 +347,7 @@ def main(argv=None) -> int:
 
             plan = res["plan"] if not methods else plan_sweep(render, preset, data_source=a.data_source,
                                                               data_root=a.data_root, device=a.device,
-                                                              denoiser=a.denoiser)
+                                                              denoiser=a.denoiser, numerics=numerics)
             for path in render_tables(render, preset, store, out, data_source=a.data_source, data_root=a.data_root,
                                       device=a.device, plan=plan):
                 print(f"wrote {path}")

@@ -50,7 +50,7 @@ def _pin_gpu(pins) -> None:
 
     gpu = pins.get()
     if gpu is not None:
-        os.environ["CUDA_VISIBLE_DEVICES"] = str(gpu)
+        os.environ["CUDA_VISIBLE_DEVICES"] = str(gpu)  # a physical id (the driver's visible list), before torch
 
 
 def _format_error(e: BaseException) -> str:
@@ -61,7 +61,7 @@ def _format_error(e: BaseException) -> str:
 class LocalExecutor:
     name = "local"
 
-    def __init__(self, workers: int = 1, threads: int = 1, gpu_ids: tuple[int, ...] = ()):
+    def __init__(self, workers: int = 1, threads: int = 1, gpu_ids: tuple[str, ...] = ()):
         if workers <= 0 or threads <= 0:
             raise ExecutorError("workers and threads must be positive")
         self.workers, self.threads, self.gpu_ids = workers, threads, tuple(gpu_ids)
@@ -153,7 +153,7 @@ class RayExecutor:
         from bench.sweep.placement import PlacementError, check_ray_gpus
 
         try:  # a request no node can meet would leave every task pending, and ray.wait waiting, forever
-            check_ray_gpus(ray.cluster_resources(), gpus_per_job)
+            check_ray_gpus(ray.nodes(), gpus_per_job)
         except PlacementError as e:
             self.close()
             raise ExecutorError(str(e)) from None
@@ -225,7 +225,7 @@ class RayExecutor:
 
 
 def make_executor(name: str, *, workers: int = 1, threads: int = 1, address: str | None = None,
-                  gpus_per_job: float = 0.0, shared_ckpt_dir: str | None = None, gpu_ids: tuple[int, ...] = ()):
+                  gpus_per_job: float = 0.0, shared_ckpt_dir: str | None = None, gpu_ids: tuple[str, ...] = ()):
     if name == "local":
         return LocalExecutor(workers, threads, gpu_ids)
     if name == "ray":

@@ -27,14 +27,14 @@ class Placement:
     device: str
     workers: int
     gpus_per_job: float
-    gpu_ids: tuple[int, ...] = ()  # local executor on CUDA: the devices its workers are pinned to, in turn
+    gpu_ids: tuple[str, ...] = ()  # local executor on CUDA: CUDA_VISIBLE_DEVICES of its workers, in turn
 
 
 def cuda_status() -> tuple[int, str]:
     """(visible CUDA devices, why none when 0)."""
     import torch
 
-    if torch.version.cuda is None:
+    if torch.version.cuda is None and getattr(torch.version, "hip", None) is None:
         return 0, (f"this torch ({torch.__version__}) is a CPU-only build; install the CUDA build of torch "
                    f"(README, 'GPUs')")
     n = torch.cuda.device_count() if torch.cuda.is_available() else 0
@@ -74,17 +74,20 @@ def resolve(device: str, executor: str, *, workers: int | None, gpus_per_job: fl
     if gpus:
         raise PlacementError("--gpus-per-job is for the Ray executor; the local executor runs one job per GPU")
     w = workers or n
-    return Placement("cuda", w, 0.0, tuple(range(n)))
+    # the ids this process sees are 0..n-1; a worker's CUDA_VISIBLE_DEVICES needs the ids they stand for
+    vis = [v.strip() for v in os.environ.get("CUDA_VISIBLE_DEVICES", "").split(",") if v.strip()]
+    return Placement("cuda", w, 0.0, tuple(vis[:n]) if len(vis) >= n else tuple(str(i) for i in range(n)))
 
 
-def check_ray_gpus(cluster_resources: dict, gpus_per_job: float) -> None:
-    """Refuse a per-job GPU request the cluster cannot meet (``ray.cluster_resources()``)."""
-    have = float(cluster_resources.get("GPU", 0.0))
-    if gpus_per_job > 0 and have < gpus_per_job:
-        cpus = float(cluster_resources.get("CPU", 0.0))
-        raise PlacementError(f"each job asks for {gpus_per_job:g} GPU(s) but the Ray cluster has {have:g} GPUs "
-                             f"(and {cpus:g} CPUs): no job could ever be scheduled; lower --gpus-per-job or add GPU "
-                             f"nodes")
+def check_ray_gpus(nodes: list[dict], gpus_per_job: float) -> None:
+    """Refuse a per-job GPU request that no live node can meet (``ray.nodes()``: a task runs on one node)."""
+    live = [n for n in nodes if n.get("Alive", True)]
+    best = max((float((n.get("Resources") or {}).get("GPU", 0.0)) for n in live), default=0.0)
+    if gpus_per_job > 0 and best < gpus_per_job:
+        total = sum(float((n.get("Resources") or {}).get("GPU", 0.0)) for n in live)
+        raise PlacementError(f"each job asks for {gpus_per_job:g} GPU(s) but the Ray cluster has {total:g} GPUs "
+                             f"({best:g} on its best node, {len(live)} live nodes): no job could ever be scheduled; "
+                             f"lower --gpus-per-job or add GPU nodes")
 
 
 __all__ = ["Placement", "PlacementError", "check_ray_gpus", "cuda_status", "resolve"]

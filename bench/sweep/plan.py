@@ -122,8 +122,17 @@ def denoiser_spec(backend: str | None = None) -> dict:
     return {} if name in BITWISE_BACKENDS else {"denoiser": name}
 
 
+def numerics_spec(numerics: dict | None = None) -> dict:
+    """The numerics policy's part of a cell key: nothing for the defaults (existing keys stay valid), the settings
+    otherwise (TF32 or deterministic kernels change CUDA results, so their cells are kept apart)."""
+    from methods.numerics import Numerics
+
+    n = Numerics(**(numerics or {}))
+    return {} if n == Numerics() else {"numerics": n.as_dict()}
+
+
 def plan_sweep(tables, preset, *, data_source="auto", data_root=None, device="cpu", denoiser=None,
-               recorded_datasets: Callable[[], dict] | None = None) -> SweepPlan:
+               recorded_datasets: Callable[[], dict] | None = None, numerics: dict | None = None) -> SweepPlan:
     """The cells of `tables` under `preset` and their keys; `denoiser`: the backend the cells are evaluated with.
     `recorded_datasets` (a report's store's `dataset_identities`): where a dataset is absent, key its cells by the
     identity stored cells name, so that a checkout without the data still finds the committed results."""
@@ -168,7 +177,7 @@ def plan_sweep(tables, preset, *, data_source="auto", data_root=None, device="cp
                 for t in range(cfg.tries):
                     spec = {"method": e.method, "task": task.id, "try": t, "preset": preset_spec, "model_key": mkey,
                             "sampling": sampling, "eval": eval_spec, "guide_sha256": guide_sha, "device": device,
-                            **denoiser_spec(denoiser)}
+                            **denoiser_spec(denoiser), **numerics_spec(numerics)}
                     c = PlannedCell(cell_key(spec), spec, e.method, task.id, t, mkey,
                                     str(_repo_path(e.guide)) if e.guide else None, dict(e.eval_overrides))
                     plan.cells.append(c)

@@ -54,7 +54,8 @@ def test_smoke_run_writes_record_and_reuses_checkpoint(data_root, tmp_path, meth
     assert rec["method"] == method and rec["task"] == "door_open30" and rec["preset"]["name"] == "smoke"
     assert len(rec["episodes"]) == 2 and {e["seed"] for e in rec["episodes"]} == {1_000_000, 1_000_001}
     assert rec["git"]["commit"] and rec["machine"]["nproc"] and rec["versions"]["torch"]
-    assert rec["numerics"]["tf32_matmul"] is False and rec["numerics"]["deterministic"] is False
+    # torch's own default leaves cuDNN on TF32: False here means the policy was applied
+    assert rec["numerics"]["tf32_cudnn"] is False and rec["numerics"]["deterministic"] is False
     assert (rec["summary"]["ghost_l2"] is None) == (method == "diffusion_policy")
     assert rec["summary"]["control_hz"] > 0 and rec["wall_s"]["total"] > 0
     assert (ckpt / rec["checkpoint"]["key"] / "TRAINED.json").is_file()

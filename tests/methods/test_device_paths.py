@@ -119,7 +119,7 @@ def test_numerics_policy_is_applied_and_read_back(monkeypatch):
 
     monkeypatch.delenv("CUBLAS_WORKSPACE_CONFIG", raising=False)  # restored afterwards
     before = (torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32,
-              torch.are_deterministic_algorithms_enabled())
+              torch.are_deterministic_algorithms_enabled(), torch.backends.cudnn.deterministic)
     try:
         Numerics().apply()
         assert current()["tf32_matmul"] is False and current()["tf32_cudnn"] is False
@@ -131,6 +131,7 @@ def test_numerics_policy_is_applied_and_read_back(monkeypatch):
     finally:
         torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = before[:2]
         torch.use_deterministic_algorithms(before[2])
+        torch.backends.cudnn.deterministic = before[3]
 
 
 def test_records_name_the_guide_backend_that_runs():

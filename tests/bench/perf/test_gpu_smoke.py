@@ -16,10 +16,11 @@ def test_gpu_smoke_cpu_mode_runs_every_step(tmp_path):
     detail = {s["step"]: s["detail"] for s in rec["steps"]}
     assert set(detail["methods"]) == set(gpu_smoke.METHODS)
     assert detail["resume"]["bit_identical"] is True  # the CPU promise: N + resume to 2N == 2N steps
+    assert detail["resume"]["resumed_from"] == 10
     assert detail["sweep_local"]["cells"] == 1 and detail["sweep_local"]["devices"] == ["cpu"]
     assert detail["sweep_ray"]["cells"] == 1
     assert detail["throughput"]["steps_per_s"] > 0 and detail["throughput"]["batch_size"] == 256
-    assert rec["numerics"]["tf32_matmul"] is False and rec["machine"]
+    assert rec["numerics"]["tf32_cudnn"] is False and rec["machine"]  # torch's default is True: the policy ran
 
 
 def test_gpu_smoke_refuses_cuda_without_a_gpu(capsys):

@@ -20,9 +20,13 @@ def test_cpu_sweeps_keep_one_worker_per_cpu_and_refuse_gpus():
         resolve("cpu", "ray", workers=2, gpus_per_job=1, cuda=NO_GPU)
 
 
-def test_local_cuda_defaults_to_one_worker_per_gpu_and_pins_them():
+def test_local_cuda_defaults_to_one_worker_per_gpu_and_pins_them(monkeypatch):
+    monkeypatch.delenv("CUDA_VISIBLE_DEVICES", raising=False)
     assert resolve("cuda", "local", workers=None, gpus_per_job=None, cuda=TWO_GPUS) == \
-        Placement("cuda", 2, 0.0, (0, 1))
+        Placement("cuda", 2, 0.0, ("0", "1"))
+    # a driver started on GPUs 2 and 3 pins its workers to those, not to the first two cards of the machine
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "2,3")
+    assert resolve("cuda", "local", workers=None, gpus_per_job=None, cuda=TWO_GPUS).gpu_ids == ("2", "3")
     assert resolve("cuda", "local", workers=1, gpus_per_job=None, cuda=TWO_GPUS).workers == 1
     with pytest.raises(PlacementError, match="CPU-only build"):
         resolve("cuda", "local", workers=None, gpus_per_job=None, cuda=NO_GPU)
@@ -38,10 +42,38 @@ def test_ray_cuda_jobs_always_ask_for_gpus():
 
 
 def test_unmeetable_gpu_requests_are_refused():
-    check_ray_gpus({"CPU": 8.0, "GPU": 2.0}, 1.0)
-    check_ray_gpus({"CPU": 8.0}, 0.0)
+    node = lambda gpus, alive=True: {"Alive": alive, "Resources": {"CPU": 8.0, **({"GPU": gpus} if gpus else {})}}  # noqa: E731
+    check_ray_gpus([node(2.0)], 1.0)
+    check_ray_gpus([node(0)], 0.0)
     with pytest.raises(PlacementError, match="has 0 GPUs"):
-        check_ray_gpus({"CPU": 8.0}, 1.0)
+        check_ray_gpus([node(0)], 1.0)
+    with pytest.raises(PlacementError, match="1 on its best node"):  # 2 GPUs in all, but a task runs on one node
+        check_ray_gpus([node(1.0), node(1.0)], 2.0)
+    with pytest.raises(PlacementError):
+        check_ray_gpus([node(4.0, alive=False)], 1.0)
+
+
+def test_pool_workers_take_one_gpu_each(monkeypatch):
+    """The pool initializer sets each worker's CUDA_VISIBLE_DEVICES from the queue (None leaves it alone)."""
+    import queue
+
+    from bench.sweep.executors import _pin_gpu
+
+    q = queue.Queue()
+    for g in ("3", None):
+        q.put(g)
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0,1,2,3")
+    _pin_gpu(q)
+    assert __import__("os").environ["CUDA_VISIBLE_DEVICES"] == "3"
+    _pin_gpu(q)
+    assert __import__("os").environ["CUDA_VISIBLE_DEVICES"] == "3"
+
+
+def test_non_default_numerics_get_cells_of_their_own():
+    from bench.sweep.plan import numerics_spec
+
+    assert numerics_spec(None) == {} and numerics_spec({"tf32": False, "deterministic": False}) == {}
+    assert numerics_spec({"tf32": True}) == {"numerics": {"tf32": True, "deterministic": False}}
 
 
 def test_this_machine_says_why_it_has_no_cuda():
