@@ -20,6 +20,9 @@ the model was not trained on), in the normalised space the denoiser works in:
   (at t = K/4, everything else the same) beside the error with x_t at K/4.
 * **The training record.** The loss against steps (``metrics.jsonl``), and the EMA's effective averaging window
   and mean weighted step against the run's length.
+* **Coupling (a measurement, not a gate).** How much the predicted actions move when x_t's goal quantity (the
+  door's hinge) moves, against the same response of the linear-Gaussian reference (`coupling`): the positive
+  control of the Jacobian probe, since the reference's response is what the data's linear structure couples.
 
 A model **passes** when (1) at every t >= K/2 its state error (its action error for an action-only planner) is
 below max(reference, (1 + floor_margin) x rank floor); (2) its error with pure noise at K/4 is at least
@@ -170,6 +173,67 @@ def denoising_errors(planner, inputs, reference: GaussianReference | None, seed:
     return {"per_t": rows, "input_tests": tests, "free": free}
 
 
+@torch.no_grad()
+def coupling(planner, inputs, reference: GaussianReference, *, n_exec: int = 8, delta: float = 0.05,
+             seed: int = 0) -> dict | None:
+    """Does the predicted x0's *action* part follow the *goal quantity* of x_t (the door's hinge), as guidance on
+    the states needs? For windows in which the goal quantity moves (the top half by its change over the window),
+    x_t's goal-quantity entries after step 0 are moved by `delta` (normalised units) and the mean |change| of the
+    first `n_exec` predicted actions per unit is measured for the network (finite difference) and for the
+    linear-Gaussian reference (exact: its gain matrix), the positive control: what the data's linear structure
+    couples. None for planners without both state and action channels."""
+    dims = planner.problem.role_dims("goal_quantity") if "goal_quantity" in planner.problem.roles else []
+    if not inputs.state_channels or not inputs.action_channels or not dims:
+        return None
+    diff = planner.diffusion
+    x0 = inputs.x0
+    b, h, d = x0.shape
+    goal_ch = [inputs.state_channels[i] for i in dims]
+    moved = (x0[:, :, goal_ch].amax(dim=(1, 2)) - x0[:, :, goal_ch].amin(dim=(1, 2)))
+    keep = moved >= moved.median()
+    x0 = x0[keep]
+    sub_inputs = type(inputs)(x0, None if inputs.cond is None else inputs.cond[keep],
+                              _select_inpaint(inputs.inpaint, keep), inputs.state_channels, inputs.action_channels)
+    b = x0.shape[0]
+    inp = make_inpaint(sub_inputs.inpaint, (b, h, d), x0.device, x0.dtype)
+    pinned = inp.mask.expand(b, h, d)[0] if inp is not None else torch.zeros(h, d, dtype=torch.bool)
+    direction = torch.zeros(h, d)
+    direction[1:, goal_ch] = 1.0
+    direction = direction.masked_fill(pinned, 0.0)
+    out_ch = list(inputs.action_channels)
+    noise = torch.randn(x0.shape, generator=torch.Generator().manual_seed(seed))
+    rows = []
+    for t in range(diff.config.num_train_timesteps):
+        tt = torch.full((b,), t, dtype=torch.long)
+        x_t = diff.q_sample(x0, tt, noise)
+        if inp is not None:
+            x_t = inp.apply(x_t)
+        f0 = diff.to_x0(diff.network(x_t, tt, sub_inputs.cond), x_t, tt)
+        x_d = x_t + delta * direction
+        f1 = diff.to_x0(diff.network(x_d, tt, sub_inputs.cond), x_d, tt)
+        net = float((f1 - f0)[:, :n_exec, out_ch].abs().mean() / delta)
+        r0 = reference.predict(sub_inputs, t, x_t, pinned)
+        r1 = reference.predict(sub_inputs, t, x_d, pinned)
+        ref = float((r1 - r0)[:, :n_exec, out_ch].abs().mean() / delta)
+        rows.append({"t": t, "network": net, "reference": ref, "ratio": net / ref if ref > 0 else None})
+    return {"windows": int(b), "direction": "goal quantity of every step after the first, +1 normalised unit",
+            "response": f"mean |change| of the first {n_exec} predicted actions per unit", "per_t": rows}
+
+
+def _select_inpaint(spec, keep: torch.Tensor):
+    """An inpaint spec of the kind `diffusion_inputs` returns, restricted to the batch rows in `keep`."""
+    if not isinstance(spec, dict):
+        return spec
+    out = {}
+    for t, item in spec.items():
+        if isinstance(item, tuple):
+            dims, vals = item
+            out[t] = (dims, vals[keep] if torch.is_tensor(vals) and vals.ndim == 2 else vals)
+        else:
+            out[t] = item[keep] if torch.is_tensor(item) and item.ndim == 2 else item
+    return out
+
+
 # ---------------------------------------------------------------------------------------------------------------
 def ema_window(train_cfg: dict, step: int) -> dict:
     """The EMA's averaging window (update_every / (1 - decay) steps) and the weighted mean step of the live
@@ -265,6 +329,7 @@ def run_gates(planner, train_episodes, heldout_episodes, *, loss_log: list, step
                        "horizon": int(test.x0.shape[1]), "pinned_entries": int((~free[0]).sum())},
            "errors": errors, "rank_floor": floor, "ema": ema_window(train_cfg, step), "loss_curve": curve}
     out["verdict"] = verdict(errors, floor, curve, k, cfg, channel)
+    out["coupling"] = coupling(planner, test, reference, seed=cfg.seed)  # a measurement, not a gate
     return out
 
 

@@ -104,6 +104,9 @@ def test_run_gates_fails_a_model_that_ignores_its_input(toy_planner, tmp_path):
     assert any("pure-noise" in f for f in v["failures"])
     assert any(f.startswith("t=") for f in v["failures"])
     assert rec["loss_curve"]["flat"] is True
+    # coupling: a network that ignores x_t has no response to the goal quantity; the linear reference has one
+    per_t = rec["coupling"]["per_t"]
+    assert all(r["network"] == 0.0 for r in per_t) and all(r["reference"] > 0 for r in per_t[1:])
     assert rec["rank_floor"]["rank"] == 8 and rec["rank_floor"]["state"] >= 0.0
     json.dumps(rec)  # the record is JSON
 
