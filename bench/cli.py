@@ -8,8 +8,8 @@
     dexbench data block ...     data_collection.block: the TQC+HER block expert (train, collect)
     dexbench diag gates ...     bench.diagnostics.gates: has a model learned to denoise?
     dexbench diag oracle ...    bench.diagnostics.oracle_control: the door oracle's positive control
-    dexbench diag guidance ...  bench.guidance_diag: DexHandDiff's goal adaptation on the door
-    dexbench diag data-prior .. bench.data_prior: what imitating the data scores on each goal
+    dexbench diag guidance ...  bench.diagnostics.guidance: DexHandDiff's goal adaptation on the door
+    dexbench diag data-prior .. bench.diagnostics.data_prior: what imitating the data scores on each goal
     dexbench gpu-smoke ...      bench.perf.gpu_smoke: every GPU path once, and the training throughput
 """
 from __future__ import annotations
@@ -27,7 +27,7 @@ COMMANDS = {
 GROUPS = {
     "data": {"adroit": "data_collection.adroit", "block": "data_collection.block.__main__"},
     "diag": {"gates": "bench.diagnostics.gates", "oracle": "bench.diagnostics.oracle_control",
-             "guidance": "bench.guidance_diag", "data-prior": "bench.data_prior"},
+             "guidance": "bench.diagnostics.guidance", "data-prior": "bench.diagnostics.data_prior"},
 }
 
 

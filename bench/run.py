@@ -242,7 +242,7 @@ def run(a) -> dict:
     from methods.checkpoint import to_jsonable
     from methods.guidance import GuideFileError
     from methods.numerics import current as numerics_now
-    from bench.diagnostics.gates import stored_verdict
+    from bench.diagnostics.gate_records import stored_verdict
     from bench.problem import planning_problem
     from bench.tasks import get_task
     from methods import registry

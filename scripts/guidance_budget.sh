@@ -18,7 +18,7 @@ for n in $STEPS; do
       --train-steps "$n" --json > "$f.json" 2> "$f.log" || { echo "$f failed: see $f.log"; rm -f "$f.json"; exit 1; }
   done
   f="$OUT/plan_diag_${n}.json"
-  [ -f "$f" ] || OMP_NUM_THREADS=$THREADS .venv/bin/python -m bench.plan_diag --train-steps "$n" \
+  [ -f "$f" ] || OMP_NUM_THREADS=$THREADS .venv/bin/python -m bench.diagnostics.plan --train-steps "$n" \
     default= none=guide=none > "$f" || { echo "$f failed"; rm -f "$f"; exit 1; }
 done
 python3 - "$OUT" $STEPS <<'PY'

@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bench.diagnostics.gate_records import loss_rows, store_record, stored_verdict  # noqa: F401 (re-exported)
 from methods.backbone.hooks import make_inpaint
 
 HELDOUT_DATASETS = {"door": "dexbench/door/dapg-heldout-v0"}  # (data_collection.adroit --seed 1000000)
@@ -257,20 +258,6 @@ def ema_window(train_cfg: dict, step: int) -> dict:
             "lag_steps": step - mean_step, "run_steps": step}
 
 
-def loss_rows(metrics_path: Path, step: int) -> list[list[float]]:
-    """``[[step, diffusion loss], ...]`` up to `step` from a run's ``metrics.jsonl`` (empty when there is none)."""
-    rows = []
-    if Path(metrics_path).is_file():
-        for line in Path(metrics_path).read_text().splitlines():
-            try:
-                r = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if r.get("step", 0) <= step and "loss" in r:
-                rows.append([int(r["step"]), float(r.get("diffusion_loss", r["loss"]))])
-    return rows
-
-
 def loss_curve(rows: list, step: int, cfg: GateConfig, where: str = "") -> dict:
     if not rows:
         return {"rows": [], "flat": None, "reason": f"no training log ({where or 'none given'})"}
@@ -379,33 +366,6 @@ def gates_for(method: str, task: str, preset, *, step: int | None = None, weight
     if prep.run_dir.is_dir():  # beside the model, where its records and its shipped provenance find it
         store_record(prep.run_dir, out)
     return out
-
-
-GATES_DIR = "gates"
-
-
-def store_record(run_dir: Path, rec: dict) -> Path:
-    path = Path(run_dir) / GATES_DIR / f"step_{int(rec['step']):08d}_{rec['weights']}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(rec, indent=1) + "\n")
-    return path
-
-
-def stored_verdict(run_dir: Path, step: int, shipped: Path | None = None) -> dict | None:
-    """The EMA gates verdict of `step` stored beside a model, or in a shipped model's provenance (None when the
-    gates were not run on it), in the short form records carry."""
-    if shipped is not None:
-        prov = Path(shipped) / "provenance.json"
-        got = json.loads(prov.read_text()).get("gates") if prov.is_file() else None
-        if got is not None:
-            return got
-    path = Path(run_dir) / GATES_DIR / f"step_{int(step):08d}_ema.json"
-    if not path.is_file():
-        return None
-    rec = json.loads(path.read_text())
-    return {"passes": rec["verdict"]["passes"], "failures": rec["verdict"]["failures"], "step": rec["step"],
-            "record": str(path), "per_t": [{k: r.get(k) for k in ("t", "state", "action", "ref_state", "bar")}
-                                          for r in rec["errors"]["per_t"]]}
 
 
 def summary(rec: dict) -> str:

@@ -4,7 +4,7 @@
         [--holds last freeze] [--gains 1 0.3 0.1] [--slow-from 30] [--out FILE]
 
 The model-side oracle pins every later plan's door state at the goal once the observed hinge passes a trigger
-(``bench.guidance_diag oracle``). Whether such pinning *can* succeed depends on the door, not on the model: the
+(``bench.diagnostics.guidance oracle``). Whether such pinning *can* succeed depends on the door, not on the model: the
 demonstrations swing the door at hundreds of degrees per second, so a hand that stops late still carries the door
 past the goal. This control runs the demonstrator itself (the DAPG expert, deterministic mean actions: the data's
 policy) on held-out goals and tune seeds, and at the trigger (observed hinge >= goal - margin) switches to a

@@ -121,7 +121,7 @@ def export(prep, *, command: str | None = None, force: bool = False, compute_not
     marker = prep.run_dir / "TRAINED.json"
     if marker.is_file():
         trained = {k: v for k, v in json.loads(marker.read_text()).items() if k != "meta"}
-    from bench.diagnostics.gates import loss_rows, stored_verdict
+    from bench.diagnostics.gate_records import loss_rows, stored_verdict
 
     (out / PROVENANCE_FILE).write_text(json.dumps({
         "method": prep.method, "task_family": prep.task.train_data, "preset": prep.preset.name,

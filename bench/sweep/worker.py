@@ -98,7 +98,7 @@ def eval_job(job: dict) -> dict:
     """Evaluate `job["cells"]` (dicts with key, try, spec); returns ``{"records": [[key, record], ...]}``."""
     from bench.data import state_scale
     from bench.evaluation import measure_control_frequency
-    from bench.diagnostics.gates import stored_verdict
+    from bench.diagnostics.gate_records import stored_verdict
     from methods.numerics import current as numerics_now
     from methods.provenance import git_commit, machine, versions
     from bench.sweep.store import FORMAT_VERSION

@@ -1,7 +1,7 @@
-"""bench.compare_records: identical episodes pass whatever their timings; any other field fails."""
+"""bench.diagnostics.compare_records: identical episodes pass whatever their timings; any other field fails."""
 import json
 
-from bench.compare_records import differences, main
+from bench.diagnostics.compare_records import differences, main
 
 
 def _rec(**ep):

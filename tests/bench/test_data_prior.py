@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bench import data_prior as prior
+from bench.diagnostics import data_prior as prior
 from bench.tasks import get_task
 from tests import REPO_ROOT
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from bench.compare_records import differences
+from bench.diagnostics.compare_records import differences
 from bench.sweep.store import Store
 from tests import REPO_ROOT
 from tests.bench.sweep.test_sweep import data_root  # noqa: F401 - the 4-episode door set fixture

@@ -1,6 +1,6 @@
 """Compare two result records (`bench.run` JSON, or store cells) episode by episode, every field but the timings.
 
-    python -m bench.compare_records A.json B.json      exit 0 when the episodes are identical, 1 when not
+    python -m bench.diagnostics.compare_records A.json B.json      exit 0 when the episodes are identical, 1 when not
 """
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ def differences(a: dict, b: dict) -> list[str]:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) != 2:
-        print("usage: python -m bench.compare_records A.json B.json", file=sys.stderr)
+        print("usage: python -m bench.diagnostics.compare_records A.json B.json", file=sys.stderr)
         return 2
     a, b = (json.loads(Path(p).read_text()) for p in argv)
     diff = differences(a, b)

@@ -5,7 +5,7 @@ are all within the task's tolerance of the goal (the door tasks' own success rul
 the stored observations), and the longest stretch each episode spends within tolerance. `reach_windows` asks what
 goal inpainting at the end of a plan conditions on: of the training windows (train horizon 32) that start with the
 door shut and the palm away from the handle, how many end with the door within tolerance of 90 degrees. Usage:
-  .venv/bin/python -m bench.door_prior [MAX_EPISODES] > results/cpu/guidance_check/data_prior.json
+  .venv/bin/python -m bench.diagnostics.door_prior [MAX_EPISODES] > results/cpu/guidance_check/data_prior.json
 """
 from __future__ import annotations
 

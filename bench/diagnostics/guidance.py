@@ -1,9 +1,9 @@
 """Diagnostics of DexHandDiff's goal adaptation on the door, on a trained model and held-out goals only.
 
-    python -m bench.guidance_diag jacobian [--preset cpu] [--out FILE]
-    python -m bench.guidance_diag oracle --mode hinge|encodings|freeze [--goals 40 80] [--out FILE]
-    python -m bench.guidance_diag sweep NAME=FIELD=VALUE[;FIELD=VALUE...] ... [--out-dir DIR]
-    python -m bench.guidance_diag dynamics [--out FILE]
+    python -m bench.diagnostics.guidance jacobian [--preset cpu] [--out FILE]
+    python -m bench.diagnostics.guidance oracle --mode hinge|encodings|freeze [--goals 40 80] [--out FILE]
+    python -m bench.diagnostics.guidance sweep NAME=FIELD=VALUE[;FIELD=VALUE...] ... [--out-dir DIR]
+    python -m bench.diagnostics.guidance dynamics [--out FILE]
 
 ``jacobian`` (no simulator): from 16 training states with the door at 12-28 degrees and the palm at the handle,
 an unguided sampling run is recorded; at several denoising steps the sample x_t is perturbed along a direction in
@@ -378,7 +378,7 @@ def sweep(preset: str, data_source: str, specs: list[str], goals, tries: int, se
 def main(argv=None) -> int:
     from methods.provenance import git_commit
 
-    p = argparse.ArgumentParser(prog="python -m bench.guidance_diag")
+    p = argparse.ArgumentParser(prog="python -m bench.diagnostics.guidance")
     p.add_argument("what", choices=["jacobian", "oracle", "sweep", "dynamics"])
     p.add_argument("specs", nargs="*", help="sweep: NAME=FIELD=VALUE[;FIELD=VALUE...] (JSON values)")
     p.add_argument("--out-dir", default="results/cpu/guidance_law", help="sweep: one record per setting and goal")
@@ -408,7 +408,7 @@ def main(argv=None) -> int:
         rec = jacobian(_load(a.preset, a.data_source, overrides=over))
     else:
         rec = oracle(a.preset, a.data_source, a.mode, goals, a.tries, a.seeds, over)
-    rec.update(command="python -m bench.guidance_diag " + " ".join(argv if argv is not None else sys.argv[1:]),
+    rec.update(command="python -m bench.diagnostics.guidance " + " ".join(argv if argv is not None else sys.argv[1:]),
                preset=a.preset, git=git_commit(), settings=a.set)
     text = json.dumps(rec, indent=1)
     if a.out:

@@ -9,7 +9,7 @@ NAME=FIELD=VALUE[;FIELD=VALUE...]. Per setting and goal it records the plan's me
 entries, with the share of entries whose step hit the per-entry cap.
 
 Usage (from the repository root):
-  .venv/bin/python -m bench.plan_diag [--train-steps N] [NAME=SETTINGS ...] \
+  .venv/bin/python -m bench.diagnostics.plan [--train-steps N] [NAME=SETTINGS ...] \
       > results/cpu/guidance_check/plan_diag.json
 `--train-steps N`: the same model trained to N steps (bench.run --train-steps), for the training-budget question.
 """

@@ -16,7 +16,7 @@ Relabelling is exact only where the goal does not act on the physics, true of ev
 relocate targets are sites the hand never touches; the door angle and nail depth are scoring targets), and of the
 block (its target is a visual body without contacts, and the flat observation does not hold the goal).
 
-    python -m bench.data_prior --task pen_half [--source dapg] [--max-episodes N] [--out FILE.json]
+    python -m bench.diagnostics.data_prior --task pen_half [--source dapg] [--max-episodes N] [--out FILE.json]
 """
 from __future__ import annotations
 
@@ -72,7 +72,7 @@ def data_prior(task_id: str, source: str = "auto", root=None, max_episodes: int 
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m bench.data_prior", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m bench.diagnostics.data_prior", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True, action="append", help="task id (repeatable)")
     p.add_argument("--source", default="auto", help="dataset source (auto, minari, dapg)")
     p.add_argument("--data-root", default=None)
@@ -91,7 +91,7 @@ def main(argv=None) -> int:
     from methods.provenance import git_commit, machine, versions
 
     provenance = {"git": git_commit(), "machine": machine("cpu"), "versions": versions()}
-    text = json.dumps({"command": "python -m bench.data_prior " + " ".join(sys.argv[1:] if argv is None else argv),
+    text = json.dumps({"command": "python -m bench.diagnostics.data_prior " + " ".join(sys.argv[1:] if argv is None else argv),
                        "provenance": provenance, "tasks": rows}, indent=1)
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
