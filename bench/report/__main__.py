@@ -1,5 +1,5 @@
 import sys
 
-from bench.report import main
+from bench.report.tables import main
 
 sys.exit(main())

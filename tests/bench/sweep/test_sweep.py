@@ -418,7 +418,7 @@ def test_training_further_keeps_the_checkpoint_earlier_cells_came_from(data_root
 
 
 def test_table_provenance_names_the_module_not_its_path(monkeypatch):
-    from bench import report
+    from bench.report import tables as report
 
     repo = Path(report.__file__).resolve().parents[2]
     for main in ("sweep/__main__.py", "run.py"):  # python -m on a package (its __main__) and on a module
