@@ -14,6 +14,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+NO_DATA = "/nonexistent/dexbench-data"  # a fixed absent data root: keys come from the store, messages stay equal
 
 
 def keys_snapshot(store_dir: Path) -> dict:
@@ -26,7 +27,7 @@ def keys_snapshot(store_dir: Path) -> dict:
     out = {}
     for pname, preset in PRESETS.items():
         for tname, table in TABLES.items():
-            plan = plan_sweep([table], preset, data_source="dapg", data_root=Path("/nonexistent/dexbench-data"),
+            plan = plan_sweep([table], preset, data_source="dapg", data_root=Path(NO_DATA),
                               recorded_datasets=recorded)
             out[f"{pname}/{tname}"] = {
                 "cells": {f"{r}|{c}": keys for (_, r, c), keys in sorted(plan.entry_cells.items())},
@@ -43,7 +44,7 @@ def render_snapshot(store_dir: Path) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         for t in ("table1", "table2", "table3", "table4", "ablation", "efficiency"):
             report_main([t, "--preset", "cpu", "--store", str(store_dir), "--out", tmp, "--data-source", "dapg",
-                         "--data-root", tmp])
+                         "--data-root", NO_DATA])
         for f in sorted(Path(tmp).iterdir()):
             if f.is_file() and f.suffix in (".md", ".csv", ".tex"):
                 out[f.name] = hashlib.sha256(f.read_bytes()).hexdigest()
