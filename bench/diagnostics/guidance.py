@@ -16,11 +16,12 @@ the demonstrations while the hand holds the handle (``data_tangent``: arm and fi
 the same-size move of the hand-joint entries alone (``hand``). Near-zero responses to the door directions mean
 that no guidance on the door state can change what is executed.
 
-``oracle`` (closed loop, bench.evaluation on the tune split): once a door has reached the goal angle (observed
-hinge >= goal - 2 degrees), every later plan has, for all its steps after the first, (``hinge``) the hinge entry
-inpainted at the goal, (``encodings``) also the latch, handle, palm - handle and flag at their observed values
-(the door is at the goal, so these are its consistent encodings), or (``freeze``) the whole state held at the
-observation. Does the executed door stop there?
+``oracle`` (closed loop, bench.evaluation on the tune split): once a door's trigger fires (observed hinge + --lead x
+its rate per step >= goal - --margin degrees; 2 and 0 by default), every later plan has, for all its steps after
+the first, (``hinge``) the hinge entry inpainted at the goal, (``encodings``) also the latch, handle, palm - handle and flag at their observed values
+(the door is at the goal, so these are its consistent encodings), (``freeze``) the whole state held at the
+observation, or (``actions``) every action at the last executed one: the scripted hold, which says whether the
+trigger itself can work. Does the executed door stop there?
 
 ``dynamics`` (simulator): does the learned dynamics model know what an action change does? From 200 demonstration
 states with the palm at the handle and the door at 6-60 degrees, the simulator is stepped once with the data's action
@@ -196,13 +197,45 @@ def LAYOUT_NAME(i: int) -> str:  # noqa: N802 - a lookup, named like the constan
 
 
 class OracleInpaint:
-    """Wraps a DexHandDiff planner: plans of a door that has reached the goal get extra inpainted entries."""
+    """Wraps a DexHandDiff planner: once a door's trigger fires, its plans get extra inpainted entries.
 
-    def __init__(self, planner, mode: str, reach_tol=math.radians(2.0)):
-        self.pl, self.mode, self.tol = planner, mode, reach_tol
+    The trigger fires when hinge + ``lead_steps`` x (the hinge's rate per step since the last plan) >= goal -
+    ``margin_deg`` and stays fired for the rest of the episode. ``bench.diagnostics.oracle_control`` tests, with the
+    demonstrator and a scripted hold, which triggers can stop the door at all. Modes: ``hinge`` pins the hinge of
+    every planned step after the first at the goal; ``encodings`` also the other door-angle encodings at their
+    observed values; ``freeze`` the whole state at the observation; ``actions`` every planned action at the last
+    executed one (the scripted hold itself, through the planner: the instrument's positive control)."""
+
+    def __init__(self, planner, mode: str, margin_deg: float = 2.0, lead_steps: float = 0.0, replan_every: int = 8):
+        self.pl, self.mode = planner, mode
+        self.tol, self.lead, self.every = math.radians(margin_deg), lead_steps, replan_every
         self._sample = planner.diffusion.sample
-        self._obs = self._goal = None
+        self._obs = self._goal = self._prev_hinge = self._fired = self._last_action = None
+        self.trigger_plans: list[int | None] = []
+        self._plans = 0
         planner.diffusion.sample = self._wrapped_sample
+
+    def unwrap(self):
+        """Give the planner its own sampler back."""
+        self.pl.diffusion.sample = self._sample
+
+    def reset(self):
+        self._prev_hinge = self._fired = self._last_action = None
+        self._plans = 0
+        return self.pl.reset()
+
+    def _fire(self) -> torch.Tensor:
+        hinge = self._obs[:, OBS_HINGE]
+        rate = torch.zeros_like(hinge) if self._prev_hinge is None else (hinge - self._prev_hinge) / self.every
+        self._prev_hinge = hinge.clone()
+        fired = hinge + self.lead * rate >= self._goal[:, 0] - self.tol
+        if self._fired is None:
+            self._fired = torch.zeros_like(fired)
+            self.trigger_plans = [None] * len(fired)
+        for b in torch.nonzero(fired & ~self._fired).flatten().tolist():
+            self.trigger_plans[b] = self._plans
+        self._fired |= fired
+        return self._fired
 
     def _wrapped_sample(self, batch_size, horizon, *, inpaint=None, **kw):
         from methods.backbone.hooks import Inpaint, make_inpaint
@@ -212,11 +245,16 @@ class OracleInpaint:
         base = make_inpaint(inpaint, shape, "cpu")
         mask = base.mask.expand(shape).clone()
         values = base.values.expand(shape).clone()
-        obs, goal = self._obs, self._goal
-        reached = obs[:, OBS_HINGE] >= goal[:, 0] - self.tol
-        if reached.any():
-            target = obs.clone()
-            target[:, OBS_HINGE] = goal[:, 0]
+        fired = self._fire()
+        if fired.any() and self.mode == "actions":
+            if self._last_action is not None:
+                an = pl.action_normalizer.normalize(self._last_action)
+                for b in torch.nonzero(fired).flatten().tolist():
+                    mask[b, :, : pl.action_dim] = True
+                    values[b, :, : pl.action_dim] = an[b]
+        elif fired.any():
+            target = self._obs.clone()
+            target[:, OBS_HINGE] = self._goal[:, 0]
             tn = pl.state_normalizer.normalize(target)
             if self.mode == "hinge":
                 dims = [OBS_HINGE]
@@ -226,14 +264,18 @@ class OracleInpaint:
             else:
                 dims = list(range(pl.state_dim))
             cols = [pl.state_slice.start + d for d in dims]
-            for b in torch.nonzero(reached).flatten().tolist():
+            for b in torch.nonzero(fired).flatten().tolist():
                 mask[b, 1:, cols] = True
                 values[b, 1:, cols] = tn[b, dims]
         return self._sample(batch_size, horizon, inpaint=Inpaint(mask, values), **kw)
 
     def plan(self, obs, goal, **kw):
         self._obs, self._goal = torch.as_tensor(obs, dtype=torch.float32), torch.as_tensor(goal, dtype=torch.float32)
-        return self.pl.plan(obs, goal, **kw)
+        out = self.pl.plan(obs, goal, **kw)
+        self._plans += 1
+        n_exec = min(self.every, out.actions.shape[1])
+        self._last_action = out.actions[:, n_exec - 1].detach().to("cpu", torch.float32)
+        return out
 
     def __getattr__(self, name):
         return getattr(self.pl, name)
@@ -247,17 +289,20 @@ def reached_summary(episodes, goal_deg: float, tol_deg: float = 2.0) -> dict:
             "stopped_within_10deg": sum(abs(f - goal_deg) <= 10 for f in finals)}
 
 
-def oracle(preset: str, data_source: str, mode: str, goals, tries: int, seeds: int, overrides=None) -> dict:
+def oracle(preset: str, data_source: str, mode: str, goals, tries: int, seeds: int, overrides=None,
+           margin_deg: float = 2.0, lead_steps: float = 0.0, replan_every: int | None = None) -> dict:
     from bench.data import state_scale
     from bench.evaluation import evaluate
     from bench.tasks import get_task
 
-    out = {"mode": mode, "goals": {}}
+    out = {"mode": mode, "margin_deg": margin_deg, "lead_steps": lead_steps, "goals": {}}
     for g in goals:
         prep = _load(preset, data_source, f"door_open@{g}", overrides)
         pl = prep.planner.eval()
-        wrapped = OracleInpaint(pl, mode)
-        cfg = prep.eval_config(tries=tries, seeds=seeds, split="tune", timing_episodes=0, progress=False)
+        extra = {} if replan_every is None else {"replan_every": replan_every}
+        cfg = prep.eval_config(tries=tries, seeds=seeds, split="tune", timing_episodes=0, progress=False, **extra)
+        out["replan_every"] = cfg.replan_every
+        wrapped = OracleInpaint(pl, mode, margin_deg, lead_steps, cfg.replan_every)
         res = evaluate(wrapped, get_task(f"door_open@{g}"), cfg, scale=state_scale(prep.data), method_id="oracle")
         eps = res.records
         finals = [math.degrees(e["final_goal_quantity"][0]) for e in eps]
@@ -265,6 +310,7 @@ def oracle(preset: str, data_source: str, mode: str, goals, tries: int, seeds: i
                                 "final_hinge_deg_median": round(float(np.median(finals)), 1),
                                 "final_hinge_deg": [round(f, 1) for f in finals],
                                 **reached_summary(eps, g),
+                                "triggered": sum(t is not None for t in wrapped.trigger_plans),
                                 "episodes": [{k: e[k] for k in ("seed", "success", "final_goal_quantity",
                                                                 "goal_trace")} for e in eps]}
         print(f"oracle {mode} open {g}: success {res.summary['success_mean']:.2f}, median final hinge "
@@ -376,7 +422,7 @@ def sweep(preset: str, data_source: str, specs: list[str], goals, tries: int, se
 
 
 def main(argv=None) -> int:
-    from methods.provenance import git_commit
+    from methods.provenance import write_record
 
     p = argparse.ArgumentParser(prog="python -m bench.diagnostics.guidance")
     p.add_argument("what", choices=["jacobian", "oracle", "sweep", "dynamics"])
@@ -384,7 +430,12 @@ def main(argv=None) -> int:
     p.add_argument("--out-dir", default="results/cpu/guidance_law", help="sweep: one record per setting and goal")
     p.add_argument("--preset", default="cpu")
     p.add_argument("--data-source", default="dapg")
-    p.add_argument("--mode", default="hinge", choices=["hinge", "encodings", "freeze"])
+    p.add_argument("--mode", default="hinge", choices=["hinge", "encodings", "freeze", "actions"])
+    p.add_argument("--margin", type=float, default=2.0, help="oracle: trigger at goal - MARGIN degrees")
+    p.add_argument("--lead", type=float, default=0.0, help="oracle: the trigger looks LEAD steps ahead at the "
+                                                            "hinge's rate (bench.diagnostics.oracle_control)")
+    p.add_argument("--replan-every", type=int, default=None, help="oracle: replan every N steps (the trigger is "
+                                                                   "tested at each plan)")
     p.add_argument("--goals", type=float, nargs="+", default=[40, 80])
     p.add_argument("--tries", type=int, default=2)
     p.add_argument("--seeds", type=int, default=10)
@@ -407,15 +458,9 @@ def main(argv=None) -> int:
     elif a.what == "jacobian":
         rec = jacobian(_load(a.preset, a.data_source, overrides=over))
     else:
-        rec = oracle(a.preset, a.data_source, a.mode, goals, a.tries, a.seeds, over)
-    rec.update(command="python -m bench.diagnostics.guidance " + " ".join(argv if argv is not None else sys.argv[1:]),
-               preset=a.preset, git=git_commit(), settings=a.set)
-    text = json.dumps(rec, indent=1)
-    if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(text + "\n")
-    else:
-        print(text)
+        rec = oracle(a.preset, a.data_source, a.mode, goals, a.tries, a.seeds, over, a.margin, a.lead, a.replan_every)
+    rec.update(preset=a.preset, settings=a.set)
+    write_record(rec, a.out, module="bench.diagnostics.guidance", argv=argv)
     return 0
 
 
