@@ -27,8 +27,8 @@ The presets:
   (1, 1, 2) the wider net costs about what dim 32 at (1, 2, 4) does. Adam at 1e-3, not the paper's 2e-4: at 3000
   steps its held-out state x0 error was 17-23 % lower at every noise level (`results/lean/lr_probe/`). Checkpoints
   of the curve's steps are kept.
-The planning horizon and replanning period are per task (`bench.evaluation.TASK_HORIZONS`), capped at the preset's
-training horizon (a smoke model trained on 8-step windows plans 8 steps).
+The planning horizon and replanning period are per task (its family's, `bench.evaluation.horizons_for`), capped at the
+preset's training horizon (a smoke model trained on 8-step windows plans 8 steps).
 """
 from __future__ import annotations
 
@@ -60,6 +60,8 @@ class Preset:
     train: TrainConfig
     planner: dict[str, Any] = field(default_factory=dict)  # build_planner overrides
     protocol: Protocol = Protocol()
+    # how the training steps run (a methods.accel.train.SpeedOptions; None: the defaults): never part of the key
+    speed: Any = None
 
     def key(self) -> dict:
         """What identifies the trained model of this preset (goes into the checkpoint key): the name and the
@@ -73,16 +75,25 @@ class Preset:
 
     def with_speed_options(self, **options) -> "Preset":
         """The same preset (same model key) trained with other speed options (``methods.accel.train``)."""
-        from methods.accel.train import with_speed_options
+        from methods.accel.train import SpeedOptions, with_speed_options
 
-        return dataclasses.replace(self, train=with_speed_options(self.train, **options))
+        speed = with_speed_options(self.speed, **options)
+        return dataclasses.replace(self, speed=None if speed == SpeedOptions() else speed)
+
+    def train_speed(self):
+        """The speed options the training loop runs this preset's steps with (``methods.accel.train.SpeedOptions``;
+        the training loop itself takes them from ``bench.evaluation.cell.train_or_load``)."""
+        from methods.accel.train import SpeedOptions
+
+        return self.speed if self.speed is not None else SpeedOptions()
 
     def with_protocol(self, **changes) -> "Preset":
         changes = {k: v for k, v in changes.items() if v is not None}
         return dataclasses.replace(self, protocol=dataclasses.replace(self.protocol, **changes))
 
     def as_dict(self) -> dict:
-        return {"name": self.name, "description": self.description, "train": dataclasses.asdict(self.train),
+        train = {**dataclasses.asdict(self.train), **self.train_speed().as_dict()}  # (the speed options as before)
+        return {"name": self.name, "description": self.description, "train": train,
                 "planner": dict(self.planner), "protocol": dataclasses.asdict(self.protocol)}
 
 

@@ -96,11 +96,14 @@ class Planner(nn.Module):
         meta: CheckpointMeta,
         device: torch.device | str = "cpu",
         resume: bool = True,
+        speed: Any = None,
     ) -> TrainResult:
-        """Fit normalisers, then train every parameter with the shared loop (resumes from `run_dir`)."""
+        """Fit normalisers, then train every parameter with the shared loop (resumes from `run_dir`); `speed`: how a
+        step runs (`methods.training.train`; None: the plain loop)."""
         self.fit_normalizers(data)
         self.to(device)
-        result = train(self, self.training_data(data, device), train_config, run_dir, meta, resume=resume)
+        result = train(self, self.training_data(data, device), train_config, run_dir, meta, resume=resume,
+                       speed=speed)
         if result.ema is not None:  # plan with the EMA weights, as Diffuser does
             result.ema.copy_to(self)
         return result

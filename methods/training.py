@@ -20,9 +20,12 @@
 * a NaN/inf loss raises ``NonFiniteLossError`` naming the step, *before* the optimiser step; nothing is saved after
   it, so the last checkpoint on disk is the last good one (named in the error). (With ``sync_every > 1`` the check
   is read every N steps instead: the error still names the first bad step and nothing is saved after it.)
-* speed options (``adam_impl``, ``compile``, ``compile_backend``, ``compile_mode``, ``sync_every``,
-  ``unet_layout``; see ``methods.accel.train``): defaults reproduce the plain eager loop; they change speed, not the
-  result (beyond float round-off), so they are resumable changes and stay out of the checkpoint key.
+* how a step runs comes from outside: ``speed`` (default ``PLAIN_STEP``: ``torch.optim.Adam(params, lr)``, the
+  module's eager ``loss``, the NaN check every step) is any object with the members of ``PlainStep``. The speed
+  layer's ``methods.accel.train.SpeedOptions`` is one (Adam kernels, ``torch.compile``, the time-major U-Net); the
+  harness passes it, this loop never imports it. They change speed, not the result (beyond float round-off), so
+  they are no ``TrainConfig`` field: out of the resume check and the checkpoint key; ``speed.record()`` is written
+  beside the training config in each checkpoint.
 
 A fresh run seeds the global RNG (``torch.manual_seed(config.seed)``) before the first step; the module's own
 initialisation is the caller's business (seed before building it).
@@ -43,7 +46,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from methods.accel import train as fast_train
 from methods.backbone.ema import EMA
 from methods.rng import cuda_rng_states, restore_cuda_rng_states
 from methods.checkpoint import (
@@ -60,6 +62,8 @@ __all__ = [
     "TrainConfig",
     "TrainResult",
     "NonFiniteLossError",
+    "PLAIN_STEP",
+    "PlainStep",
     "BatchSampler",
     "FiniteGuard",
     "LogAccumulator",
@@ -71,10 +75,8 @@ __all__ = [
 
 METRICS_FILE = "metrics.jsonl"
 # training-config fields that may differ between a run and its resumption (also left out of a preset's checkpoint
-# key): the run's length and bookkeeping, and the speed options, which do not change the result beyond round-off
-SPEED_OPTIONS = fast_train.SPEED_OPTIONS
-RESUMABLE_CHANGES = ("steps", "log_every", "checkpoint_every", "keep_checkpoints", "keep_steps", "progress",
-                     *SPEED_OPTIONS)
+# key): the run's length and bookkeeping
+RESUMABLE_CHANGES = ("steps", "log_every", "checkpoint_every", "keep_checkpoints", "keep_steps", "progress")
 
 
 @dataclass
@@ -94,17 +96,8 @@ class TrainConfig:
     keep_steps: tuple[int, ...] = ()
     seed: int = 0
     progress: bool = True
-    # ---- speed options (methods.accel.train): the defaults are the plain eager loop
-    adam_impl: str = "default"  # "default" | "foreach" | "fused"
-    compile: bool = False  # torch.compile the module's loss (and its backward)
-    compile_backend: str = "inductor"
-    compile_mode: str | None = None
-    sync_every: int = 1  # read the NaN check back from the device every N steps (1: before every update)
-    # "time_major": the faster CPU path of methods.accel.time_major (bench.run / bench.sweep --unet-layout)
-    unet_layout: str = field(default_factory=fast_train.default_unet_layout)
 
     def __post_init__(self):
-        fast_train.check_speed_options(self)
         off = [s for s in self.keep_steps if s % self.checkpoint_every]
         if off:
             raise ValueError(f"keep_steps {off} are not multiples of checkpoint_every ({self.checkpoint_every}), "
@@ -126,6 +119,29 @@ class TrainResult:
     last_logs: dict[str, float] = field(default_factory=dict)
     ema: EMA | None = None
     resumed_from: int | None = None
+
+
+class PlainStep:
+    """How ``train`` runs a step unless told otherwise: Adam at ``lr``, the module's own ``loss``, the NaN check read
+    back before every update. A speed layer passes another object with these five members."""
+
+    sync_every = 1  # read the NaN check back every N steps (``FiniteGuard``)
+
+    def optimizer(self, params, lr: float) -> torch.optim.Optimizer:
+        return torch.optim.Adam(params, lr=lr)
+
+    def after_optimizer_load(self, optimizer: torch.optim.Optimizer) -> None:
+        """Called after a resumed run's optimiser state is loaded."""
+
+    def loss_function(self, module: nn.Module) -> Callable:
+        return module.loss
+
+    def record(self) -> dict[str, Any]:
+        """What a checkpoint records of how the steps ran, beside the training config."""
+        return {}
+
+
+PLAIN_STEP = PlainStep()
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -340,17 +356,19 @@ class LogAccumulator:
 
 
 class TrainStep:
-    """One optimisation step exactly as ``train`` runs it: draw a batch, ``loss`` (compiled when ``config.compile``),
-    the NaN guard, ``zero_grad``, ``backward``, optional gradient clipping, the Adam step, then the EMA update.
+    """One optimisation step exactly as ``train`` runs it: draw a batch, ``speed.loss_function(module)``, the NaN
+    guard, ``zero_grad``, ``backward``, optional gradient clipping, the Adam step, then the EMA update.
     ``step()`` returns ``(loss, logs)`` (``logs`` with ``loss`` first and ``grad_norm`` when clipping), tensors left
     on the device. ``bench.perf.train_speed`` times this object, so what it measures is what ``train`` does per step
     (less the per-interval logging and the checkpoints)."""
 
     def __init__(self, module: nn.Module, sampler: BatchSampler, optimizer: torch.optim.Optimizer,
-                 config: TrainConfig, ema: EMA | None = None, guard: FiniteGuard | None = None, step: int = 0):
+                 config: TrainConfig, ema: EMA | None = None, guard: FiniteGuard | None = None, step: int = 0,
+                 speed: Any = None):
+        speed = PLAIN_STEP if speed is None else speed
         self.module, self.sampler, self.optimizer, self.config, self.ema = module, sampler, optimizer, config, ema
-        self.guard = guard if guard is not None else FiniteGuard(config.sync_every)
-        self.loss_fn = fast_train.loss_function(module, config)
+        self.guard = guard if guard is not None else FiniteGuard(speed.sync_every)
+        self.loss_fn = speed.loss_function(module)
         self.params = [p for p in module.parameters()] if config.grad_clip_norm is not None else None
         self.step_count = int(step)
 
@@ -406,8 +424,11 @@ def train(
     extra_groups: Mapping[str, Any] | None = None,
     resume: bool = True,
     on_log: Callable[[int, dict[str, float]], None] | None = None,
+    speed: Any = None,
 ) -> TrainResult:
-    """Train ``module`` (already on the data's device) for ``config.steps`` total steps; see the module docstring."""
+    """Train ``module`` (already on the data's device) for ``config.steps`` total steps; ``speed``: how a step runs
+    (None: ``PLAIN_STEP``); see the module docstring."""
+    speed = PLAIN_STEP if speed is None else speed
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     metrics_path = run_dir / METRICS_FILE
@@ -416,9 +437,8 @@ def train(
         if extra_groups and name in extra_groups:
             raise ValueError(f"extra group name {name!r} is reserved")
 
-    fast_train.check_speed_options(config)  # (a config mutated after construction)
-    sampler = BatchSampler(data, config.batch_size, seed=config.seed, non_blocking=config.sync_every > 1)
-    optimizer = fast_train.make_optimizer(module.parameters(), config)
+    sampler = BatchSampler(data, config.batch_size, seed=config.seed, non_blocking=speed.sync_every > 1)
+    optimizer = speed.optimizer(module.parameters(), config.lr)
     ema = EMA(module, decay=config.ema_decay, update_every=config.ema_update_every,
               start_step=config.ema_start_step)
 
@@ -439,7 +459,7 @@ def train(
         module.load_state_dict(ck.group("model"))
         ema.load_state_dict(ck.group("ema"))
         optimizer.load_state_dict(ck.optimizer_state())
-        fast_train.set_adam_impl(optimizer, config.adam_impl)  # the saved run may have used another kernel
+        speed.after_optimizer_load(optimizer)
         state = ck.training_state()
         _set_rng_state(state["rng"], sampler)
         step = resumed_from = int(state["step"])
@@ -453,7 +473,7 @@ def train(
             run_dir, step, groups, meta, keep=config.keep_checkpoints,
             optimizer_state=optimizer.state_dict(),
             training_state={"step": step, "rng": _rng_state(sampler)},
-            extra_config={"train_config": train_cfg},
+            extra_config={"train_config": {**train_cfg, **to_jsonable(speed.record())}},
         )
 
     writer = _tensorboard_writer(run_dir)
@@ -464,9 +484,9 @@ def train(
     from tqdm.auto import tqdm
 
     module.train()
-    guard = FiniteGuard(config.sync_every)
+    guard = FiniteGuard(speed.sync_every)
     guard.last_checkpoint = last_ckpt
-    runner = TrainStep(module, sampler, optimizer, config, ema=ema, guard=guard, step=step)
+    runner = TrainStep(module, sampler, optimizer, config, ema=ema, guard=guard, step=step, speed=speed)
     acc = LogAccumulator()
     t_log = time.perf_counter()
     bar = tqdm(total=config.steps, initial=step, disable=not config.progress, desc=run_dir.name, dynamic_ncols=True)

@@ -17,7 +17,7 @@ def arm(lr: float):
     from bench.presets import get_preset
 
     p = get_preset("lean")
-    return dataclasses.replace(p, train=dataclasses.replace(p.train, lr=lr, unet_layout="time_major"))
+    return dataclasses.replace(p, train=dataclasses.replace(p.train, lr=lr)).with_speed_options(unet_layout="time_major")
 
 
 def main(argv):

@@ -9,8 +9,6 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("bench", "methods", "data_collection")
-# the loops that run planners, and so apply the speed layer (the training loop applies the training speed options)
-ACCEL_USERS = ("methods.training",)
 
 
 def _module_name(path: Path) -> str:
@@ -65,7 +63,7 @@ def test_methods_import_nothing_of_bench():
 
 def test_only_the_loops_import_the_speed_layer():
     users = {n for n, ts in _graph().items() if any(_within(t, "methods.accel") for t in ts)}
-    core = {n for n in users if _within(n, "methods") and not _within(n, "methods.accel") and n not in ACCEL_USERS}
+    core = {n for n in users if _within(n, "methods") and not _within(n, "methods.accel")}
     assert not core, f"planner/backbone modules import methods.accel: {sorted(core)}"
     assert "bench.evaluation.cell" in users, "the harness applies the speed layer"
 

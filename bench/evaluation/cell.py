@@ -104,7 +104,8 @@ def train_or_load(planner, data, preset, meta, run_dir: Path, device: str, retra
             raise CheckpointError(f"model {run_dir.name} has a checkpoint past step {preset.train.steps} "
                                   f"({latest.name}) but no finished run of that step; train it to "
                                   f"{latest_step} or more, or use another --ckpt-dir")
-        result = planner.fit(data, preset.train, run_dir, meta, device=device, resume=True)
+        result = planner.fit(data, preset.train, run_dir, meta, device=device, resume=True,
+                             speed=preset.train_speed())
         if result.checkpoint is not None:
             keep_checkpoint(result.checkpoint)
         info = {"trained": True, "step": result.step, "resumed_from": result.resumed_from, "run_dir": str(run_dir),

@@ -1,5 +1,5 @@
-"""Training throughput of the paper-size planners: the plain eager step against each speed option of
-``methods.training.TrainConfig`` (``methods.accel.train``) and the best combination, with a loss-equality check.
+"""Training throughput of the paper-size planners: the plain eager step against each speed option
+(``methods.accel.train.SpeedOptions``) and the best combination, with a loss-equality check.
 
     python -m bench.perf.train_speed --json results/benchmarks/train_speed_cpu.json [--methods M ...] [--steps N]
         [--threads N] [--device cpu|cuda] [--variants V ...] [--warmup N] [--chunk N] [--profile]
@@ -59,7 +59,7 @@ from methods.provenance import cpu_name, load1
 
 DEFAULT_METHODS = ("dexhanddiff", "diffuser", "decision_diffuser", "diffusion_policy")
 DEFAULT_TASK = "door_open90"
-# name -> TrainConfig speed options (methods.accel.train); "best" is derived from the measured ones
+# name -> speed options (methods.accel.train.SpeedOptions); "best" is derived from the measured ones
 VARIANTS: dict[str, dict[str, Any]] = {
     "eager": {},
     "adam_foreach": {"adam_impl": "foreach"},
@@ -183,13 +183,14 @@ class _Runner:
         from methods.training import BatchSampler, LogAccumulator, TrainStep
 
         self.name, self.options, self.device = name, dict(options), device
-        self.config = cfg = fast_train.with_speed_options(base_config, **options)
+        self.config = cfg = base_config
+        self.speed = speed = fast_train.with_speed_options(None, **options)
         self.module = copy.deepcopy(template)
         self.module.train()
-        sampler = BatchSampler(train_data, cfg.batch_size, seed=cfg.seed, non_blocking=cfg.sync_every > 1)
-        optimizer = fast_train.make_optimizer(self.module.parameters(), cfg)
+        sampler = BatchSampler(train_data, cfg.batch_size, seed=cfg.seed, non_blocking=speed.sync_every > 1)
+        optimizer = speed.optimizer(self.module.parameters(), cfg.lr)
         ema = EMA(self.module, decay=cfg.ema_decay, update_every=cfg.ema_update_every, start_step=cfg.ema_start_step)
-        self.runner = TrainStep(self.module, sampler, optimizer, cfg, ema=ema)
+        self.runner = TrainStep(self.module, sampler, optimizer, cfg, ema=ema, speed=speed)
         self.acc = LogAccumulator()
         torch.manual_seed(cfg.seed)  # as train() does for a fresh run
         self.rng = _get_rng(device)
@@ -287,7 +288,7 @@ def _records(method: str, runners: list[_Runner], init_params, phase: int, commo
             "param_max_abs_diff": float((params - ref_params).abs().max()),
             "losses": losses,
             "first_step_s": r.first_step_s,
-            "compile_s": max(r.first_step_s - steady, 0.0) if r.config.compile and r.first_step_s else None,
+            "compile_s": max(r.first_step_s - steady, 0.0) if r.speed.compile and r.first_step_s else None,
             "timed_steps": len(losses) - len(r.warm_s) - (1 if r.first_step_s is not None else 0),
             **common,
         }

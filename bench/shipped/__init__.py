@@ -125,7 +125,7 @@ def export(prep, *, command: str | None = None, force: bool = False, compute_not
 
     (out / PROVENANCE_FILE).write_text(json.dumps({
         "method": prep.method, "task_family": prep.task.train_data, "preset": prep.preset.name,
-        "train": ck.config.get("train_config") or dataclasses.asdict(prep.preset.train), "step": ck.step,
+        "train": ck.config.get("train_config") or prep.preset.as_dict()["train"], "step": ck.step,
         "training_run": trained, "compute_note": compute_note,
         "gates": stored_verdict(prep.run_dir, ck.step), "loss_curve": loss_rows(prep.run_dir / "metrics.jsonl",
                                                                                   ck.step),

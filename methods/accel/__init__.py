@@ -7,12 +7,14 @@ worker, the timing modules) calls ``accelerate`` on a built planner, which fills
 (``GaussianDiffusion.set_accelerators``):
 
 * the denoiser backend (``denoiser.py``): ``jit`` (default, bitwise eager's on the CPU), ``eager``, ``gemm`` (the
-  U-Net time-major, ``gemm_conv.py``; float-rounding equal) or ``inductor``;
+  U-Net time-major, the frozen ``time_major.TimeMajorUnet``, other denoisers layer by layer in ``gemm_conv.py``;
+  float-rounding equal) or ``inductor``;
 * the guide backend (``guide_graph.py``): ``graph`` (default; a guide's ``pure`` reward and gradient as one captured
   graph, bitwise autograd's on the CPU) or ``eager``.
 
-Training has speed options of its own (``train.py``, fields of ``methods.training.TrainConfig``: Adam kernels,
-``torch.compile``, the time-major U-Net layout of ``time_major.py``), which the training loop applies.
+Training has speed options of its own (``train.SpeedOptions``: Adam kernels, ``torch.compile``, the trainable
+``time_major.TimeMajorUnet``). The harness hands them to the plain training loop (``methods.training.train(...,
+speed=...)``), which imports nothing of this package either.
 
 The defaults are bitwise the plain planner's plans, so a planner used without this layer plans the same, only
 slower; ``gemm`` and ``inductor`` are named options whose cells get keys of their own (``bench.sweep.plan``).

@@ -8,11 +8,11 @@ convolution here unfolds its input time-major, ``(batch * L_out, C_in * k)``, an
 once, pre-transposed, as ``(C_in * k, C_out)``. A transposed convolution is the adjoint: one product to
 ``(batch * L_in, C_out * k)``, then ``fold`` adds the overlapping taps (col2im).
 
-For the harness's own ``TemporalUnet`` the backend goes further (``GemmUnet``): the whole network runs time-major,
-``(batch, L, C)``, the layout its input and output already have, so every convolution is one product whose result
-is already the next layer's input (``TimeMajorConv``), GroupNorm reads the same memory as a channels-last view, and no
-activation is transposed. Then every layer gains, the narrow ones too, and no size rule is needed. Any other
-denoiser gets the channels-first rewrite below (``gemm_copy``), layer by layer.
+For the harness's own ``TemporalUnet`` the backend goes further: the whole network runs time-major, as the frozen
+``methods.accel.time_major.TimeMajorUnet`` (the speed layer's one time-major U-Net), every convolution one product
+whose result is already the next layer's input (``time_major.TimeMajorConv``). Then every layer gains, the narrow
+ones too, and no size rule is needed. Any other denoiser gets the channels-first rewrite below (``gemm_copy``),
+layer by layer.
 
 That rewrite costs a few extra small ops (pad, unfold, copy, transpose). At batch 1 it only pays for wide layers
 with few rows (``batch * L_out``; ``batch * L_in`` for a transposed conv): a call uses it when the product reads
@@ -34,6 +34,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from methods.accel.time_major import static_shape as _static_shape
+
 MIN_WEIGHT = 32768  # weight entries the product reads (taps that only see padding left out): 128 x 256 x 1 and up
 MIN_WEIGHT_ONE_ROW = 65536  # one row is a matrix-vector product, which the native path does well too: the product
 # only pays there when it skips padding-only taps of a wide layer (256 x 256 x 5 at length 1 reads 1 tap of 5)
@@ -48,13 +50,6 @@ def _use_gemm(weight_used: int, rows: int, skips_taps: bool, batch: int) -> bool
     if rows == 1:
         return skips_taps and weight_used >= MIN_WEIGHT_ONE_ROW
     return weight_used >= MIN_WEIGHT and 2 <= rows <= MAX_ROWS
-
-
-def _static_shape(x: torch.Tensor) -> tuple[int, ...]:
-    # Python ints: a trace (one per input shape, see fast_infer) then holds the sizes, pads and tap ranges as
-    # constants instead of recording the shape arithmetic as tensor ops (over a hundred per U-Net forward;
-    # dropping them took the horizon-8 gain over jit from 1.08x to 1.3x)
-    return tuple(int(v) for v in x.shape)
 
 
 class GemmConv1d(nn.Module):
@@ -141,82 +136,15 @@ class GemmConvTranspose1d(nn.Module):
         return out.view(b, self.c_out, l_out) + self.bias[:, None]
 
 
-class TimeMajorConv(nn.Module):
-    """A ``Conv1d`` / ``ConvTranspose1d`` on time-major ``(batch, L, C_in)`` input, returning ``(batch, L_out,
-    C_out)``: the input windows are one ``(batch * L_out, taps * C_in)`` matrix times the weight stored once as
-    ``(taps * C_in, C_out)`` (taps that only read zero padding left out), so the result is already time-major and
-    no activation is transposed. A transposed convolution is one product then ``fold``."""
-
-    def __init__(self, conv: nn.Module):
-        super().__init__()
-        self.transposed = type(conv) is nn.ConvTranspose1d
-        plain = conv.groups == 1 and conv.dilation == (1,) and conv.padding_mode == "zeros" and \
-            not isinstance(conv.padding, str) and (not self.transposed or conv.output_padding == (0,))
-        if type(conv) not in (nn.Conv1d, nn.ConvTranspose1d) or not plain:
-            raise ValueError(f"TimeMajorConv supports groups=1, dilation=1, int zero padding; got {conv}")
-        self.k, self.stride, self.pad = conv.kernel_size[0], conv.stride[0], conv.padding[0]
-        w = conv.weight.detach()
-        self.c_out = w.shape[1] if self.transposed else w.shape[0]
-        # transposed (C_in, C_out, k) -> (C_in, C_out * k), fold's column order; else (C_out, C_in, k) -> (k, C_in,
-        # C_out), so a range of taps is one slice
-        self.register_buffer("weight", w.reshape(w.shape[0], -1).contiguous() if self.transposed
-                             else w.permute(2, 1, 0).contiguous())
-        b = conv.bias.detach().clone() if conv.bias is not None else torch.zeros(self.c_out, dtype=w.dtype, device=w.device)
-        self.register_buffer("bias", b)
-
-    def forward(self, h: torch.Tensor) -> torch.Tensor:
-        b, length, c_in = _static_shape(h)
-        if self.transposed:
-            cols = torch.mm(h.reshape(b * length, c_in), self.weight).view(b, length, -1).transpose(1, 2)
-            l_out = (length - 1) * self.stride - 2 * self.pad + self.k
-            out = F.fold(cols, (1, l_out), (1, self.k), padding=(0, self.pad), stride=(1, self.stride))
-            return (out.view(b, self.c_out, l_out) + self.bias[:, None]).transpose(1, 2).contiguous()
-        l_out = (length + 2 * self.pad - self.k) // self.stride + 1
-        j0 = max(0, self.pad - (l_out - 1) * self.stride)
-        taps = min(self.k - 1, self.pad + length - 1) - j0 + 1
-        left = self.pad - j0
-        right = (l_out - 1) * self.stride + taps - left - length
-        if left or right:
-            h = F.pad(h, (0, 0, left, right))
-        if taps == 1 and self.stride == 1:
-            cols = h.reshape(b * l_out, c_in)
-        else:
-            cols = h.unfold(1, taps, self.stride).transpose(2, 3).reshape(b * l_out, taps * c_in)
-        w = self.weight[j0:j0 + taps].reshape(taps * c_in, self.c_out)
-        return torch.addmm(self.bias, cols, w).view(b, l_out, self.c_out)
-
-
-class GemmUnet(nn.Module):
-    """A ``TemporalUnet`` run time-major for inference: ``methods.accel.time_major.forward`` over the same
-    blocks, every convolution a ``TimeMajorConv`` and Mish the native kernel. Same function as the network (to
-    float rounding), same call signature; the weights are copied in at construction (the ``gemm`` backend builds
-    one per trace, and traces again when the weights change)."""
-
-    def __init__(self, net: nn.Module):
-        super().__init__()
-        self.net = net
-        names = [name for name, m in net.named_modules() if type(m) in (nn.Conv1d, nn.ConvTranspose1d)]
-        self.convs = nn.ModuleList(TimeMajorConv(net.get_submodule(n)) for n in names)
-        self._index = {id(net.get_submodule(n)): i for i, n in enumerate(names)}
-
-    def _conv(self, layer: nn.Module, h: torch.Tensor) -> torch.Tensor:
-        return h if isinstance(layer, nn.Identity) else self.convs[self._index[id(layer)]](h)
-
-    def forward(self, x: torch.Tensor, timesteps, cond: torch.Tensor | None = None,
-                cond_mask: torch.Tensor | None = None) -> torch.Tensor:
-        from .time_major import forward
-
-        return forward(self.net, x, timesteps, cond, cond_mask, conv=self._conv, act=F.mish)
-
-
 def gemm_rewrite(module: nn.Module) -> nn.Module:
-    """What the ``gemm`` backend traces: a ``GemmUnet`` of a ``TemporalUnet``; for any other denoiser,
+    """What the ``gemm`` backend traces: the frozen ``TimeMajorUnet`` of a ``TemporalUnet``; for any other denoiser,
     ``gemm_copy`` (its convolutions wrapped, channels-first, under the size rule)."""
-    from methods.backbone.unet import TemporalUnet
+    from methods.accel.time_major import TimeMajorUnet
+    from methods.backbone.unet import TemporalUnet  # (already loaded by time_major)
 
     if type(module) is TemporalUnet:
         try:
-            return GemmUnet(module)
+            return TimeMajorUnet(module, frozen=True)
         except ValueError:
             pass
     return gemm_copy(module)
@@ -245,5 +173,5 @@ def gemm_copy(module: nn.Module) -> nn.Module:
     return out
 
 
-__all__ = ["GemmConv1d", "GemmConvTranspose1d", "GemmUnet", "MAX_ROWS", "MAX_ROWS_BATCHED", "MIN_WEIGHT",
-           "MIN_WEIGHT_ONE_ROW", "TimeMajorConv", "gemm_copy", "gemm_rewrite", "uses_gemm"]
+__all__ = ["GemmConv1d", "GemmConvTranspose1d", "MAX_ROWS", "MAX_ROWS_BATCHED", "MIN_WEIGHT", "MIN_WEIGHT_ONE_ROW",
+           "gemm_copy", "gemm_rewrite", "uses_gemm"]

@@ -1,6 +1,19 @@
-"""A time-major forward of ``TemporalUnet`` for training on a CPU: the same parameters, the same function (to float
-round-off), with activations kept as ``(batch, horizon, channels)`` and the wide convolutions run as one matrix
-product per output position.
+"""The time-major ``TemporalUnet`` of the speed layer (``TimeMajorUnet``): the same parameters, the same function (to
+float round-off), with activations kept as ``(batch, horizon, channels)``, the layout the U-Net's input and output
+already have, so no activation is transposed and GroupNorm reads the same memory as a channels-last view. One walk
+of the network (``forward``) with two ways to run its convolutions:
+
+* trainable (``TimeMajorUnet(net)``; the training speed option ``unet_layout="time_major"``, ``enabled``): the
+  network's own parameters on every call, so gradients reach them; the wide convolutions as one matrix product per
+  output position (``conv``, below), the others native; Mish from one exponential (``mish``).
+* frozen (``TimeMajorUnet(net, frozen=True)``; the ``gemm`` inference backend of ``methods.accel.denoiser``, built
+  once per trace): every convolution one product of its input windows and a weight copied once, pre-transposed
+  (``TimeMajorConv``: the product MKL does fast at batch 1, see ``methods.accel.gemm_conv``), the native Mish.
+
+The two sum in different orders, so each keeps its own numerics (the trainable one is what a time-major training
+run computed before; the frozen one what the ``gemm`` backend planned).
+
+Training, in detail:
 
 Why: at the paper's batch of 256, most of a CPU training step is the convolutions of the deep levels (256 channels
 at length 4, 128 at length 8), and oneDNN runs them at a fraction of what the same core does on a plain matrix
@@ -13,8 +26,7 @@ what GroupNorm's channels-last kernel reads; so no layer copies the activations 
 
 Which layers take the product is a fixed rule on shapes (``uses_product``), set from the layer timings of
 ``python -m bench.perf.time_major_layers``, so it is the same on every run. Enabled by the training speed option
-``unet_layout="time_major"`` (``methods.accel.train``): only while the loss runs, only on the training module;
-inference (``methods.accel.denoiser``) is untouched.
+``unet_layout="time_major"`` (``methods.accel.train``): only while the loss runs, only on the training module.
 """
 from __future__ import annotations
 
@@ -28,8 +40,8 @@ from torch import nn
 
 from methods.backbone.unet import ConvBlock, ResidualTemporalBlock, TemporalUnet
 
-__all__ = ["LAYOUTS", "conv", "conv_plan", "conv_transpose_plan", "enabled", "forward", "mish", "native_conv",
-           "uses_product"]
+__all__ = ["LAYOUTS", "TimeMajorConv", "TimeMajorUnet", "conv", "conv_plan", "conv_transpose_plan", "enabled",
+           "forward", "mish", "native_conv", "uses_product"]
 
 LAYOUTS = ("channels_first", "time_major")
 # a convolution runs as per-position products when its input is at most this long and its weight has at least this
@@ -231,9 +243,8 @@ def _residual_block(block: ResidualTemporalBlock, h: torch.Tensor, emb: torch.Te
 
 def forward(net: TemporalUnet, x: torch.Tensor, timesteps, cond=None, cond_mask=None, *, conv: Conv = conv,
             act: Act = mish) -> torch.Tensor:
-    """``net(x, timesteps, cond, cond_mask)`` computed time-major (see the module docstring). ``conv(layer, h)``
-    and ``act`` may be replaced: the ``gemm`` inference backend (``methods.accel.gemm_conv.GemmUnet``) walks
-    the same network with its own convolutions and the native Mish."""
+    """``net(x, timesteps, cond, cond_mask)`` computed time-major (see the module docstring): the one walk of the
+    network, with ``conv(layer, h)`` and ``act`` as ``TimeMajorUnet`` chooses them."""
     if x.ndim != 3 or x.shape[-1] != net.transition_dim:
         raise ValueError(f"expected x of shape (batch, horizon, {net.transition_dim}), got {tuple(x.shape)}")
     b, horizon, _ = x.shape
@@ -257,19 +268,98 @@ def forward(net: TemporalUnet, x: torch.Tensor, timesteps, cond=None, cond_mask=
     return conv(head_conv, _conv_block(head_block, h, conv, act))
 
 
+def static_shape(x: torch.Tensor) -> tuple[int, ...]:
+    """Python ints: a trace (one per input shape, see methods.accel.denoiser) then holds the sizes, pads and tap
+    ranges as constants instead of recording the shape arithmetic as tensor ops (over a hundred per U-Net forward)."""
+    return tuple(int(v) for v in x.shape)
+
+
+class TimeMajorConv(nn.Module):
+    """A ``Conv1d`` / ``ConvTranspose1d`` on time-major ``(batch, L, C_in)`` input, returning ``(batch, L_out,
+    C_out)``, with its weight copied once: the input windows are one ``(batch * L_out, taps * C_in)`` matrix times
+    the weight stored as ``(taps * C_in, C_out)`` (taps that only read zero padding left out), so the result is
+    already time-major. A transposed convolution is one product then ``fold``. (The frozen convolutions of
+    ``TimeMajorUnet``.)"""
+
+    def __init__(self, conv: nn.Module):
+        super().__init__()
+        self.transposed = type(conv) is nn.ConvTranspose1d
+        plain = conv.groups == 1 and conv.dilation == (1,) and conv.padding_mode == "zeros" and \
+            not isinstance(conv.padding, str) and (not self.transposed or conv.output_padding == (0,))
+        if type(conv) not in (nn.Conv1d, nn.ConvTranspose1d) or not plain:
+            raise ValueError(f"TimeMajorConv supports groups=1, dilation=1, int zero padding; got {conv}")
+        self.k, self.stride, self.pad = conv.kernel_size[0], conv.stride[0], conv.padding[0]
+        w = conv.weight.detach()
+        self.c_out = w.shape[1] if self.transposed else w.shape[0]
+        # transposed (C_in, C_out, k) -> (C_in, C_out * k), fold's column order; else (C_out, C_in, k) -> (k, C_in,
+        # C_out), so a range of taps is one slice
+        self.register_buffer("weight", w.reshape(w.shape[0], -1).contiguous() if self.transposed
+                             else w.permute(2, 1, 0).contiguous())
+        b = conv.bias.detach().clone() if conv.bias is not None else torch.zeros(self.c_out, dtype=w.dtype, device=w.device)
+        self.register_buffer("bias", b)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        b, length, c_in = static_shape(h)
+        if self.transposed:
+            cols = torch.mm(h.reshape(b * length, c_in), self.weight).view(b, length, -1).transpose(1, 2)
+            l_out = (length - 1) * self.stride - 2 * self.pad + self.k
+            out = F.fold(cols, (1, l_out), (1, self.k), padding=(0, self.pad), stride=(1, self.stride))
+            return (out.view(b, self.c_out, l_out) + self.bias[:, None]).transpose(1, 2).contiguous()
+        l_out = (length + 2 * self.pad - self.k) // self.stride + 1
+        j0 = max(0, self.pad - (l_out - 1) * self.stride)
+        taps = min(self.k - 1, self.pad + length - 1) - j0 + 1
+        left = self.pad - j0
+        right = (l_out - 1) * self.stride + taps - left - length
+        if left or right:
+            h = F.pad(h, (0, 0, left, right))
+        if taps == 1 and self.stride == 1:
+            cols = h.reshape(b * l_out, c_in)
+        else:
+            cols = h.unfold(1, taps, self.stride).transpose(2, 3).reshape(b * l_out, taps * c_in)
+        w = self.weight[j0:j0 + taps].reshape(taps * c_in, self.c_out)
+        return torch.addmm(self.bias, cols, w).view(b, l_out, self.c_out)
+
+
+class TimeMajorUnet(nn.Module):
+    """A ``TemporalUnet`` run time-major: ``forward`` over the network's own blocks, same call signature, same
+    function to float rounding. Trainable (default): the network's parameters through ``conv`` and the
+    one-exponential ``mish``. ``frozen=True``: every convolution a ``TimeMajorConv`` holding a copy of its weight
+    (taken at construction; the ``gemm`` backend builds one per trace and traces again when the weights change) and
+    the native Mish."""
+
+    def __init__(self, net: nn.Module, *, frozen: bool = False):
+        super().__init__()
+        self.net = net
+        self.frozen = bool(frozen)
+        if self.frozen:
+            names = [name for name, m in net.named_modules() if type(m) in (nn.Conv1d, nn.ConvTranspose1d)]
+            self.convs = nn.ModuleList(TimeMajorConv(net.get_submodule(n)) for n in names)
+            self._index = {id(net.get_submodule(n)): i for i, n in enumerate(names)}
+
+    def _frozen_conv(self, layer: nn.Module, h: torch.Tensor) -> torch.Tensor:
+        return h if isinstance(layer, nn.Identity) else self.convs[self._index[id(layer)]](h)
+
+    def forward(self, x: torch.Tensor, timesteps, cond: torch.Tensor | None = None,
+                cond_mask: torch.Tensor | None = None) -> torch.Tensor:
+        if self.frozen:
+            return forward(self.net, x, timesteps, cond, cond_mask, conv=self._frozen_conv, act=F.mish)
+        return forward(self.net, x, timesteps, cond, cond_mask)
+
+
 @contextlib.contextmanager
 def enabled(module: nn.Module, layout: str = "time_major") -> Iterator[None]:
     """Run every ``TemporalUnet`` inside ``module`` with ``layout`` for the duration of the block."""
     if layout not in LAYOUTS:
         raise ValueError(f"unet layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
     nets = [m for m in module.modules() if isinstance(m, TemporalUnet)]
-    # The U-Net does not know this layer: its instance's forward is replaced for the block (an instance attribute
-    # shadows the class method for nn.Module.__call__) and `layout` records which one runs.
+    # The U-Net does not know this layer: its instance's forward is replaced for the block by the trainable
+    # TimeMajorUnet's (an instance attribute shadows the class method for nn.Module.__call__) and `layout` records
+    # which one runs.
     before = [(n.layout, n.__dict__.get("forward")) for n in nets]
     for n in nets:
         n.layout = layout
         if layout == "time_major":
-            n.__dict__["forward"] = functools.partial(forward, n)
+            n.__dict__["forward"] = TimeMajorUnet(n).forward
         else:
             n.__dict__.pop("forward", None)
     try:

@@ -1,5 +1,13 @@
-"""Speed options of the training loop: named ``TrainConfig`` fields that change how fast a step runs, never what
-is trained (beyond float round-off). Measured by ``python -m bench.perf.train_speed`` (see that module for numbers).
+"""Speed options of the training loop: ``SpeedOptions``, how fast a step runs, never what is trained (beyond float
+round-off).
+
+The plain loop (``methods.training.train``) knows nothing of them: it runs a step with a ``speed`` object of five
+members (``optimizer``, ``after_optimizer_load``, ``loss_function``, ``sync_every``, ``record``), by default
+``methods.training.PLAIN_STEP`` (Adam, the eager loss, the NaN check every step). A ``SpeedOptions`` is such an
+object; the harness (``bench.presets.Preset.train_speed``, ``bench.evaluation.cell.train_or_load``) hands it to the
+loop, which writes ``record()`` beside the training config in every checkpoint (so a checkpoint names the options
+it was trained with, as when they were ``TrainConfig`` fields). Measured by ``python -m bench.perf.train_speed``
+(see that module for numbers).
 
 * ``adam_impl`` (default ``"default"``): ``"default"`` is ``torch.optim.Adam(params, lr)`` as always (the
   for-loop kernel on CPU, foreach on CUDA); ``"foreach"`` sets ``foreach=True`` (multi-tensor kernels; bit-identical
@@ -31,8 +39,8 @@ is trained (beyond float round-off). Measured by ``python -m bench.perf.train_sp
   checkpoint is ever written after it, but the in-memory weights have taken up to N - 1 more (non-finite) steps by
   then. Bit-identical on CPU and no faster there (nothing to wait for); meant for GPUs.
 
-All of them are in ``methods.training.RESUMABLE_CHANGES``: they are left out of the resume check and of a preset's
-checkpoint key (``bench.presets.Preset.key``), so a model trained with them is the same model (same key) as one
+None of them is a ``TrainConfig`` field: they are out of the resume check and of a preset's checkpoint key
+(``bench.presets.Preset.key``), so a model trained with them is the same model (same key) as one
 trained without, and a run may be resumed with other speed options. Bit-exact resume (N steps + resume to 2N ==
 2N steps) holds when the speed options are the same on both sides (same kernels); across a change of options the
 continuation agrees to float tolerance only.
@@ -46,6 +54,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -57,8 +66,8 @@ __all__ = [
     "COMPILE_MODES",
     "SPEED_OPTIONS",
     "UNET_LAYOUTS",
+    "SpeedOptions",
     "check_speed_options",
-    "default_unet_layout",
     "loss_function",
     "make_optimizer",
     "set_adam_impl",
@@ -66,32 +75,64 @@ __all__ = [
     "with_speed_options",
 ]
 
-# TrainConfig fields that only change speed (their defaults reproduce the plain eager loop)
-SPEED_OPTIONS = ("adam_impl", "compile", "compile_backend", "compile_mode", "sync_every", "unet_layout")
 ADAM_IMPLS = ("default", "foreach", "fused")
 COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 UNET_LAYOUTS = time_major.LAYOUTS
-def default_unet_layout() -> str:
-    """``"channels_first"``: the plain layout. ``bench.run``/``bench.sweep --unet-layout time_major`` choose the other."""
-    return "channels_first"
 
 
-def check_speed_options(config: Any) -> None:
-    """Validate the speed fields of a ``TrainConfig`` (cheap: no torch._dynamo import). ``ValueError`` names the
-    field and the valid values."""
-    if config.adam_impl not in ADAM_IMPLS:
-        raise ValueError(f"adam_impl must be one of {', '.join(ADAM_IMPLS)}, got {config.adam_impl!r}")
-    if not isinstance(config.compile, bool):
-        raise ValueError(f"compile must be True or False, got {config.compile!r}")
-    if config.compile_mode not in COMPILE_MODES:
+@dataclass(frozen=True)
+class SpeedOptions:
+    """How the training loop runs a step (see the module docstring); the defaults are the plain eager loop. Also
+    the step object ``methods.training.train`` takes as ``speed``."""
+
+    adam_impl: str = "default"  # "default" | "foreach" | "fused"
+    compile: bool = False  # torch.compile the module's loss (and its backward)
+    compile_backend: str = "inductor"
+    compile_mode: str | None = None
+    sync_every: int = 1  # read the NaN check back from the device every N steps (1: before every update)
+    unet_layout: str = "channels_first"  # "time_major": the faster CPU path of methods.accel.time_major
+
+    def __post_init__(self):
+        check_speed_options(self)
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    # ---- the step object of methods.training.train
+    def optimizer(self, params: Iterable[torch.nn.Parameter], lr: float) -> torch.optim.Adam:
+        return make_optimizer(params, lr, self.adam_impl)
+
+    def after_optimizer_load(self, optimizer: torch.optim.Optimizer) -> None:
+        set_adam_impl(optimizer, self.adam_impl)  # the saved run may have used another kernel
+
+    def loss_function(self, module: torch.nn.Module) -> Callable:
+        return loss_function(module, self)
+
+    def record(self) -> dict[str, Any]:
+        """What a checkpoint's ``train_config`` records of how the run went (beside the training config)."""
+        return self.as_dict()
+
+
+# the option names, in the order checkpoints record them
+SPEED_OPTIONS = tuple(f.name for f in dataclasses.fields(SpeedOptions))
+
+
+def check_speed_options(options: Any) -> None:
+    """Validate speed options (cheap: no torch._dynamo import). ``ValueError`` names the field and the valid
+    values."""
+    if options.adam_impl not in ADAM_IMPLS:
+        raise ValueError(f"adam_impl must be one of {', '.join(ADAM_IMPLS)}, got {options.adam_impl!r}")
+    if not isinstance(options.compile, bool):
+        raise ValueError(f"compile must be True or False, got {options.compile!r}")
+    if options.compile_mode not in COMPILE_MODES:
         valid = ", ".join(repr(m) for m in COMPILE_MODES)
-        raise ValueError(f"compile_mode must be one of {valid}, got {config.compile_mode!r}")
-    if not isinstance(config.compile_backend, str) or not config.compile_backend:
-        raise ValueError(f"compile_backend must be a torch.compile backend name, got {config.compile_backend!r}")
-    if config.unet_layout not in UNET_LAYOUTS:
-        raise ValueError(f"unet_layout must be one of {', '.join(UNET_LAYOUTS)}, got {config.unet_layout!r}")
-    if isinstance(config.sync_every, bool) or not isinstance(config.sync_every, int) or config.sync_every < 1:
-        raise ValueError(f"sync_every must be an integer >= 1, got {config.sync_every!r}")
+        raise ValueError(f"compile_mode must be one of {valid}, got {options.compile_mode!r}")
+    if not isinstance(options.compile_backend, str) or not options.compile_backend:
+        raise ValueError(f"compile_backend must be a torch.compile backend name, got {options.compile_backend!r}")
+    if options.unet_layout not in UNET_LAYOUTS:
+        raise ValueError(f"unet_layout must be one of {', '.join(UNET_LAYOUTS)}, got {options.unet_layout!r}")
+    if isinstance(options.sync_every, bool) or not isinstance(options.sync_every, int) or options.sync_every < 1:
+        raise ValueError(f"sync_every must be an integer >= 1, got {options.sync_every!r}")
 
 
 def _check_backend(name: str) -> None:
@@ -102,28 +143,28 @@ def _check_backend(name: str) -> None:
         raise ValueError(f"compile_backend {name!r} is not a torch.compile backend; valid: {', '.join(valid)}")
 
 
-def speed_options(config: Any) -> dict[str, Any]:
-    """The speed fields of a config, as a dict."""
-    return {k: getattr(config, k) for k in SPEED_OPTIONS}
+def speed_options(options: SpeedOptions | None) -> dict[str, Any]:
+    """The speed options as a dict (None: the defaults)."""
+    return (options or SpeedOptions()).as_dict()
 
 
-def with_speed_options(config: Any, **options: Any):
-    """``config`` with the named speed options changed; an unknown name (or a non-speed field such as ``lr``)
-    raises ``ValueError`` listing the valid names."""
-    unknown = [k for k in options if k not in SPEED_OPTIONS]
+def with_speed_options(options: SpeedOptions | None, **changes: Any) -> SpeedOptions:
+    """``options`` (None: the defaults) with the named options changed; an unknown name (or a training field such
+    as ``lr``) raises ``ValueError`` listing the valid names."""
+    unknown = [k for k in changes if k not in SPEED_OPTIONS]
     if unknown:
         raise ValueError(f"unknown speed option(s) {', '.join(map(repr, unknown))}; valid: {', '.join(SPEED_OPTIONS)}")
-    return dataclasses.replace(config, **options)
+    return dataclasses.replace(options or SpeedOptions(), **changes)
 
 
 # ---------------------------------------------------------------------------------------------------------------
-def make_optimizer(params: Iterable[torch.nn.Parameter], config: Any) -> torch.optim.Adam:
-    """Adam at ``config.lr`` with the kernel ``config.adam_impl`` names (``"default"``: exactly the old call)."""
-    if config.adam_impl == "foreach":
-        return torch.optim.Adam(params, lr=config.lr, foreach=True)
-    if config.adam_impl == "fused":
-        return torch.optim.Adam(params, lr=config.lr, fused=True)
-    return torch.optim.Adam(params, lr=config.lr)
+def make_optimizer(params: Iterable[torch.nn.Parameter], lr: float, adam_impl: str = "default") -> torch.optim.Adam:
+    """Adam at ``lr`` with the kernel ``adam_impl`` names (``"default"``: exactly the plain loop's call)."""
+    if adam_impl == "foreach":
+        return torch.optim.Adam(params, lr=lr, foreach=True)
+    if adam_impl == "fused":
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    return torch.optim.Adam(params, lr=lr)
 
 
 def set_adam_impl(optimizer: torch.optim.Optimizer, impl: str) -> None:
@@ -143,7 +184,7 @@ def set_adam_impl(optimizer: torch.optim.Optimizer, impl: str) -> None:
                 state["step"] = state["step"].to(p.device if fused else "cpu", torch.float32)
 
 
-def loss_function(module: torch.nn.Module, config: Any) -> Callable:
+def loss_function(module: torch.nn.Module, config: SpeedOptions) -> Callable:
     """``module.loss``, ``torch.compile``-d when ``config.compile``, run with ``config.unet_layout`` (see the module
     docstring)."""
     loss = _compiled_loss(module, config)

@@ -329,8 +329,8 @@ def test_door_curve_figure_from_a_parametric_sweep(data_root, tmp_path):
 def test_cell_keys_ignore_settings_that_change_no_number(data_root):
     """Logging, progress and speed options of the training config leave every cell key as it is; steps do not."""
     base = plan_sweep([_table(("diffuser",), ("door_open30",))], SMOKE, data_root=data_root)
-    quiet = dataclasses.replace(SMOKE, train=dataclasses.replace(SMOKE.train, log_every=7, progress=True,
-                                                                 adam_impl="fused"))
+    quiet = dataclasses.replace(SMOKE, train=dataclasses.replace(SMOKE.train, log_every=7, progress=True)
+                                ).with_speed_options(adam_impl="fused")
     longer = dataclasses.replace(SMOKE, train=dataclasses.replace(SMOKE.train, steps=40))
     same = plan_sweep([_table(("diffuser",), ("door_open30",))], quiet, data_root=data_root)
     other = plan_sweep([_table(("diffuser",), ("door_open30",))], longer, data_root=data_root)
@@ -483,7 +483,7 @@ def test_speed_flags_reach_sweep_workers(data_root, tmp_path):
     saved = [f.read_text() for f in (tmp_path / "ckpt").rglob("*.json")]
     assert any('"unet_layout": "time_major"' in text for text in saved)
     plan = plan_sweep([_table(("diffuser",), ("door_open30", "door_open90"))], SMOKE, data_root=data_root)
-    assert SMOKE.train.unet_layout == "channels_first"
+    assert SMOKE.train_speed().unet_layout == "channels_first"
     store = Store(tmp_path / "store")
     assert {c.key for c in plan.cells} <= set(store.keys())
     assert {store.get(k)["guide_backend"] for k in store.keys()} == {"eager"}

@@ -14,7 +14,7 @@ from bench.perf.efficiency import build_timing_planner
 from bench.presets import get_preset
 from bench.perf.profile_methods import reset_state
 from bench.tasks import get_task
-from methods.accel import accelerate, backends, gemm_conv
+from methods.accel import accelerate, backends, gemm_conv, time_major
 from methods.accel.denoiser import TracedDenoiser, default_backend, make_backend
 from methods.backbone.unet import TemporalUnet
 
@@ -196,7 +196,7 @@ def test_time_major_convs_equal_the_convolutions_in_float64():
     checked = 0
     for layer in layers:
         layer = layer.double()
-        fast = gemm_conv.TimeMajorConv(layer)
+        fast = time_major.TimeMajorConv(layer)
         for b in (1, 3):
             for length in (1, 2, 3, 4, 7, 8, 16):
                 x = torch.randn(b, layer.in_channels, length, dtype=torch.float64)
@@ -211,13 +211,13 @@ def test_time_major_convs_equal_the_convolutions_in_float64():
     for bad in (torch.nn.Conv1d(4, 4, 3, groups=2), torch.nn.Conv1d(4, 4, 3, dilation=2),
                 torch.nn.Conv1d(4, 4, 3, padding="same"), torch.nn.Conv1d(4, 4, 3, padding_mode="circular", padding=1)):
         with pytest.raises(ValueError, match="groups=1"):
-            gemm_conv.TimeMajorConv(bad)
+            time_major.TimeMajorConv(bad)
 
 
 @torch.no_grad()
 def test_gemm_unet_is_the_network_with_conditioning():
     net = _unet(cond_dim=5)  # (float32 only: the time embedding is computed in float32)
-    fast = gemm_conv.GemmUnet(net)
+    fast = time_major.TimeMajorUnet(net, frozen=True)
     for b, h in [(1, 4), (1, 8), (3, 16)]:
         x, t = torch.randn(b, h, 12), torch.arange(b) * 97
         cond = torch.randn(b, 5)
@@ -232,7 +232,8 @@ def test_gemm_backend_runs_the_unet_time_major_and_other_denoisers_layer_by_laye
     class OwnUnet(TemporalUnet):  # a user's subclass may change the forward: only its layers are rewritten
         pass
 
-    assert type(gemm_conv.gemm_rewrite(_unet())) is gemm_conv.GemmUnet
+    rewritten = gemm_conv.gemm_rewrite(_unet())
+    assert type(rewritten) is time_major.TimeMajorUnet and rewritten.frozen
     own = gemm_conv.gemm_rewrite(OwnUnet(12, dim=16, dim_mults=(1, 2, 4)))
     assert type(own) is OwnUnet and any(type(m) is gemm_conv.GemmConv1d for m in own.modules())
 

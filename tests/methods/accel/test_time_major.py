@@ -4,6 +4,8 @@ Mish, and the layer benchmark; training with ``unet_layout="time_major"`` agains
 tests/methods/accel/test_train.py. Speed is bench.perf.train_speed's job."""
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -124,12 +126,13 @@ def test_enabled_restores_the_layout_and_names_valid_ones():
             pass
 
 
-def test_speed_option_is_validated_and_resumable():
-    from methods.training import RESUMABLE_CHANGES, TrainConfig
+def test_speed_option_is_validated_and_no_training_field():
+    from methods.training import TrainConfig
 
-    assert "unet_layout" in fast_train.SPEED_OPTIONS and "unet_layout" in RESUMABLE_CHANGES
+    assert "unet_layout" in fast_train.SPEED_OPTIONS
+    assert "unet_layout" not in {f.name for f in dataclasses.fields(TrainConfig)}
     with pytest.raises(ValueError, match="unet_layout must be one of channels_first, time_major"):
-        TrainConfig(unet_layout="nhwc")
+        fast_train.SpeedOptions(unet_layout="nhwc")
 
 
 def test_layer_benchmark_writes_every_layer(tmp_path):

@@ -1,5 +1,6 @@
-"""Speed options of the training loop (methods.accel.train): same losses and weights as the plain eager loop, resume
-with them, option validation, checkpoint keys untouched. Speed itself is measured by bench.perf.train_speed, not here."""
+"""Speed options of the training loop (methods.accel.train.SpeedOptions, handed to the plain loop as its step
+object): same losses and weights as the plain eager loop, resume with them, option validation, checkpoint keys
+untouched, and the checkpoints record them as before. Speed itself is measured by bench.perf.train_speed, not here."""
 from __future__ import annotations
 
 import dataclasses
@@ -44,6 +45,10 @@ def _config(steps=20, **kw) -> TrainConfig:
     return TrainConfig(**base)
 
 
+def _speed(**options) -> fast_train.SpeedOptions:
+    return fast_train.SpeedOptions(**options)
+
+
 def _run(toy_data, run_dir, steps=20, seed=0, **options):
     """Train a fresh tiny DexHandDiff; returns (per-step losses, initial weights, final module, result)."""
     problem, data = toy_data
@@ -54,8 +59,8 @@ def _run(toy_data, run_dir, steps=20, seed=0, **options):
     init = {k: v.clone() for k, v in planner.state_dict().items()}
     meta = CheckpointMeta("dexhanddiff", cfg, data.dataset_id, data.dataset_hash, "test")
     losses = []
-    res = train(planner, planner.training_data(data), _config(steps, **options), run_dir, meta,
-                on_log=lambda step, logs: losses.append(logs["loss"]))
+    res = train(planner, planner.training_data(data), _config(steps), run_dir, meta,
+                on_log=lambda step, logs: losses.append(logs["loss"]), speed=_speed(**options))
     return losses, init, planner, res
 
 
@@ -159,7 +164,8 @@ def test_inductor_draws_the_same_noise(tmp_path):
         torch.manual_seed(0)
         model = Noisy()
         logs = []
-        train(model, data, _config(6, **opts), tmp_path / name, meta, on_log=lambda s, l: logs.append(l))
+        train(model, data, _config(6), tmp_path / name, meta, on_log=lambda s, l: logs.append(l),
+              speed=_speed(**opts))
         out[name] = logs
     assert [r["t_mean"] for r in out["eager"]] == [r["t_mean"] for r in out["inductor"]]  # same draws
     assert [r["loss"] for r in out["inductor"]] == pytest.approx([r["loss"] for r in out["eager"]], rel=1e-5)
@@ -227,9 +233,9 @@ def test_deferred_nan_check_names_first_bad_step(tmp_path):
     torch.manual_seed(0)
     model = NaNAfter(bad_step=17)
     data = make_windows([torch.randn(12, 4) for _ in range(4)], 4)
-    cfg = _config(50, checkpoint_every=5, log_every=10, sync_every=4)
+    cfg = _config(50, checkpoint_every=5, log_every=10)
     with pytest.raises(NonFiniteLossError, match="at step 17") as e:
-        train(model, data, cfg, tmp_path / "run", CheckpointMeta("nan", {}, "d", "h"))
+        train(model, data, cfg, tmp_path / "run", CheckpointMeta("nan", {}, "d", "h"), speed=_speed(sync_every=4))
     assert e.value.step == 17 and "step_00000015" in str(e.value)
     assert model.calls == 20  # read back at step 20 (sync_every and checkpoint_every): after 3 more steps
     assert latest_checkpoint(tmp_path / "run").name == "step_00000015"  # nothing saved after the bad step
@@ -242,28 +248,63 @@ def test_option_names_and_values_validated(tmp_path):
                        (dict(sync_every=0), "sync_every"), (dict(compile_mode="fast"), "compile_mode"),
                        (dict(compile="yes"), "compile must be")]:
         with pytest.raises(ValueError, match=match):
+            _speed(**bad)
+        with pytest.raises(TypeError):  # no longer a training-config field
             TrainConfig(**bad)
-    cfg = TrainConfig()
     with pytest.raises(ValueError, match="unknown speed option.*'fused_adam'.*valid: adam_impl"):
-        fast_train.with_speed_options(cfg, fused_adam=True)
+        fast_train.with_speed_options(None, fused_adam=True)
     with pytest.raises(ValueError, match="unknown speed option.*'lr'"):
-        fast_train.with_speed_options(cfg, lr=1.0)
-    assert fast_train.with_speed_options(cfg, adam_impl="fused").adam_impl == "fused"
+        fast_train.with_speed_options(_speed(), lr=1.0)
+    assert fast_train.with_speed_options(None, adam_impl="fused").adam_impl == "fused"
+    with pytest.raises(ValueError, match="unknown speed option.*'lr'"):
+        PRESETS["smoke"].with_speed_options(lr=1.0)
     with pytest.raises(ValueError, match="compile_backend 'nope' is not a torch.compile backend"):
-        train(NaNAfter(10**6), torch.randn(8, 2, 4), _config(2, compile=True, compile_backend="nope"), tmp_path,
-              CheckpointMeta("nan", {}, "d", "h"))
+        train(NaNAfter(10**6), torch.randn(8, 2, 4), _config(2), tmp_path, CheckpointMeta("nan", {}, "d", "h"),
+              speed=_speed(compile=True, compile_backend="nope"))
 
 
 def test_speed_options_stay_out_of_checkpoint_keys():
-    assert set(fast_train.SPEED_OPTIONS) <= set(RESUMABLE_CHANGES)
-    assert {f.name for f in dataclasses.fields(TrainConfig)} == set(ORIGINAL_TRAIN_FIELDS) | set(
-        fast_train.SPEED_OPTIONS)
+    assert {f.name for f in dataclasses.fields(TrainConfig)} == set(ORIGINAL_TRAIN_FIELDS)
+    assert fast_train.SPEED_OPTIONS == ("adam_impl", "compile", "compile_backend", "compile_mode", "sync_every",
+                                        "unet_layout")
     for preset in PRESETS.values():
         key = preset.key()
-        assert set(key["train"]) == set(ORIGINAL_TRAIN_FIELDS) - {
-            "steps", "log_every", "checkpoint_every", "keep_checkpoints", "keep_steps", "progress"}
-        fast = dataclasses.replace(preset, train=fast_train.with_speed_options(preset.train, **FAST))
-        assert fast.key() == key
+        assert set(key["train"]) == set(ORIGINAL_TRAIN_FIELDS) - set(RESUMABLE_CHANGES)
+        fast = preset.with_speed_options(**FAST)
+        assert fast.key() == key and fast.train == preset.train and fast.train_speed() == _speed(**FAST)
+        # a record's preset names the options among the training fields, as when they were TrainConfig fields
+        assert list(fast.as_dict()["train"]) == [*ORIGINAL_TRAIN_FIELDS, *fast_train.SPEED_OPTIONS]
+        assert fast.as_dict()["train"]["adam_impl"] == "fused" and preset.as_dict()["train"]["adam_impl"] == "default"
+        assert preset.with_speed_options(sync_every=1) == preset  # the default options are no options
+
+
+def test_checkpoints_record_the_options_and_old_ones_resume(toy_data, tmp_path):
+    """A run given speed options writes them beside the training config (as the checkpoints of the time when they
+    were TrainConfig fields did); such a checkpoint resumes under the plain loop, bit-exact on the CPU."""
+    full_losses, _, full, _ = _run(toy_data, tmp_path / "full")
+    _run(toy_data, tmp_path / "split", steps=10, adam_impl="foreach", unet_layout="channels_first")
+    saved = load_checkpoint(latest_checkpoint(tmp_path / "split")).config["train_config"]
+    assert set(saved) == {*ORIGINAL_TRAIN_FIELDS, *fast_train.SPEED_OPTIONS} and saved["adam_impl"] == "foreach"
+    problem, data = toy_data
+    torch.manual_seed(0)
+    planner = DexHandDiff(DexHandDiffConfig(**TINY), problem)
+    planner.fit_normalizers(data)
+    meta = CheckpointMeta("dexhanddiff", planner.config, data.dataset_id, data.dataset_hash, "test")
+    res = train(planner, planner.training_data(data), _config(20), tmp_path / "split", meta)  # no speed object
+    assert res.resumed_from == 10
+    for k, v in full.state_dict().items():
+        assert torch.equal(v, planner.state_dict()[k]), k
+    assert "adam_impl" not in load_checkpoint(res.checkpoint).config["train_config"]  # the plain loop records none
+
+
+def test_training_loop_does_not_load_the_speed_layer():
+    import subprocess
+    import sys
+
+    code = ("import sys, methods.training, methods.planner, methods.dexhanddiff; "
+            "print(sorted(m for m in sys.modules if m.startswith('methods.accel')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
 
 
 def test_sampler_index_stream_unchanged_by_non_blocking():
