@@ -50,6 +50,7 @@ class TableSpec:
     paper_average: dict = field(default_factory=dict)  # row or col label -> the paper's printed average
     ours_row: str | None = None  # for the significance comparison: the label of our method
     methods_on: str = "rows"  # "cols" when the columns are methods (table 2)
+    aggregates: bool = False  # a cross-task table: an IQM line and a performance profile (bench.report.cross_task)
     note: str = ""
 
     def entry(self, row: str, col: str) -> Entry | None:
@@ -105,7 +106,7 @@ TABLE2 = TableSpec(
     tuple(Entry(rl, cl, m, t, paper[j]) for rl, t, paper in _T2_ROWS for j, (cl, m) in enumerate(_T2_COLS)),
     tuple(r for r, _, _ in _T2_ROWS), tuple(c for c, _ in _T2_COLS), average="row",
     paper_average={"Diffuser (inpaint)": 34.0, "Conditional DP": 58.0, "DexHandDiff": 70.7}, ours_row="DexHandDiff",
-    methods_on="cols",
+    methods_on="cols", aggregates=True,
     note="rows are tasks and columns methods, as in the paper")
 
 # ----- Table 3: ghost-state L2 ----------------------------------------------------------------------------------
@@ -143,7 +144,7 @@ ABLATION = TableSpec(
     average="col", average_label="Overall SR",
     paper_average={"No-guide": 24.1, "Diffuser": 27.5, "Dyn-guide": 27.5, "Joint S&A": 30.8, "Dyn+Joint": 31.7,
                    "DexHandDiff": 67.5},
-    ours_row="DexHandDiff", note="the paper prints only the overall rate")
+    ours_row="DexHandDiff", aggregates=True, note="the paper prints only the overall rate")
 
 # ----- Efficiency -----------------------------------------------------------------------------------------------
 _EFF_COLS = [("Door", "door_open90"), ("Pen", "pen_full"), ("Hammer", "hammer_full"), ("Relocate", "relocate_full"),

@@ -21,10 +21,8 @@ block (its target is a visual body without contacts, and the flat observation do
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -88,16 +86,9 @@ def main(argv=None) -> int:
     except (DataError, KeyError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    from methods.provenance import git_commit, machine, versions
+    from methods.provenance import write_record
 
-    provenance = {"git": git_commit(), "machine": machine("cpu"), "versions": versions()}
-    text = json.dumps({"command": "python -m bench.diagnostics.data_prior " + " ".join(sys.argv[1:] if argv is None else argv),
-                       "provenance": provenance, "tasks": rows}, indent=1)
-    if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(text + "\n")
-    else:
-        print(text)
+    write_record({"tasks": rows}, a.out, module="bench.diagnostics.data_prior", argv=argv)
     return 0
 
 

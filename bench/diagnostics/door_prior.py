@@ -9,14 +9,13 @@ door shut and the palm away from the handle, how many end with the door within t
 """
 from __future__ import annotations
 
-import json
 import math
 import sys
 
 import numpy as np
 
 from bench.data import training_episodes
-from bench.run import git_commit
+from methods.provenance import write_record
 from bench.tasks import get_task
 from bench.tasks.door import OBS_HINGE, PAPER_ANGLES
 
@@ -36,7 +35,7 @@ def main(max_episodes=None):
     data = training_episodes(task, source="dapg", max_episodes=max_episodes)
     hinges = [np.asarray(o)[:, OBS_HINGE] for o in data.observations]
     out = {"dataset": data.dataset_id, "dataset_hash": data.dataset_hash, "episodes": len(hinges),
-           "angle_tol_deg": math.degrees(tol), "hold_steps": hold, "git": git_commit(), "goals": {}}
+           "angle_tol_deg": math.degrees(tol), "hold_steps": hold, "goals": {}}
     for ang in PAPER_ANGLES:
         near = [np.abs(h - math.radians(ang)) <= tol for h in hinges]
         runs = np.array([longest_run(n) for n in near])
@@ -58,7 +57,7 @@ def main(max_episodes=None):
     out["reach_windows"] = {"horizon": horizon, "palm_handle_m_above": far, "hinge_rad_below": shut,
                             "windows": starts, "ending_within_tol_of_90": ends,
                             "first_step_within_tol_of_90_median": float(np.median(first))}
-    print(json.dumps(out, indent=1))
+    write_record(out, None, module="bench.diagnostics.door_prior", argv=[] if max_episodes is None else [max_episodes])
 
 
 if __name__ == "__main__":

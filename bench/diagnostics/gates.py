@@ -38,7 +38,6 @@ import json
 import math
 import sys
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -418,8 +417,9 @@ def main(argv: list[str] | None = None) -> int:
         raise
     print(summary(rec))
     if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(json.dumps(rec, indent=1) + "\n")
+        from methods.provenance import write_record
+
+        write_record(rec, a.out, module="bench.diagnostics.gates", argv=argv)
     return 0 if rec["verdict"]["passes"] else 1
 
 

@@ -24,10 +24,8 @@ the model, could not succeed.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
-from pathlib import Path
 
 import numpy as np
 
@@ -131,15 +129,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dapg-dir", default=None)
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
-    from methods.provenance import git_commit
+    from methods.provenance import write_record
 
     rec = control(a.goals, a.seeds, a.margins, a.holds, a.dapg_dir, gains=a.gains, slow_deg=a.slow_from,
                   leads=a.leads, check_every=a.check_every)
-    rec.update({"git": git_commit(), "command_line": " ".join(["python", "-m", "bench.diagnostics.oracle_control",
-                                                                *(argv if argv is not None else sys.argv[1:])])})
     if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(json.dumps(rec, indent=1) + "\n")
+        write_record(rec, a.out, module="bench.diagnostics.oracle_control", argv=argv)
     return 0
 
 

@@ -24,9 +24,10 @@ import numpy as np
 import torch
 
 from bench.evaluation.cell import prepare
-from bench.run import git_commit, parse_overrides
+from bench.run import parse_overrides
 from bench.tasks.door import OBS_HINGE
 from methods.accel import accelerate
+from methods.provenance import write_record
 
 DEFAULT = ["default=", "none=guide=none", "norm05=guide_max_step=null;guide_max_norm=0.5",
            "mean_norm05=guide_target=mean;guide_max_step=null;guide_max_norm=0.5",
@@ -101,7 +102,7 @@ def main(specs):
     ref, _ = plan(["guide=none"], 40)
     ref_a = pl.action_normalizer.normalize(ref.actions)
     out = {"model": prep.model_key, "train_steps": preset.train.steps, "start_hinge_deg": [round(math.degrees(v)) for v in s0[:, OBS_HINGE].tolist()],
-           "git": git_commit(), "settings": {}}
+           "settings": {}}
     for spec in specs:
         name, _, sets = spec.partition("=")
         sets = [s for s in sets.split(";") if s]
@@ -129,7 +130,7 @@ def main(specs):
             rows[f"goal_{goal_deg}"] = row
         out["settings"][name] = {"set": sets, **rows}
         print(f"{name}: {json.dumps(rows)}", file=sys.stderr, flush=True)
-    print(json.dumps(out, indent=1))
+    write_record(out, None, module="bench.diagnostics.plan", argv=specs)
 
 
 if __name__ == "__main__":

@@ -20,14 +20,10 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import json
-import os
-import platform
 import statistics
 import sys
 import time
 import warnings
-from pathlib import Path
 
 from bench.perf.common import quartiles
 from methods.provenance import load1
@@ -47,22 +43,16 @@ def _alternate(fns: dict, rounds: int, warmup: int = 5) -> dict[str, list[float]
 
 
 def write_record(path, name: str, argv_list: list[str], threads: int, t0: float, blas=None, **fields) -> None:
-    """The JSON of benchmark ``bench.<name>``: kind, time, command line, commit, machine, wall time, ``fields``."""
-    import torch
+    """The JSON of benchmark ``bench.perf.<name>``: kind, time, command line, provenance (the machine with the
+    BLAS build), threads, wall time, ``fields`` (``methods.provenance.write_record``)."""
+    from methods.provenance import machine, write_record
 
-    from bench.perf.profile_methods import git_info
-
-    machine = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-               "nproc": os.cpu_count(), "threads": threads, "torch": torch.__version__}
-    if blas is not None:
-        machine["blas"] = blas
     record = {"kind": f"dexbench.{name}", "format_version": 1,
               "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-              "command_line": " ".join(["python", "-m", f"bench.{name}", *argv_list]), "git": git_info(),
-              "machine": machine, **{k: v for k, v in fields.items() if k not in ("layers", "network")},
+              "machine": {**machine("cpu"), **({"blas": blas} if blas is not None else {})}, "threads": threads,
+              **{k: v for k, v in fields.items() if k not in ("layers", "network")},
               "wall_s": time.perf_counter() - t0, **{k: v for k, v in fields.items() if k in ("layers", "network")}}
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(record, indent=1))
+    write_record(record, path, module=f"bench.perf.{name}", argv=argv_list)
 
 
 def paper_unet(transition_dim: int = 67):

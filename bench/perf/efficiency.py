@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import json
 import os
 import statistics
 import sys
@@ -456,11 +455,9 @@ def main(argv=None) -> int:
               f"projected 5000: {d['projected_5000_s']:.0f} s (goal {d['goal_5000_s']:.0f}); MuJoCo is "
               f"{100 * ph['physics_share']:.0f} % of a step, floor {ph['physics_floor_5000_s']:.0f} s")
     if a.json:
-        out = Path(a.json)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(f".{out.name}.tmp")
-        tmp.write_text(json.dumps(record, indent=1, default=str))
-        os.replace(tmp, out)
+        from methods.provenance import write_record
+
+        out = write_record(record, a.json, module="bench.perf.efficiency", argv=argv, device=a.device)
         print(f"wrote {out}")
     return 0
 

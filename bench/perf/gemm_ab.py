@@ -6,21 +6,18 @@ drifts too much between processes to compare runs).
     python -m bench.perf.gemm_ab [--rounds 5] [--json results/benchmarks/gemm_unet_ab/ab.json]
 """
 import argparse
-import json
 import statistics
-import sys
 import time
-from pathlib import Path
 
 
 import torch
 
 from bench.perf.efficiency import build_timing_planner, control_frequency
 from bench.presets import get_preset
-from bench.perf.profile_methods import git_info
 from bench.tasks import get_task
 from methods.accel.denoiser import TracedDenoiser
 from methods.accel.gemm_conv import gemm_copy
+from methods.provenance import write_record
 
 p = argparse.ArgumentParser()
 p.add_argument("--rounds", type=int, default=5)
@@ -58,7 +55,6 @@ for task_id, setting in cells:
           f"{rec['jit']['control_hz']:.1f} / {rec['gemm_layers']['control_hz']:.1f} / {rec['gemm']['control_hz']:.1f}",
           flush=True)
     out.append(rec)
-Path(a.json).write_text(json.dumps({
-    "command_line": "python " + " ".join(sys.argv), "git": git_info(), "threads": 1, "rounds": a.rounds,
-    "method": "dexhanddiff (untrained, paper size, full guidance, graph guide)", "sampler": "ddpm:20",
-    "wall_s": time.perf_counter() - t0, "cells": out}, indent=1))
+write_record({"threads": 1, "rounds": a.rounds,
+              "method": "dexhanddiff (untrained, paper size, full guidance, graph guide)", "sampler": "ddpm:20",
+              "wall_s": time.perf_counter() - t0, "cells": out}, a.json, module="bench.perf.gemm_ab")

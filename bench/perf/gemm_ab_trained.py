@@ -6,8 +6,6 @@ the door dataset (``make data-door-full``; the checkpoint trains on first use of
     python -m bench.perf.gemm_ab_trained [--rounds 4] [--json FILE]
 """
 import argparse
-import json
-import sys
 import time
 from pathlib import Path
 
@@ -16,9 +14,9 @@ import torch
 
 from bench.evaluation.cell import prepare
 from bench.perf.efficiency import control_frequency
-from bench.perf.profile_methods import git_info
 from methods.accel.denoiser import TracedDenoiser
 from methods.accel.gemm_conv import gemm_copy
+from methods.provenance import write_record
 
 p = argparse.ArgumentParser()
 p.add_argument("--rounds", type=int, default=4)
@@ -45,6 +43,5 @@ for _ in range(a.rounds):
 out = {name: {"plan_ms_all": [r["plan_ms"] for r in rs], "control_hz_all": [r["control_hz"] for r in rs]}
        for name, rs in runs.items()}
 print({name: [round(v, 1) for v in rec["plan_ms_all"]] for name, rec in out.items()})
-Path(a.json).write_text(json.dumps({"command_line": "python " + " ".join(sys.argv), "git": git_info(), "threads": 1,
-                                    "model": "dexhanddiff_disc, cpu preset (3000 steps), door_open90",
-                                    "wall_s": time.perf_counter() - t0, "backends": out}, indent=1))
+write_record({"threads": 1, "model": "dexhanddiff_disc, cpu preset (3000 steps), door_open90",
+              "wall_s": time.perf_counter() - t0, "backends": out}, a.json, module="bench.perf.gemm_ab_trained")

@@ -34,7 +34,7 @@ import time
 import traceback
 from pathlib import Path
 
-from methods.provenance import REPO, git_commit, machine, versions
+from methods.provenance import REPO, git_commit, machine, versions, write_record
 
 STEPS = ("methods", "resume", "samplers", "denoisers", "guide_backends", "guide_file", "shipped", "sweep_local",
          "sweep_ray", "throughput")
@@ -269,8 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="gpu_smoke_") as tmp:
         rec = run(device, Path(a.work) if a.work else Path(tmp), only)
     out = Path(a.out) if a.out else REPO / "results" / "benchmarks" / f"gpu_smoke_{device}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(rec, indent=1, default=str) + "\n")
+    write_record(rec, out, module="bench.perf.gpu_smoke", argv=argv, device=device)
     print(f"[gpu_smoke] {'all steps ran' if rec['ok'] else 'FAILED steps'}; record: {out}")
     return 0 if rec["ok"] else 1
 

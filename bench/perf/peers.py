@@ -46,9 +46,6 @@ from __future__ import annotations
 
 # Only the standard library (and bench.perf.peers_lerobot, likewise) at module level: importing this is cheap.
 import argparse
-import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -56,7 +53,7 @@ from pathlib import Path
 from bench.perf.peers_lerobot import DEFAULT_LEROBOT_VENV, LerobotSession, _count, _lerobot_stats, _Timer
 from bench.perf.peers_lerobot import lerobot_row  # noqa: F401  (the lerobot rows alone; tests use it)
 from bench.perf.common import fmt, text_table
-from methods.provenance import REPO, load1
+from methods.provenance import REPO, load1, machine, package_versions, write_record
 
 DEFAULT_TASK = "door_open90"
 TARGET_RATIO = 0.5  # the issue: our plan at most half of each peer's
@@ -284,15 +281,7 @@ def _jsonable(v):
 
 
 def _versions() -> dict:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {"python": platform.python_version()}
-    for pkg in ("torch", "diffusers", "numpy", "dexbench"):
-        try:
-            out[pkg] = version(pkg)
-        except PackageNotFoundError:
-            pass
-    return out
+    return package_versions(("torch", "diffusers", "numpy", "dexbench"))
 
 
 RATIO_PAIRS = (  # (ours id, peer id prefix): the comparisons the issue asks for
@@ -453,7 +442,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv_list = list(sys.argv[1:] if argv is None else argv)
     a = _parser().parse_args(argv_list)
-    from bench.perf.profile_methods import git_info, other_processes
+    from bench.perf.profile_methods import other_processes
 
     t0 = time.perf_counter()
     load_before, procs_before = load1(), other_processes()
@@ -466,10 +455,7 @@ def main(argv: list[str] | None = None) -> int:
         "kind": "dexbench.perf.peers", "format_version": 1,
         "created_utc": __import__("datetime").datetime.now(__import__("datetime").timezone.utc)
         .isoformat(timespec="seconds"),
-        "command_line": " ".join(["python", "-m", "bench.perf.peers", *argv_list]),
-        "git": git_info(),
-        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-                    "nproc": os.cpu_count(), "device": a.device},
+        "machine": machine(a.device),
         "settings": {"horizon": a.horizon, "transition_dim": a.transition_dim, "steps": a.steps, "batch": a.batch,
                      "repeats": a.repeats, "warmup": a.warmup, "threads": a.threads, "task": a.task,
                      "seed": a.seed, "target_ratio": TARGET_RATIO},
@@ -485,11 +471,7 @@ def main(argv: list[str] | None = None) -> int:
         ],
         "wall_s": time.perf_counter() - t0,
     }
-    out = Path(a.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(record, indent=1, allow_nan=False, default=str))
-    os.replace(tmp, out)
+    out = write_record(record, a.json, module="bench.perf.peers", argv=argv_list, device=a.device, allow_nan=False)
     print(table)
     print(f"load avg 1 min before {fmt(load_before, '.2f')}, after {fmt(record['load']['loadavg_1min_after'], '.2f')}"
           f"; {record['wall_s']:.0f} s; json: {out}")

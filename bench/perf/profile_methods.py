@@ -27,9 +27,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -37,7 +35,7 @@ import traceback
 from pathlib import Path
 
 from bench.perf.common import fmt, median, text_table
-from methods.provenance import REPO, load1
+from methods.provenance import load1, machine, write_record
 
 DEFAULT_DOOR_TASK = "door_open30"
 DEXHANDDIFF_EXTRA_TASKS = ("pen_half", "hammer_half", "relocate_half", "block_half")
@@ -93,18 +91,6 @@ def other_processes(limit: int = 5) -> list[str]:
         if len(rows) >= limit:
             break
     return rows
-
-
-def git_info() -> dict:
-    def _git(*args):
-        r = subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, timeout=10)
-        return r.stdout.strip() if r.returncode == 0 else None
-
-    try:
-        return {"commit": _git("rev-parse", "HEAD") or "unknown",
-                "dirty": bool(_git("status", "--porcelain", "--untracked-files=no"))}
-    except (OSError, subprocess.SubprocessError):
-        return {"commit": "unknown", "dirty": None}
 
 
 def _method_ids() -> list[str]:
@@ -327,25 +313,18 @@ def format_table(results: list[dict]) -> str:
 
 def _record(a, argv_list, preset, device, load_before, procs_before, results, t0, *, cells: int,
             final: bool) -> dict:
+    """The record (command line and commit added by ``write_record``)."""
     import torch
-
-    from methods.provenance import versions
 
     return {
         "kind": "dexbench.perf.profile_methods",
         "format_version": 1,
         "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "command_line": " ".join(["python", "-m", "bench.perf.profile_methods", *argv_list]),
         "complete": final and len(results) == cells,
         "cells_planned": cells,
-        "git": git_info(),
-        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-                    "nproc": os.cpu_count(), "hostname": platform.node(), "device": str(device),
-                    "device_name": torch.cuda.get_device_name(0) if device.type == "cuda" else
-                    (platform.processor() or platform.machine())},
+        "machine": machine(str(device)),
         "torch": {"version": torch.__version__, "num_threads": torch.get_num_threads(),
                   "num_threads_requested": a.threads},
-        "versions": versions(),
         "load": {"loadavg_1min_before": load_before, "loadavg_1min_after": load1() if final else None,
                  "loadavg_1min_latest": load1(),
                  "busy_processes_before": procs_before, "busy_processes_after": other_processes() if final else None},
@@ -372,13 +351,6 @@ def _record(a, argv_list, preset, device, load_before, procs_before, results, t0
         "wall_s": time.perf_counter() - t0,
         "results": results,
     }
-
-
-def _write(out: Path, record: dict) -> None:
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(record, indent=1, allow_nan=False, default=str))
-    os.replace(tmp, out)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -414,7 +386,8 @@ def main(argv: list[str] | None = None) -> int:
     def write(final: bool) -> dict:
         rec = _record(a, argv_list, preset, device, load_before, procs_before, results, t0, cells=len(cells),
                       final=final)
-        _write(out, rec)
+        write_record(rec, out, module="bench.perf.profile_methods", argv=argv_list, device=str(device),
+                     allow_nan=False)
         return rec
 
     write(False)  # rewritten after every cell: an interrupted run keeps what it measured

@@ -43,10 +43,8 @@ import argparse
 import copy
 import dataclasses
 import datetime as _dt
-import json
 import math
 import os
-import platform
 import statistics
 import sys
 import tempfile
@@ -55,7 +53,7 @@ from pathlib import Path
 from typing import Any
 
 from bench.perf.common import fmt, text_table
-from methods.provenance import cpu_name, load1
+from methods.provenance import cpu_name, load1, machine, write_record
 
 DEFAULT_METHODS = ("dexhanddiff", "diffuser", "decision_diffuser", "diffusion_policy")
 DEFAULT_TASK = "door_open90"
@@ -495,19 +493,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     import torch
 
-    from bench.perf.profile_methods import git_info, other_processes
-    from methods.provenance import versions
+    from bench.perf.profile_methods import other_processes
 
     out = Path(a.json)
     t0 = time.perf_counter()
     header = {
         "kind": "dexbench.perf.train_speed", "format_version": 1,
         "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "command_line": " ".join(["python", "-m", "bench.perf.train_speed", *argv_list]),
-        "git": git_info(),
-        "machine": {"platform": platform.platform(), "cpu": cpu_name(), "nproc": os.cpu_count(),
-                    "device": a.device},
-        "versions": versions(),
+        "machine": machine(a.device),
         "load": {"loadavg_1min_before": load1(), "busy_processes_before": other_processes()},
         "settings": {"methods": a.methods, "variants": check_variants(a.variants), "steps": a.steps,
                      "warmup": a.warmup, "chunk": a.chunk, "threads": a.threads, "device": a.device,
@@ -528,10 +521,7 @@ def main(argv: list[str] | None = None) -> int:
         if final:
             rec["load"] = {**header["load"], "loadavg_1min_after": load1(),
                            "busy_processes_after": other_processes()}
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(out.name + ".tmp")
-        tmp.write_text(json.dumps(rec, indent=1, allow_nan=False, default=str))
-        os.replace(tmp, out)
+        write_record(rec, out, module="bench.perf.train_speed", argv=argv_list, device=a.device, allow_nan=False)
 
     write([], False)
     records = measure(a.methods, a.steps, a.threads, a.device, variants=a.variants, warmup=a.warmup,

@@ -1,4 +1,5 @@
-"""Figures for the tables: grouped success bars per table, success vs goal (the door's opening angle).
+"""Figures for the tables: grouped success bars per table, success vs goal (the door's opening angle), and the
+performance profile of the cross-task tables (fraction of runs above each success threshold).
 
 Drawn with matplotlib's object API on an Agg canvas (no pyplot, no screen, the global backend untouched), saved
 as PNG at ~120 dpi atomically (temporary file in the target folder, then ``os.replace``), so a reader never sees a
@@ -21,7 +22,7 @@ from matplotlib.patches import Patch
 
 from bench.report.stats import per_try_means
 
-__all__ = ["bar_chart", "goal_curve"]
+__all__ = ["bar_chart", "goal_curve", "profile_chart"]
 
 DPI = 120
 _NOT_RUN = "x"  # marker drawn at the foot of a cell that has not been run
@@ -212,4 +213,29 @@ def goal_curve(frame: pd.DataFrame, path, title: str, x: str = "angle_deg", valu
         labels.append("paper")
     if handles:
         ax.legend(handles, labels, fontsize=7, loc="best", frameon=False)
+    return _save(fig, path)
+
+
+def profile_chart(profiles: dict, path, title: str, xlabel: str = "success threshold τ (%)",
+                  ylabel: str = "fraction of runs with score > τ", scale: float = 100.0) -> Path:
+    """The performance profile (rliable's score distribution): one step line per row, its pointwise bootstrap
+    interval shaded. ``profiles`` maps a row label to ``bench.report.aggregate.performance_profile``'s frame
+    (indexed by tau, columns fraction, ci_low, ci_high, n_runs); tau is drawn times ``scale``. Returns the path."""
+    fig = Figure(figsize=(5.2, 3.4))
+    ax = fig.add_subplot()
+    for i, (row, prof) in enumerate(profiles.items()):
+        color = f"C{i % 10}"
+        tau = prof.index.to_numpy(dtype=float) * scale
+        runs = int(prof["n_runs"].iloc[0]) if len(prof) else 0
+        ax.step(tau, prof["fraction"].to_numpy(float), where="post", linewidth=1.4, color=color,
+                label=f"{row} ({runs} runs)")
+        ax.fill_between(tau, prof["ci_low"].to_numpy(float), prof["ci_high"].to_numpy(float), step="post",
+                        color=color, alpha=0.15, linewidth=0)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(linewidth=0.4, alpha=0.5)
+    if profiles:
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0), frameon=False)
     return _save(fig, path)

@@ -1,7 +1,11 @@
 """Interval estimates for the tables: stratified-bootstrap CIs and probability of improvement (after rliable).
 
 Written from scratch with numpy, in the spirit of rliable (Agarwal et al., "Deep RL at the Edge of the Statistical
-Precipice", NeurIPS 2021); no new dependency.
+Precipice", NeurIPS 2021). rliable itself is not a dependency: rliable 1.2.0 (its newest release) requires
+``arch<8.0``, and arch 7.2.0 does not import under the pinned pandas 3.1.2 (``deprecate_kwarg`` changed signature
+in pandas 3); arch 8.0.0 would, but rliable's pin excludes it (docs/protocol.md, "Statistics"). Its procedures
+for intervals and the probability of improvement differ from these anyway (runs resampled within tasks, per-try
+rates compared); its IQM and performance profile, which are the same formulas, are in ``bench.report.aggregate``.
 
 Input: an *episodes frame*, one row per evaluation episode, with columns ``row`` (table row label), ``col`` (table
 column label), ``method``, ``task``, ``try`` (0..2), ``seed``, ``success`` (bool) and ``ghost_l2`` (float or NaN).

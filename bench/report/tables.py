@@ -260,6 +260,7 @@ def _provenance(table, preset, store, summary, plan) -> dict:
 
 
 def render_table(table, preset, store, out: Path, plan, n_boot: int = 2000) -> list[Path]:
+    from bench.report.cross_task import add_iqm, profile_figure
     from bench.report.figures import bar_chart, goal_curve
     from bench.tables import METRICS
 
@@ -306,6 +307,9 @@ def render_table(table, preset, store, out: Path, plan, n_boot: int = 2000) -> l
             grid.append(line)
         stats += ["", "## 95% bootstrap confidence intervals (episodes resampled within each try)", "",
                   markdown(pd.DataFrame(grid, columns=[""] + list(table.cols)))]
+    frame, iqm_lines = add_iqm(table, frame, episodes, summary, SCALE[table.metric], DIGITS[table.metric], markdown,
+                               n_boot=n_boot)
+    stats += iqm_lines
     sig = _significance(table, episodes)
     if sig is not None and len(sig):
         rows = [{"vs": other, f"P({table.ours_row} > row) [95% CI]":
@@ -337,6 +341,9 @@ def render_table(table, preset, store, out: Path, plan, n_boot: int = 2000) -> l
     ylabel = {"success": "success (%)", "ghost_l2": "ghost-state L2", "control_hz": "control frequency (Hz)"}
     paths.append(bar_chart(plotted, out / f"{table.name}.png", f"{table.name} ({preset.name})",
                            ylabel=ylabel[table.metric], paper=paper if len(paper) else None))
+    profile = profile_figure(table, episodes, summary, out, f"{table.name}: performance profile ({preset.name})",
+                             n_boot=n_boot)
+    paths += [profile] if profile is not None else []
     if table.name == "door_curve" and len(episodes):
         fr = episodes.assign(angle_deg=[float(t.split("@")[1]) for t in episodes["task"]])  # door_open@<deg>
         paths.append(goal_curve(fr.assign(method=fr["row"]), out / "door_curve_angles.png",
