@@ -2,9 +2,9 @@
 
 `training_episodes(task, source="auto", root=None, max_episodes=None)`:
 
-1. loads the task's training dataset (Adroit: `data_collection.adroit.load_adroit_dataset(task.train_data, source,
-   root)`, i.e. the local D4RL expert set, else the DAPG-regenerated one; block: the local
-   `dexbench/block-rotate-z/tqc-expert-v0`);
+1. loads the task's training dataset (a family with an Adroit spec, `EnvFamily.adroit`:
+   `data_collection.adroit.load_adroit_dataset(task.train_data, source, root)`, i.e. the local D4RL expert set,
+   else the DAPG-regenerated one; any other family, e.g. block: the local set `task.dataset_id`);
 2. keeps the episodes `task.episode_filter(ep)` accepts (the train side of half-side splits), at most
    `max_episodes` of them (first ones, in dataset order);
 3. per episode: observations `(T+1, S)` (block: the flat `observation` entry), actions `(T, A)`, both float32,
@@ -12,7 +12,7 @@
    where `data_task` is the task the data was recorded for. Door and hammer data carry no per-episode goal and
    their tasks' `from_episode` answer with the *task's* goal (door_open30 would label the open-90 demos "30 deg");
    a planner conditioned on that would be trained on the test goal. So door data is labelled by `door_open90`
-   (1.5708 rad) and hammer data by `hammer_full` (depth 0.0816) for every door / hammer task (`DATA_TASKS`); pen,
+   (1.5708 rad) and hammer data by `hammer_full` (depth 0.0816) for every door / hammer task (`EnvFamily.data_task`); pen,
    relocate and block episodes carry their own goal.
 
 Identity (goes into the checkpoint key): `dataset_id` is the loaded dataset's id, plus `#<split name>` when a split
@@ -42,20 +42,17 @@ import numpy as np
 
 from methods.base import EpisodeBatch
 
-BLOCK_DATASET_HINT = ("the block expert set is built by the TQC+HER collector (data_collection.block, "
-                      "`python -m data_collection.block`)")
 DIGEST_CACHE = ".dexbench_digest.json"
-# The task whose goal space describes what the recorded episodes pursued (see the module docstring).
-DATA_TASKS = {"door": "door_open90", "hammer": "hammer_full"}
 CACHE_SIZE = 2  # EpisodeBatches kept per process (0 disables)
 _CACHE: OrderedDict = OrderedDict()
 
 
 def data_task(task):
-    """The task whose goals label the training episodes of `task` (itself unless in DATA_TASKS)."""
+    """The task whose goals label the training episodes of `task`: its family's `data_task`, else itself (see the
+    module docstring)."""
     from bench.tasks import get_task
 
-    name = DATA_TASKS.get(task.train_data)
+    name = task.family.data_task
     return get_task(name) if name is not None else task
 
 
@@ -202,12 +199,12 @@ def _load_dataset(task, source: str, root, dataset_id: str | None = None):
 def _open_dataset(task, source: str, root):
     from data_collection import minari_io
 
-    if task.train_data == "block":
+    if task.family.adroit is None:  # a set built locally (the block expert set)
         if source not in ("auto", "local", "dapg"):
-            raise DataError(f"{task.id}: data source {source!r} does not exist for block; use auto")
+            raise DataError(f"{task.id}: data source {source!r} does not exist for {task.train_data}; use auto")
         if not minari_io.local_exists(task.dataset_id, root):
             raise DataError(f"{task.id}: dataset {task.dataset_id} is not in {minari_io.resolve_root(root)}; "
-                            f"{BLOCK_DATASET_HINT}")
+                            f"{task.family.data_hint}")
         return minari_io.load_local(task.dataset_id, root)
     from data_collection.adroit import load_adroit_dataset
     from data_collection.minari_io import DatasetError
@@ -330,7 +327,7 @@ def candidate_dataset_ids(task, source: str = "auto") -> tuple[str, ...]:
     """The dataset ids (with the task's selection) that `dataset_identity(task, source)` can report, without the
     data: what a results store's cells are matched against when the dataset is not on this machine."""
     sel = _selection(task, None)
-    if task.train_data == "block":
+    if task.family.adroit is None:
         return (task.dataset_id + sel,)
     from data_collection.adroit import HUMAN_DATASET_ID, d4rl_dataset_id, dapg_dataset_id
 
@@ -429,5 +426,5 @@ def dataset_summary(task, source: str = "auto", root=None, max_episodes: int | N
     return summary
 
 
-__all__ = ["DATA_TASKS", "DataError", "DatasetSummary", "data_task", "dataset_digest", "dataset_identity",
+__all__ = ["DataError", "DatasetSummary", "data_task", "dataset_digest", "dataset_identity",
            "dataset_summary", "state_scale", "summarize", "training_episodes"]

@@ -9,8 +9,6 @@ from typing import Callable
 
 import numpy as np
 
-ADROIT_TASKS = ("door", "hammer", "pen", "relocate")
-
 
 def _door_hand_object_distance(obs: np.ndarray) -> np.ndarray:
     return np.linalg.norm(obs[..., 35:38], axis=-1)
@@ -58,24 +56,25 @@ class AdroitSpec:
         return 100.0 * (d4rl_return - self.ref_min_score) / (self.ref_max_score - self.ref_min_score)
 
 
-ADROIT_SPECS: dict[str, AdroitSpec] = {
-    "door": AdroitSpec(
-        "door", "AdroitHandDoor-v1", 39, 28, 200, 25, -56.512833, 2880.5693087298737,
-        ("qpos", "qvel", "door_body_pos"), _door_hand_object_distance,
-    ),
-    "hammer": AdroitSpec(
-        "hammer", "AdroitHandHammer-v1", 46, 26, 200, 25, -274.856578, 12794.134825156867,
-        ("qpos", "qvel", "board_pos"), _hammer_hand_object_distance,
-    ),
-    "pen": AdroitSpec(
-        "pen", "AdroitHandPen-v1", 45, 24, 100, 20, 96.262799, 3076.8331017826877,
-        ("qpos", "qvel", "desired_orien"), None,
-    ),
-    "relocate": AdroitSpec(
-        "relocate", "AdroitHandRelocate-v1", 39, 30, 200, 25, -6.425911, 4233.877797728884,
-        ("qpos", "qvel", "obj_pos", "target_pos"), _relocate_hand_object_distance,
-    ),
-}
+DOOR = AdroitSpec(
+    "door", "AdroitHandDoor-v1", 39, 28, 200, 25, -56.512833, 2880.5693087298737,
+    ("qpos", "qvel", "door_body_pos"), _door_hand_object_distance,
+)
+HAMMER = AdroitSpec(
+    "hammer", "AdroitHandHammer-v1", 46, 26, 200, 25, -274.856578, 12794.134825156867,
+    ("qpos", "qvel", "board_pos"), _hammer_hand_object_distance,
+)
+PEN = AdroitSpec(
+    "pen", "AdroitHandPen-v1", 45, 24, 100, 20, 96.262799, 3076.8331017826877,
+    ("qpos", "qvel", "desired_orien"), None,
+)
+RELOCATE = AdroitSpec(
+    "relocate", "AdroitHandRelocate-v1", 39, 30, 200, 25, -6.425911, 4233.877797728884,
+    ("qpos", "qvel", "obj_pos", "target_pos"), _relocate_hand_object_distance,
+)
+# The collectors' lookup by name (`--task door`); each spec carries its own name.
+ADROIT_SPECS: dict[str, AdroitSpec] = {s.task: s for s in (DOOR, HAMMER, PEN, RELOCATE)}
+ADROIT_TASKS = tuple(ADROIT_SPECS)  # ("door", "hammer", "pen", "relocate")
 
 
 def adroit_spec(task: str) -> AdroitSpec:

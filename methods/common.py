@@ -27,9 +27,9 @@ Stable API (other planner modules import these; extend, do not change signatures
   Decision Diffuser's ``a_t = f(s_t, s_{t+1})`` on whole windows / planned trajectories (normalised space).
 * ``StateDiffusionConfig`` / ``StateDiffusionPlanner``: the shared half of Diffuser and Decision Diffuser (state
   diffusion with the current state inpainted at t = 0, inverse dynamics trained jointly, ``finish_plan``).
-* ``problem_env(problem)``: the environment family ("door", "pen", "hammer", "relocate", "block"):
-  ``problem.extras["env"]`` when set (a short name or a gym id such as ``AdroitHandDoor-v1``), else the task id's
-  prefix before the first ``_``.
+* ``problem_env(problem)``: the environment family's name as the problem carries it: ``problem.extras["env"]``
+  when set, else the task id's prefix before the first ``_``. Planners know no families: what differs per family
+  comes in on the problem (bench.problem fills it from ``bench/tasks/<env>.py``).
 """
 from __future__ import annotations
 
@@ -48,7 +48,6 @@ from methods.planner import DiffusionInputs, DiffusionPlanner, DiffusionPlannerC
 from methods.training import WindowDataset
 
 __all__ = [
-    "ENV_FAMILIES",
     "NamedWindows",
     "StateDiffusionConfig",
     "StateDiffusionPlanner",
@@ -67,8 +66,6 @@ __all__ = [
     "problem_env",
     "resolve_horizon",
 ]
-
-ENV_FAMILIES = ("door", "pen", "hammer", "relocate", "block")
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -286,16 +283,10 @@ def actions_from_states(inv_dyn: nn.Module, states: torch.Tensor) -> torch.Tenso
 
 
 def problem_env(problem: PlanningProblem) -> str:
-    """Environment family of a problem: ``extras["env"]`` first (short name or gym id), else the task-id prefix."""
+    """Environment family of a problem: ``extras["env"]`` first, else the task-id prefix."""
     env = problem.extras.get("env") if problem.extras else None
     if env:
-        name = str(env).lower()
-        if name in ENV_FAMILIES:
-            return name
-        for fam in ENV_FAMILIES:  # e.g. "AdroitHandDoor-v1", "HandManipulateBlockRotateZ-v1"
-            if fam in name:
-                return fam
-        return name
+        return str(env).lower()
     return problem.task_id.split("_", 1)[0].split("@", 1)[0].lower()
 
 

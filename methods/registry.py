@@ -3,7 +3,7 @@
 Every id is one ``register(id, "module:Class", description, **config)`` line; variants are configurations of the
 same module (``diffuser_inpaint`` is ``Diffuser`` with ``goal_mode="inpaint"``). Classes are imported lazily by
 dotted path, so a module that is missing or broken only breaks its own ids. An entry may instead ``select`` another
-id from the problem (``cond_dp``: the paper's "Conditional DP" column).
+id from the problem (``cond_dp``: the paper's "Conditional DP" column, from ``problem.extras["cond_dp"]``).
 
 What the bench calls::
 
@@ -27,7 +27,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from methods.base import PlanningProblem
-from methods.common import problem_env
 from methods.planner import Planner, PlannerConfig
 
 __all__ = [
@@ -139,20 +138,17 @@ def build_planner(method_id: str, problem: PlanningProblem, *, defaults: Mapping
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# The paper's "Conditional DP" column: Decision Diffuser on door / hammer / relocate, Diffusion Policy on pen / block
+# The paper's "Conditional DP" column: the planner is the env family's choice (`EnvFamily.cond_dp` in
+# bench/tasks/<env>.py), which the problem carries.
 # ---------------------------------------------------------------------------------------------------------------
-COND_DP_CHOICE = {"door": "decision_diffuser", "hammer": "decision_diffuser", "relocate": "decision_diffuser",
-                  "pen": "diffusion_policy", "block": "diffusion_policy"}
-
-
 def _cond_dp_select(problem: PlanningProblem) -> str:
-    env = problem_env(problem)
-    if env not in COND_DP_CHOICE:
+    choice = (problem.extras or {}).get("cond_dp")
+    if not choice:
         raise ValueError(
-            f"cond_dp: no choice for environment {env!r} of task {problem.task_id!r} "
-            f"(known: {', '.join(COND_DP_CHOICE)}; set problem.extras['env'])"
+            f"cond_dp: the problem of task {problem.task_id!r} names no Conditional-DP choice; set "
+            "problem.extras['cond_dp'] to a method id (bench.problem sets it from the task's env family)"
         )
-    return COND_DP_CHOICE[env]
+    return choice
 
 
 # ---------------------------------------------------------------------------------------------------------------

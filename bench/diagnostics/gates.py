@@ -45,7 +45,6 @@ import torch
 from bench.diagnostics.gate_records import loss_rows, store_record, stored_verdict  # noqa: F401 (re-exported)
 from methods.backbone.hooks import make_inpaint
 
-HELDOUT_DATASETS = {"door": "dexbench/door/dapg-heldout-v0"}  # (data_collection.adroit --seed 1000000)
 
 
 @dataclass(frozen=True)
@@ -335,7 +334,7 @@ def gates_for(method: str, task: str, preset, *, step: int | None = None, weight
     preset_obj = get_preset(preset) if isinstance(preset, str) else preset
     step = int(step or preset_obj.train.steps)
     family = env_family(task_spec)
-    heldout = heldout or HELDOUT_DATASETS.get(family)
+    heldout = heldout or task_spec.family.heldout_dataset
     if heldout is None:
         raise ValueError(f"no held-out dataset is known for {family} tasks; pass --heldout DATASET_ID")
     prep = prepare(method, task_spec, preset_obj, data_source=data_source, data_root=data_root, ckpt_dir=ckpt_dir,

@@ -1,10 +1,13 @@
-"""The evaluation protocol's settings: splits and their seeds, the per-task horizons, the noise stream and
-`EvalConfig` (docs/protocol.md, sections 3-4). What runs the episodes is `bench.evaluation.rollout`."""
+"""The evaluation protocol's settings: splits and their seeds, the per-task horizons (`horizons_for`; each env
+family declares its own), the noise stream and `EvalConfig` (docs/protocol.md, sections 3-4). What runs the
+episodes is `bench.evaluation.rollout`."""
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import torch
+
+from bench.tasks.family import Horizons
 
 EVAL_SEED_BASE = {"test": 1_000_000, "tune": 2_000_000, "train_side": 3_000_000}  # far from data seeds (seed i)
 # The side of a half-side split each evaluation split draws its goals from. "train_side" is the in-distribution
@@ -15,32 +18,11 @@ SEEDS_PER_TRY = 1000  # seed_index < SEEDS_PER_TRY
 TIMING_SEED_OFFSET = 999  # the batch-1 timing episode of try t uses seed_index 999 (never a scored episode)
 
 
-@dataclass(frozen=True)
-class Horizons:
-    plan_horizon: int  # length of the plan requested from the planner
-    replan_every: int  # actions executed before replanning (receding horizon)
-
-
-# Per-env inference horizons (docs/protocol.md, "Horizons", has the paper's values and why these differ). Every
-# task plans at the training horizon (32) and executes 8. The U-Net halves the horizon three times, so an 8-step
-# plan reaches its deepest level at one position, a length it never saw in training (measured on held-out door
-# goals: results/cpu/README.md, "The inference horizon"). The efficiency table's door setting is
-# `--plan-horizon 32 --replan-every 32`.
-TASK_HORIZONS: dict[str, Horizons] = {
-    "door": Horizons(32, 8),
-    "block": Horizons(32, 8),
-    "pen": Horizons(32, 8),
-    "hammer": Horizons(32, 8),
-    "relocate": Horizons(32, 8),
-}
-
-
 def horizons_for(task, train_horizon: int | None = None, plan_horizon: int | None = None,
                  replan_every: int | None = None) -> Horizons:
-    """The task's horizons, with explicit overrides, capped at the training horizon (and replan <= plan)."""
-    from bench.problem import env_family
-
-    base = TASK_HORIZONS[env_family(task)]
+    """The task's horizons (its family's, `EnvFamily.horizons`), with explicit overrides, capped at the training
+    horizon (and replan <= plan)."""
+    base = task.family.horizons
     ph = int(plan_horizon or base.plan_horizon)
     if train_horizon is not None:
         ph = min(ph, int(train_horizon))
@@ -95,5 +77,5 @@ class EvalConfig:
             raise ValueError(f"split must be one of {', '.join(EVAL_SEED_BASE)}")
 
 
-__all__ = ["EVAL_SEED_BASE", "EvalConfig", "GOAL_SIDE", "Horizons", "SEEDS_PER_TRY", "TASK_HORIZONS",
+__all__ = ["EVAL_SEED_BASE", "EvalConfig", "GOAL_SIDE", "Horizons", "SEEDS_PER_TRY",
            "TIMING_SEED_OFFSET", "episode_seed", "generator_seed", "horizons_for", "noise_generator"]

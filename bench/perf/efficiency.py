@@ -11,7 +11,7 @@ Control frequency (the paper's efficiency table): the paper-size model (`paper` 
 UNTRAINED weights (timing does not depend on training; normalisers are fitted on short synthetic episodes around
 the env's reset state, as `bench.perf.profile_methods` does), one environment (batch 1), full guidance (DexHandDiff:
 composed guide with the dynamics model). Horizons (`--horizons`): `protocol` plans 32 and executes 8 on every task,
-as the result tables do (`bench.evaluation.TASK_HORIZONS`; `--door-horizon N` sets the door's plan = execute
+as the result tables do (`bench.evaluation.horizons_for`; `--door-horizon N` sets the door's plan = execute
 horizon); `paper` uses the paper's efficiency-section setting (`PAPER_EFFICIENCY_HORIZONS`: the door executes 32
 per plan, the block plans 8), the one its Hz figures were measured at; `both` adds those rows where they differ.
 One untimed warm-up plan, then an episode of `--episode-steps` env steps through `bench.evaluation.run_batch`:
@@ -47,16 +47,20 @@ from pathlib import Path
 from bench.perf.profile_methods import build_timing_planner  # noqa: F401 (part of this module's API)
 
 from bench.perf.common import text_table
+from bench.tasks import list_families
 from methods.provenance import load1
 
-PAPER_HZ = {"door": 5.04, "pen": 5.88, "hammer": 5.86, "relocate": 5.78, "block": 6.92}  # RTX 3090
+# The paper's control frequencies (RTX 3090), declared by each family (`EnvFamily.paper_hz`)
+PAPER_HZ = {f.name: f.paper_hz for f in list_families() if f.paper_hz is not None}
 DEFAULT_TASKS = ("door_open90", "pen_full", "hammer_full", "relocate_full", "block_full")
 # DPM-Solver++ 6, 4 and 3 steps matched K = 20's success on the trained door model (results/benchmarks/README.md)
 DEFAULT_VARIANTS = ("ddpm:20", "dpmsolver++:10", "dpmsolver++:6", "dpmsolver++:4", "dpmsolver++:3")
 # The paper's efficiency section times "receding horizon 8 for all tasks except Door (32 instead)" with the
 # inference horizons of its implementation details (door and block plan 8, the others 32). Our result tables plan
-# 32 and execute 8 everywhere (docs/protocol.md section 4), so only the door and the block differ: (plan, execute).
-PAPER_EFFICIENCY_HORIZONS = {"door": (32, 32), "block": (8, 8)}
+# 32 and execute 8 everywhere (docs/protocol.md section 4), so only the door and the block differ: (plan, execute),
+# declared by each family (`EnvFamily.paper_efficiency_horizons`).
+PAPER_EFFICIENCY_HORIZONS = {f.name: f.paper_efficiency_horizons for f in list_families()
+                             if f.paper_efficiency_horizons is not None}
 HORIZON_SETTINGS = ("protocol", "paper", "both")
 
 

@@ -1,6 +1,6 @@
 """The ghost of a planned state: observation -> MuJoCo qpos, for `bench.report.render`.
 
-`ghost_qpos(task, obs, template_qpos, model)` (per family in `GHOST_MAPS`): entries the
+`ghost_qpos(task, obs, template_qpos, model)` (per family: `EnvFamily.ghost` in `bench/tasks/<env>.py`): entries the
 observation gives are COPIED; entries that follow from observed positions only through kinematics are FITTED
 (Levenberg-Marquardt on `mj_kinematics`, from the template's values); everything else is KEPT from the template,
 i.e. the real simulator's qpos at that step. The model is shared with the real env, so per-episode model state
@@ -31,98 +31,18 @@ round-trip is exact for an observation computed from the current qpos).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Callable
-
 import numpy as np
 
-PEN_LENGTH = 1.0  # adroit_pen.py divides top - bottom by pen_length = 1.0
+from bench.tasks.ghost_layout import Fit, GhostMap, mujoco_module as _mj  # noqa: F401 (Fit, GhostMap: this API)
+
 BLOCK_TARGET_OFFSET_X = 0.15  # manipulate.py `_render_callback`: the goal marker sits 0.15 beside the block
 
 
-# ================================================================================================================
-@dataclass(frozen=True)
-class Fit:
-    """qpos entries solved so that `residual(model, data, obs)` (feature of the pose - observed value) is 0."""
-
-    qpos: tuple[int, ...]
-    obs: tuple[int, ...]
-    residual: Callable
-
-
-@dataclass(frozen=True)
-class GhostMap:
-    copies: tuple[tuple[int, int, int], ...]  # (obs start, qpos start, n): qpos[q:q+n] = obs[o:o+n]
-    fits: tuple[Fit, ...] = ()
-    derived: tuple[int, ...] = ()  # obs entries implied by the set pose (not used; reproduced for a real state)
-
-    @property
-    def set_obs(self) -> tuple[int, ...]:
-        """Observation entries the ghost's pose reproduces (copied, fitted or derived)."""
-        idx = [o + i for o, _, n in self.copies for i in range(n)]
-        idx += [i for f in self.fits for i in f.obs]
-        return tuple(sorted(set(idx) | set(self.derived)))
-
-    @property
-    def set_qpos(self) -> tuple[int, ...]:
-        idx = [q + i for _, q, n in self.copies for i in range(n)] + [i for f in self.fits for i in f.qpos]
-        return tuple(sorted(idx))
-
-
-def _mj():
-    import mujoco
-
-    return mujoco
-
-
-def _site(model, data, name: str) -> np.ndarray:
-    return data.site_xpos[_mj().mj_name2id(model, _mj().mjtObj.mjOBJ_SITE, name)]
-
-
-def _body(model, name: str) -> int:
-    return _mj().mj_name2id(model, _mj().mjtObj.mjOBJ_BODY, name)
-
-
-def _door_palm(model, data, obs):
-    return _site(model, data, "S_grasp") - obs[29:32]
-
-
-def _pen_pose(model, data, obs):
-    axis = (_site(model, data, "object_top") - _site(model, data, "object_bottom")) / PEN_LENGTH
-    return np.concatenate([data.xpos[_body(model, "Object")] - obs[24:27], axis - obs[33:36]])
-
-
-def _hammer_pose(model, data, obs):
-    from gymnasium_robotics.utils import rotations
-
-    b = _body(model, "Object")
-    return np.concatenate([data.xpos[b] - obs[36:39], data.xmat[b] - rotations.euler2mat(obs[39:42]).ravel()])
-
-
-def _relocate_ball(model, data, obs):
-    palm, ball = _site(model, data, "S_grasp"), data.xpos[_body(model, "Object")]
-    target = _site(model, data, "target")
-    return np.concatenate([palm - ball - obs[30:33], ball - target - obs[36:39]])
-
-
-GHOST_MAPS: dict[str, GhostMap] = {
-    "door": GhostMap(copies=((0, 1, 27), (27, 29, 1), (28, 28, 1)),
-                     fits=(Fit((0,), (29, 30, 31), _door_palm),), derived=tuple(range(32, 39))),
-    "pen": GhostMap(copies=((0, 0, 24),), fits=(Fit(tuple(range(24, 30)), (24, 25, 26, 33, 34, 35), _pen_pose),),
-                    derived=tuple(range(36, 45))),
-    "hammer": GhostMap(copies=((0, 0, 27),), fits=(Fit(tuple(range(27, 33)), tuple(range(36, 42)), _hammer_pose),),
-                       derived=(33, 34, 35, 42, 43, 44)),
-    "relocate": GhostMap(copies=((0, 0, 30),),
-                         fits=(Fit((30, 31, 32), (30, 31, 32, 36, 37, 38), _relocate_ball),),
-                         derived=(33, 34, 35)),
-    "block": GhostMap(copies=((0, 0, 24), (54, 24, 7))),
-}
-
-
 def ghost_map(task) -> GhostMap:
-    from bench.problem import env_family
-
-    return GHOST_MAPS[env_family(task)]
+    gm = task.family.ghost
+    if gm is None:
+        raise ValueError(f"task {task.id}: env family {task.family.name!r} declares no ghost map")
+    return gm
 
 
 def _residual(model, data, fit: Fit, obs) -> np.ndarray:

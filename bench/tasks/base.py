@@ -2,7 +2,9 @@
 
 A task is declarative: which env to build (and how to edit its model), how a test goal is drawn from an episode
 seed and applied to the env, which data it trains on (and which episodes of it), which rule scores an episode,
-and which observation entries mean what. `TaskSpec.make_env` turns it into a gymnasium env (see `wrapper.py`).
+and which observation entries mean what. What its env family shares with the family's other tasks (planning
+problem, horizons, guidance scale, data spec, ...) is its `family` (`family.py`). `TaskSpec.make_env` turns it
+into a gymnasium env (see `wrapper.py`).
 """
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from bench.tasks.family import EnvFamily
 from bench.tasks.rules import SuccessRule, episode_step_infos, episode_step_observations
 from bench.tasks.wrapper import GOAL_SEED_SALT, TaskEnv, goal_rng  # noqa: F401 (goal_rng, the salt: part of this API)
 
@@ -188,14 +191,20 @@ class TaskSpec:
     goal_space: GoalSpace
     rule: SuccessRule
     layout: StateLayout
-    # Training data: the Adroit task (or "block") whose dataset it trains on, and that dataset's id.
-    train_data: str
+    # The env family (its training data among others: `family.name` is the Adroit task, or "block", whose
+    # dataset it trains on), and that dataset's id.
+    family: EnvFamily
     dataset_id: str
     split: HalfSplit | None = None
     model_edits: tuple[ModelEdit, ...] = ()
     alt_rules: tuple[tuple[str, SuccessRule], ...] = ()
     env_kwargs: tuple[tuple[str, Any], ...] = ()
     paper: str = ""  # what the paper says / its table entry
+
+    @property
+    def train_data(self) -> str:
+        """The family whose dataset the task trains on (door, pen, hammer, relocate, block)."""
+        return self.family.name
 
     # ---- goals ----
     def sample_goal(self, rng: np.random.Generator, side: str = "test") -> Goal:

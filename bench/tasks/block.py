@@ -14,11 +14,14 @@ import numpy as np
 from gymnasium_robotics.utils import rotations
 
 from bench.tasks.base import GoalSpace, HalfSplit, StateLayout, TaskSpec
+from bench.tasks.family import EnvFamily, ProblemParts, field_slice
+from bench.tasks.ghost_layout import GhostMap
 from bench.tasks.rules import AnyOfLast, AtFinalStep, Predicate
+from data_collection.block.spec import DATASET_ID, ENV_ID, MAX_STEPS, ROT_TOL, rotation_error
 
-ENV_ID = "HandManipulateBlockRotateZ-v1"
-MAX_STEPS = 100
-DATASET_ID = "dexbench/block-rotate-z/tqc-expert-v0"
+ACTION_DIM = 20
+DATA_HINT = ("the block expert set is built by the TQC+HER collector (data_collection.block, "
+             "`python -m data_collection.block`)")
 
 LAYOUT = StateLayout(
     obs_dim=61,
@@ -54,19 +57,11 @@ def quat_yaw(quat) -> float:
     return float(rotations.quat2euler(np.asarray(quat, dtype=np.float64))[..., 2])
 
 
-def rotation_error(q_achieved, q_goal) -> np.ndarray:
-    """The env's rotation distance (manipulate.py `_goal_distance`), batched over leading axes."""
-    q_achieved = np.asarray(q_achieved, dtype=np.float64)
-    q_goal = np.broadcast_to(np.asarray(q_goal, dtype=np.float64), q_achieved.shape)
-    diff = rotations.quat_mul(q_achieved, rotations.quat_conjugate(q_goal))
-    return 2.0 * np.arccos(np.clip(diff[..., 0], -1.0, 1.0))
-
-
 @dataclass(frozen=True)
 class BlockRotated(Predicate):
     """The env's `is_success`: rotation error between block and goal quaternion < rot_tol (position ignored)."""
 
-    rot_tol: float = 0.1
+    rot_tol: float = ROT_TOL
 
     def __call__(self, obs, goal, infos=None):
         return rotation_error(np.asarray(obs["achieved_goal"])[..., 3:7], goal["quat"]) < self.rot_tol
@@ -102,6 +97,60 @@ class BlockGoalSpace(GoalSpace):
         return {"yaw": quat_yaw(quat), "quat": quat}
 
 
+_EPS = 1e-8
+
+
+def problem_parts(f) -> ProblemParts:
+    """Energy -(1 - |<q, q_goal>|), condition q_goal - q (q sign-aligned: q and -q are one rotation), inpaint
+    object quaternion = q_goal; in hand from the start, so the contact distance is 0."""
+    import torch
+
+    quat = field_slice(f, "object_quat")
+
+    def _unit(q):
+        return q / (q.norm(dim=-1, keepdim=True) + _EPS)
+
+    def energy(states, goal):
+        q = _unit(states[..., quat])
+        g = _unit(goal[:, None, :4])
+        return -(1.0 - (q * g).sum(-1).abs()).mean(dim=1)
+
+    def condition(obs, goal):
+        q = obs[:, quat]
+        g = goal[:, :4]
+        sign = torch.where((q * g).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(q.dtype)
+        return g - sign * q  # q and -q are the same rotation: difference to the nearer one
+
+    def inpaint(goal):
+        return list(range(quat.start, quat.stop)), goal[:, :4]
+
+    def contact_distance(states):
+        return torch.zeros(states.shape[:-1], dtype=states.dtype, device=states.device)
+
+    roles = {
+        "hand": ("robot_qpos",),
+        "contact": ("object_pos",),
+        "object": ("object_pos", "object_quat", "object_qvel"),
+        "goal_quantity": ("object_quat",),
+        "fingers": ("fingers",),
+        "wrist": ("wrist",),
+    }
+    extra = (("wrist", 0, 2), ("fingers", 2, 24))
+    return ProblemParts(extra, roles, energy, condition, inpaint, contact_distance, cond_dim=4, in_hand=True)
+
+
+FAMILY = EnvFamily(
+    name="block",
+    action_dim=ACTION_DIM,
+    problem=problem_parts,
+    guidance_scale=500.0,  # in hand (guidance acts on the whole plan) on an O(1) quaternion alignment: the smallest
+    cond_dp="diffusion_policy",
+    data_hint=DATA_HINT,
+    ghost=GhostMap(copies=((0, 0, 24), (54, 24, 7))),
+    paper_hz=6.92,
+    paper_efficiency_horizons=(8, 8),  # the paper's implementation details plan 8 on the block
+)
+
 BLOCK_SPLIT = HalfSplit(
     name="block_goal_yaw",
     quantity="goal yaw (of desired_goal quaternion)",
@@ -118,7 +167,7 @@ _COMMON = dict(
     rule=AtFinalStep(BlockRotated()),
     alt_rules=(("any_last5", AnyOfLast(BlockRotated(), window=5)),),
     layout=LAYOUT,
-    train_data="block",
+    family=FAMILY,
     dataset_id=DATASET_ID,
 )
 

@@ -17,11 +17,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from bench.tasks.base import GoalSpace, ModelEdit, StateLayout, TaskSpec
+from bench.tasks.family import EnvFamily, ProblemParts, field_slice, smooth_norm
+from bench.tasks.ghost_layout import Fit, GhostMap, site_position
 from bench.tasks.rules import CountSteps, HoldAtEnd, InfoFlag, Predicate
+from data_collection.adroit_specs import DOOR as DOOR_DATA
 
 ENV_ID = "AdroitHandDoor-v1"
 MAX_STEPS = 200
 DATASET_ID = "D4RL/door/expert-v2"
+HELDOUT_DATASET_ID = "dexbench/door/dapg-heldout-v0"  # (data_collection.adroit --seed 1000000)
 
 # Observation / qpos indices (FACTS.md section 2, checked in tests against the simulator).
 OBS_LATCH, OBS_HINGE = 27, 28
@@ -210,6 +214,62 @@ class DoorGoalSpace(GoalSpace):
         return self.sample(None)
 
 
+# ---- the family ----
+def problem_parts(f) -> ProblemParts:
+    """Energy -|hinge - angle|, condition angle - hinge, inpaint hinge = angle; contact distance |palm - handle|."""
+    hinge = field_slice(f, "hinge")
+    off = field_slice(f, "palm_minus_handle")
+
+    def energy(states, goal):
+        return -(states[..., hinge][..., 0] - goal[:, None, 0]).abs().mean(dim=1)
+
+    def condition(obs, goal):
+        return goal[:, :1] - obs[:, hinge]
+
+    def inpaint(goal):
+        return list(range(hinge.start, hinge.stop)), goal[:, :1]
+
+    def contact_distance(states):
+        return smooth_norm(states[..., off])
+
+    roles = {
+        "hand": ("hand_joints", "palm"),
+        "palm": ("palm",),
+        "contact": ("handle",),
+        "contact_offset": ("palm_minus_handle",),
+        "object": ("latch", "hinge"),
+        "goal_quantity": ("hinge",),
+        "fingers": ("fingers",),
+        "wrist": ("wrist",),
+    }
+    # object_free_change: the 99th percentile of the per-step |change| of latch and hinge over the moving steps
+    # of 2000 episodes of the 5000-episode DAPG door set (0.178 and 0.094 rad): changes the demonstrations make
+    # are free, faster ("ghost") ones are penalised. derive_encodings: the handle, palm - handle and open flag
+    # follow hinge and latch.
+    return ProblemParts((), roles, energy, condition, inpaint, contact_distance, cond_dim=1,
+                        derive_encodings=angle_encodings, object_free_change=(0.178, 0.094))
+
+
+def _door_palm(model, data, obs):
+    return site_position(model, data, "S_grasp") - obs[29:32]
+
+
+FAMILY = EnvFamily(
+    name="door",
+    action_dim=DOOR_DATA.action_dim,
+    problem=problem_parts,
+    guidance_scale=1000.0,  # door angles span ~1.5 rad: the middle of the paper's {500, 1000, 2000}
+    cond_dp="decision_diffuser",
+    adroit=DOOR_DATA,
+    data_task="door_open90",  # door data carries no goal: every episode is labelled with the open-90 angle
+    ghost=GhostMap(copies=((0, 1, 27), (27, 29, 1), (28, 28, 1)),
+                   fits=(Fit((0,), (29, 30, 31), _door_palm),), derived=tuple(range(32, 39))),
+    paper_hz=5.04,
+    paper_efficiency_horizons=(32, 32),  # the paper's efficiency section executes 32 on the door
+    heldout_dataset=HELDOUT_DATASET_ID,
+)
+
+
 def _d4rl_rule() -> CountSteps:
     return CountSteps(HingeAtLeast(D4RL_SUCCESS_HINGE), min_steps=25)
 
@@ -238,7 +298,7 @@ def door_open_task(angle_deg: float, task_id: str | None = None) -> TaskSpec:
         goal_space=DoorGoalSpace(angle=theta),
         rule=HoldAtEnd(HingeNear(), hold_steps=10),
         layout=LAYOUT,
-        train_data="door",
+        family=FAMILY,
         dataset_id=DATASET_ID,
         model_edits=(WidenHinge(),) if widen else (),
         alt_rules=alt,
@@ -255,7 +315,7 @@ DOOR_CLOSE = TaskSpec(
     goal_space=DoorGoalSpace(angle=0.0, start_angle=1.0),
     rule=HoldAtEnd(HingeAtMost(close_tol=0.35), hold_steps=10),
     layout=LAYOUT,
-    train_data="door",
+    family=FAMILY,
     dataset_id=DATASET_ID,
     alt_rules=(("latched", HoldAtEnd(HingeAtMost(close_tol=0.05), hold_steps=10)),),
     paper="Table 1, Close Door; start angle and closing criterion not stated",

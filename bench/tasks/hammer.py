@@ -16,7 +16,10 @@ import numpy as np
 from gymnasium_robotics.utils import rotations
 
 from bench.tasks.base import GoalSpace, StateLayout, TaskSpec
+from bench.tasks.family import EnvFamily, ProblemParts, field_slice, smooth_norm
+from bench.tasks.ghost_layout import Fit, GhostMap, body_id
 from bench.tasks.rules import AllOf, AtFinalStep, CountSteps, Never, Predicate
+from data_collection.adroit_specs import HAMMER as HAMMER_DATA
 
 ENV_ID = "AdroitHandHammer-v1"
 MAX_STEPS = 200
@@ -151,6 +154,55 @@ class HammerGoalSpace(GoalSpace):
         return self.sample(None)
 
 
+def problem_parts(f) -> ProblemParts:
+    """Energy -|insertion - depth|, condition depth - insertion, inpaint insertion = depth; contact distance
+    |palm - hammer handle|."""
+    nail = field_slice(f, "nail_insertion")
+    palm, handle = field_slice(f, "palm"), field_slice(f, "hammer_pos")
+
+    def energy(states, goal):
+        return -(states[..., nail][..., 0] - goal[:, None, 0]).abs().mean(dim=1)
+
+    def condition(obs, goal):
+        return goal[:, :1] - obs[:, nail]
+
+    def inpaint(goal):
+        return list(range(nail.start, nail.stop)), goal[:, :1]
+
+    def contact_distance(states):
+        return smooth_norm(states[..., palm] - states[..., handle])
+
+    roles = {
+        "hand": ("hand_joints", "palm"),
+        "palm": ("palm",),
+        "contact": ("hammer_pos",),  # the handle: the hammer body origin is the grasp point
+        "object": ("hammer_pos", "hammer_euler", "hammer_qvel", "nail_insertion"),
+        "goal_quantity": ("nail_insertion",),
+        "fingers": ("fingers",),
+        "wrist": ("wrist",),
+        "nail": ("nail_head", "nail_touch"),
+    }
+    return ProblemParts((), roles, energy, condition, inpaint, contact_distance, cond_dim=1)
+
+
+def _hammer_pose(model, data, obs):
+    b = body_id(model, "Object")
+    return np.concatenate([data.xpos[b] - obs[36:39], data.xmat[b] - rotations.euler2mat(obs[39:42]).ravel()])
+
+
+FAMILY = EnvFamily(
+    name="hammer",
+    action_dim=HAMMER_DATA.action_dim,
+    problem=problem_parts,
+    guidance_scale=2000.0,  # the nail moves 0.08 m: a small physical range gets the largest scale
+    cond_dp="decision_diffuser",
+    adroit=HAMMER_DATA,
+    data_task="hammer_full",  # hammer data carries no goal: every episode is labelled with the full-drive depth
+    ghost=GhostMap(copies=((0, 0, 27),), fits=(Fit(tuple(range(27, 33)), tuple(range(36, 42)), _hammer_pose),),
+                   derived=(33, 34, 35, 42, 43, 44)),
+    paper_hz=5.86,
+)
+
 HAMMER_FULL = TaskSpec(
     id="hammer_full",
     description="drive the nail fully (D4RL rule: head within 0.01 of the goal on more than 25 of 200 steps)",
@@ -159,7 +211,7 @@ HAMMER_FULL = TaskSpec(
     goal_space=HammerGoalSpace(FULL_DRIVE_DEPTH),
     rule=CountSteps(NailAtGoal(), min_steps=25),
     layout=LAYOUT,
-    train_data="hammer",
+    family=FAMILY,
     dataset_id=DATASET_ID,
     paper="Table 2, Hammer Nail Full Drive",
 )
@@ -172,7 +224,7 @@ HAMMER_HALF = TaskSpec(
     goal_space=HammerGoalSpace(HALF_DRIVE_DEPTH),
     rule=half_drive_rule(),
     layout=LAYOUT,
-    train_data="hammer",
+    family=FAMILY,
     dataset_id=DATASET_ID,
     paper="Table 2, Hammer Nail Half Drive: 'drive a nail and stop halfway before retracting'; trained on "
           "full-drive data",

@@ -14,7 +14,10 @@ import numpy as np
 from gymnasium_robotics.utils import rotations
 
 from bench.tasks.base import GoalSpace, HalfSplit, StateLayout, TaskSpec
+from bench.tasks.family import EnvFamily, ProblemParts, field_slice
+from bench.tasks.ghost_layout import Fit, GhostMap, body_id, site_position
 from bench.tasks.rules import CountSteps, Predicate, episode_step_observations
+from data_collection.adroit_specs import PEN as PEN_DATA
 
 ENV_ID = "AdroitHandPen-v1"
 MAX_STEPS = 100  # D4RL and Minari cut pen episodes at 100 steps
@@ -110,6 +113,63 @@ class PenGoalSpace(GoalSpace):
         return goal
 
 
+PEN_LENGTH = 1.0  # adroit_pen.py divides top - bottom by pen_length = 1.0
+_EPS = 1e-8
+
+
+def problem_parts(f) -> ProblemParts:
+    """Energy cos(pen axis, target axis), condition target - pen axis, inpaint pen axis = target and
+    pen - target axis = 0; in hand from the start, so the contact distance is 0 (always the object phase)."""
+    import torch
+
+    axis, diff = field_slice(f, "pen_axis"), field_slice(f, "pen_minus_target_axis")
+
+    def energy(states, goal):
+        a = states[..., axis]
+        g = goal[:, None, :3]
+        cos = (a * g).sum(-1) / (a.norm(dim=-1) * g.norm(dim=-1) + _EPS)
+        return cos.mean(dim=1)
+
+    def condition(obs, goal):
+        return goal[:, :3] - obs[:, axis]
+
+    def inpaint(goal):
+        dims = list(range(axis.start, axis.stop)) + list(range(diff.start, diff.stop))
+        return dims, torch.cat([goal[:, :3], torch.zeros_like(goal[:, :3])], dim=1)
+
+    def contact_distance(states):
+        return torch.zeros(states.shape[:-1], dtype=states.dtype, device=states.device)
+
+    roles = {
+        "hand": ("hand_joints",),
+        "contact": ("pen_pos",),
+        "object": ("pen_pos", "pen_axis", "pen_qvel"),
+        "goal_quantity": ("pen_axis",),
+        "goal": ("target_axis",),
+        "fingers": ("fingers",),
+        "wrist": ("wrist",),
+    }
+    extra = (("wrist", 0, 2), ("fingers", 2, 24))
+    return ProblemParts(extra, roles, energy, condition, inpaint, contact_distance, cond_dim=3, in_hand=True)
+
+
+def _pen_pose(model, data, obs):
+    axis = (site_position(model, data, "object_top") - site_position(model, data, "object_bottom")) / PEN_LENGTH
+    return np.concatenate([data.xpos[body_id(model, "Object")] - obs[24:27], axis - obs[33:36]])
+
+
+FAMILY = EnvFamily(
+    name="pen",
+    action_dim=PEN_DATA.action_dim,
+    problem=problem_parts,
+    guidance_scale=500.0,  # in hand (guidance acts on the whole plan) on an O(1) cosine: the smallest scale
+    cond_dp="diffusion_policy",
+    adroit=PEN_DATA,
+    ghost=GhostMap(copies=((0, 0, 24),), fits=(Fit(tuple(range(24, 30)), (24, 25, 26, 33, 34, 35), _pen_pose),),
+                   derived=tuple(range(36, 45))),
+    paper_hz=5.88,
+)
+
 # "right" = target axis pointing to +x, the side the pen starts pointing to.
 PEN_SPLIT = HalfSplit(
     name="pen_target_axis_x",
@@ -126,7 +186,7 @@ _COMMON = dict(
     goal_space=PenGoalSpace(),
     rule=CountSteps(PenAligned(), min_steps=20),
     layout=LAYOUT,
-    train_data="pen",
+    family=FAMILY,
     dataset_id=DATASET_ID,
 )
 

@@ -13,7 +13,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from bench.tasks.base import GoalSpace, HalfSplit, StateLayout, TaskSpec
+from bench.tasks.family import EnvFamily, ProblemParts, field_slice, smooth_norm
+from bench.tasks.ghost_layout import Fit, GhostMap, body_id, site_position
 from bench.tasks.rules import CountSteps, Predicate, episode_state
+from data_collection.adroit_specs import RELOCATE as RELOCATE_DATA
 
 ENV_ID = "AdroitHandRelocate-v1"
 MAX_STEPS = 200
@@ -97,6 +100,58 @@ class RelocateGoalSpace(GoalSpace):
         return {"target_pos": np.asarray(state["target_pos"], dtype=np.float64)[0]}
 
 
+def problem_parts(f) -> ProblemParts:
+    """The target is in the observation (ball - target), so the goal vector is not needed at planning time:
+    energy -|ball - target|, condition -(ball - target), inpaint ball - target = 0; contact distance |palm - ball|."""
+    import torch
+
+    pb, bt = field_slice(f, "palm_minus_ball"), field_slice(f, "ball_minus_target")
+
+    def energy(states, goal):
+        return -states[..., bt].norm(dim=-1).mean(dim=1)
+
+    def condition(obs, goal):  # target - ball
+        return -obs[:, bt]
+
+    def inpaint(goal):
+        return list(range(bt.start, bt.stop)), torch.zeros(goal.shape[0], 3, dtype=goal.dtype, device=goal.device)
+
+    def contact_distance(states):
+        return smooth_norm(states[..., pb])
+
+    roles = {
+        "hand": ("hand_joints",),
+        # absolute palm and ball positions are not observed: "palm" is empty and the contact point is the
+        # palm - ball vector itself (its norm is the hand-to-contact distance, extras["contact_distance"])
+        "palm": (),
+        "contact": ("palm_minus_ball",),
+        "contact_offset": ("palm_minus_ball",),
+        "object": ("ball_minus_target",),
+        "goal_quantity": ("ball_minus_target",),
+        "fingers": ("fingers",),
+        "wrist": ("wrist",),
+    }
+    return ProblemParts((), roles, energy, condition, inpaint, contact_distance, cond_dim=3)
+
+
+def _relocate_ball(model, data, obs):
+    palm, ball = site_position(model, data, "S_grasp"), data.xpos[body_id(model, "Object")]
+    target = site_position(model, data, "target")
+    return np.concatenate([palm - ball - obs[30:33], ball - target - obs[36:39]])
+
+
+FAMILY = EnvFamily(
+    name="relocate",
+    action_dim=RELOCATE_DATA.action_dim,
+    problem=problem_parts,
+    guidance_scale=2000.0,  # the ball moves ~0.3 m: a small physical range gets the largest scale
+    cond_dp="decision_diffuser",
+    adroit=RELOCATE_DATA,
+    ghost=GhostMap(copies=((0, 0, 30),), fits=(Fit((30, 31, 32), (30, 31, 32, 36, 37, 38), _relocate_ball),),
+                   derived=(33, 34, 35)),
+    paper_hz=5.78,
+)
+
 RELOCATE_SPLIT = HalfSplit(
     name="relocate_target_x",
     quantity="target x, world frame (robot's right is +x)",
@@ -112,7 +167,7 @@ _COMMON = dict(
     goal_space=RelocateGoalSpace(),
     rule=CountSteps(BallAtTarget(), min_steps=25),
     layout=LAYOUT,
-    train_data="relocate",
+    family=FAMILY,
     dataset_id=DATASET_ID,
 )
 

@@ -2,7 +2,7 @@
 
 Try i is seeded `seed + i` (env reset seed and, for the random / stochastic policy, the action rng), so what a try
 holds depends neither on chunking nor on interruptions. Only tries that succeed under the task's rule
-(`bench.tasks.block.BLOCK_FULL.rule`: the env's is_success at the final step) are kept, in try order, until
+(`spec.rotated_at_final_step`, the block tasks' rule: the env's is_success at the final step) are kept, in try order, until
 `episodes` are kept (unless keep_all). Tries run in resumable chunks of `chunk_size` under
 `<out>/.partial/<dataset-id>/` (the pattern of data_collection.rollout), written atomically.
 """
@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.tasks.block import BLOCK_FULL, DATASET_ID, ENV_ID, MAX_STEPS
 from data_collection import minari_io
 from data_collection.block import env as benv
+from data_collection.block.spec import DATASET_ID, ENV_ID, MAX_STEPS, SUCCESS_RULE, rotated_at_final_step
 from data_collection.minari_io import DatasetError
 from data_collection.rollout import chunk_name, prepare_partial_dir, remove_partial_dir
 from methods.provenance import REPO
@@ -117,8 +117,7 @@ def rollout_episode(env, policy, seed: int, goal_hook=None) -> dict:
 
 def episode_success(ep: dict) -> bool:
     """The task's verdict on a recorded episode (post-step observations, goal from desired_goal[0])."""
-    obs = {k: ep[f"obs/{k}"][1:] for k in OBS_KEYS}
-    return bool(BLOCK_FULL.rule.evaluate(obs, {"quat": ep["obs/desired_goal"][0, 3:7]}))
+    return rotated_at_final_step(ep["obs/achieved_goal"][1:], ep["obs/desired_goal"][0, 3:7])
 
 
 def keep_successful(verdicts, needed: int | None) -> list[int]:
@@ -238,7 +237,7 @@ def collect(episodes: int = 5000, out=None, policy=None, seed: int = 0, determin
                                                          ("config", "steps", "eval", "wall_s", "hyperparameters")},
             "deterministic": deterministic, "seed": seed,
             "episode_seeding": "try i: env.reset(seed=seed+i), action rng default_rng(seed+i)",
-            "success_rule": BLOCK_FULL.rule.describe(), "keep_all": keep_all,
+            "success_rule": SUCCESS_RULE, "keep_all": keep_all,
             "tries": int(tries), "kept": int(episodes), "n_successful_tries": int(verdicts.sum()),
             "success_rate": float(verdicts.mean()),
             "rule_vs_info_flag_mismatches": int((verdicts != flags).sum()),

@@ -5,7 +5,7 @@ import warnings
 
 import numpy as np
 
-from bench.tasks.block import ENV_ID, MAX_STEPS
+from data_collection.block.spec import ENV_ID, MAX_STEPS
 from methods.provenance import package_versions
 
 # Per-step state recorded in datasets: what FACTS.md says reproduces a Shadow Hand trajectory (to ~1e-13).

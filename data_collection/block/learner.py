@@ -49,7 +49,7 @@ from data_collection.block.config import BlockTrainConfig, get_config
 from data_collection.block.runs import (TrainError, _atomic_text, _rng_state, _set_rng_state, base_vec_env,
                                         latest_checkpoint, load_checkpoint, make_vec_env,
                                         quiet_logger)
-from bench.tasks.block import MAX_STEPS
+from data_collection.block.spec import MAX_STEPS
 
 FORMAT = "dexbench-block-learner-v1"
 WEIGHTS, META = "learner.safetensors", "learner.json"

@@ -15,7 +15,7 @@ import numpy as np
 
 from data_collection.block import env as benv
 from data_collection.block.config import BlockTrainConfig
-from bench.tasks.block import BLOCK_FULL, MAX_STEPS
+from data_collection.block.spec import MAX_STEPS, rotated_at_final_step
 
 
 class TrainError(RuntimeError):
@@ -58,7 +58,6 @@ def evaluate(predict, n_episodes: int, env=None, seed0: int = 0) -> dict:
     """Deterministic success on episodes seeded seed0 .. seed0+n-1 (the task's rule: is_success at the final step)."""
     own = env is None
     env = env or benv.make_env()
-    rule = BLOCK_FULL.rule
     wins, flag_mismatch = [], 0
     try:
         for i in range(n_episodes):
@@ -67,7 +66,7 @@ def evaluate(predict, n_episodes: int, env=None, seed0: int = 0) -> dict:
                 obs, _, terminated, truncated, info = env.step(predict(obs))
                 if terminated or truncated:
                     break
-            ok = rule.evaluate({k: v[None] for k, v in obs.items()}, {"quat": obs["desired_goal"][3:7]})
+            ok = rotated_at_final_step(obs["achieved_goal"], obs["desired_goal"][3:7])
             flag_mismatch += int(ok != bool(info["is_success"]))
             wins.append(bool(ok))
     finally:

@@ -36,7 +36,7 @@ from data_collection.block.expert import export_actor
 from data_collection.block.runs import (  # noqa: F401 (re-exported: the run folder's API)
     TrainError, _atomic_text, _jsonl, _rng_state, _set_rng_state, base_vec_env, default_run_dir, evaluate,
     latest_checkpoint, load_checkpoint, make_vec_env, save_checkpoint)
-from bench.tasks.block import ENV_ID, MAX_STEPS
+from data_collection.block.spec import ENV_ID, MAX_STEPS
 
 
 def _identity(cfg: BlockTrainConfig, seed: int, eval_episodes: int) -> dict:

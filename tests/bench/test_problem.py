@@ -5,16 +5,27 @@ import numpy as np
 import pytest
 import torch
 
-from bench.evaluation import TASK_HORIZONS, episode_seed, horizons_for
+from bench.evaluation import episode_seed, horizons_for
 from bench.presets import PRESETS, UnknownPresetError, get_preset
-from bench.problem import GUIDANCE_SCALES, env_family, planning_problem
-from bench.tasks import TASK_IDS, get_task
+from bench.problem import env_family, planning_problem
+from bench.tasks import TASK_IDS, get_task, list_families
 
 ALL_TASKS = (*TASK_IDS, "door_open@45")
 
 
 def _goals(task, n=3):
     return torch.tensor(np.stack([task.goal_vector(task.sample_goal_for_seed(s)) for s in range(n)]))
+
+
+@pytest.mark.parametrize(("task_id", "resolved"), [
+    ("door_open30", "decision_diffuser"), ("door_open@45", "decision_diffuser"), ("hammer_full", "decision_diffuser"),
+    ("relocate_half", "decision_diffuser"), ("pen_full", "diffusion_policy"), ("block_half", "diffusion_policy")])
+def test_cond_dp_is_the_familys_choice(task_id, resolved):
+    """The paper's "Conditional DP" column: Decision Diffuser on door / hammer / relocate, Diffusion Policy on pen /
+    block, chosen by the task's family and passed to the registry on the problem."""
+    from methods.registry import get_method
+
+    assert get_method("cond_dp").resolve(planning_problem(task_id)).id == resolved
 
 
 @pytest.mark.parametrize("task_id", ALL_TASKS)
@@ -32,7 +43,8 @@ def test_problem_builds_from_the_task_layout(task_id):
     if not p.in_hand:
         assert "palm" in p.roles
     assert p.guidance_scale in (500.0, 1000.0, 2000.0)
-    assert p.guidance_scale == GUIDANCE_SCALES[env_family(task)]
+    assert p.guidance_scale == task.family.guidance_scale
+    assert p.action_dim == task.family.action_dim and p.extras["cond_dp"] == task.family.cond_dp
     assert p.max_episode_steps == task.max_episode_steps
     assert planning_problem(task, max_episode_steps=24).max_episode_steps == 24
     assert planning_problem(task_id).obs_dim == p.obs_dim  # ids work too
@@ -145,9 +157,9 @@ def test_presets_and_horizons():
     with pytest.raises(UnknownPresetError, match="valid presets: smoke, quick, cpu, paper, lean"):
         get_preset("huge")
 
-    assert horizons_for(get_task("door_open30")) == TASK_HORIZONS["door"]
+    assert horizons_for(get_task("door_open30")) == get_task("door_open30").family.horizons
     # every task plans at the training horizon and executes 8 (docs/protocol.md section 4: the measured choice)
-    assert all((h.plan_horizon, h.replan_every) == (32, 8) for h in TASK_HORIZONS.values())
+    assert all((f.horizons.plan_horizon, f.horizons.replan_every) == (32, 8) for f in list_families())
     assert horizons_for(get_task("pen_full")).plan_horizon == 32
     assert horizons_for(get_task("pen_full"), train_horizon=8).plan_horizon == 8  # capped at training horizon
     h = horizons_for(get_task("hammer_full"), plan_horizon=16, replan_every=32)

@@ -259,3 +259,23 @@ def test_learning_curve_figure(tmp_path):
 
     assert matplotlib.image.imread(out).shape[0] > 100
     assert main(["curve", str(tmp_path / "nope"), "--out", str(tmp_path / "x.png")]) == 2
+
+
+def test_the_collectors_spec_is_the_tasks():
+    """data_collection imports no bench: the collector's own copy of the block facts must say what the task does
+    (the rule's text is part of a collected set's recipe, so of every block model key)."""
+    from bench.tasks import block as task_block
+    from data_collection.block import spec
+
+    assert (spec.ENV_ID, spec.MAX_STEPS, spec.DATASET_ID) == (BLOCK_FULL.env_id, BLOCK_FULL.max_episode_steps,
+                                                             BLOCK_FULL.dataset_id)
+    assert spec.SUCCESS_RULE == BLOCK_FULL.rule.describe() == "BlockRotated(rot_tol=0.1) at the final step"
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        goal = task_block.yaw_quat(rng.uniform(-np.pi, np.pi))
+        yaws = rng.uniform(-np.pi, np.pi, size=3)
+        yaws[-1] = task_block.quat_yaw(goal) + rng.uniform(-0.15, 0.15)  # near the 0.1 rad threshold
+        achieved = np.zeros((3, 7))
+        achieved[:, 3:7] = [task_block.yaw_quat(y) for y in yaws]
+        obs = {"achieved_goal": achieved}
+        assert spec.rotated_at_final_step(achieved, goal) == BLOCK_FULL.rule.evaluate(obs, {"quat": goal})

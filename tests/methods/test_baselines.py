@@ -160,23 +160,17 @@ def test_registry_lazy_import_failure_is_local():
         METHODS.pop(entry.id)
 
 
-def test_cond_dp_picks_dd_for_door_and_dp_for_pen():
-    for task, cls, resolved in [("door_open30", DecisionDiffuser, "decision_diffuser"),
-                                ("door_open@45", DecisionDiffuser, "decision_diffuser"),
-                                ("hammer_full", DecisionDiffuser, "decision_diffuser"),
-                                ("relocate_half", DecisionDiffuser, "decision_diffuser"),
-                                ("pen_full", DiffusionPolicy, "diffusion_policy"),
-                                ("block_half", DiffusionPolicy, "diffusion_policy")]:
-        p = build_planner("cond_dp", make_problem(task), **(TINY_DP if cls is DiffusionPolicy else TINY))
-        assert isinstance(p, cls), task
-        assert p.method_id == "cond_dp" and p.resolved_method_id == resolved
-    # extras["env"] wins over the task id (short name or gym id)
-    assert problem_env(make_problem("custom_task", env="pen")) == "pen"
-    assert problem_env(make_problem("door_open30", env="AdroitHandPen-v1")) == "pen"
-    p = build_planner("cond_dp", make_problem("custom_task", env="AdroitHandPen-v1"), **TINY_DP)
-    assert isinstance(p, DiffusionPolicy)
+def test_cond_dp_follows_the_problems_choice():
+    # the choice per env family is the bench's (EnvFamily.cond_dp; tests/bench/test_problem.py checks each task)
+    for choice, cls, tiny in [("decision_diffuser", DecisionDiffuser, TINY),
+                              ("diffusion_policy", DiffusionPolicy, TINY_DP)]:
+        p = build_planner("cond_dp", make_problem("custom_task", cond_dp=choice), **tiny)
+        assert isinstance(p, cls)
+        assert p.method_id == "cond_dp" and p.resolved_method_id == choice
+    assert problem_env(make_problem("custom_task", env="pen")) == "pen"  # extras["env"] wins over the task id
+    assert problem_env(make_problem("door_open30")) == "door"
     with pytest.raises(ValueError, match="cond_dp"):
-        build_planner("cond_dp", make_problem("maze_full"))
+        build_planner("cond_dp", make_problem("door_open30"))
 
 
 # ----------------------------------------------------------------------------------------------------------------
