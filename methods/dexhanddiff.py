@@ -76,6 +76,7 @@ from methods.backbone import make_loss_weights
 from methods.base import EpisodeBatch, Plan, PlanningProblem
 from methods.common import (
     NamedWindows,
+    StateDiffusionPlanner,
     actions_from_states,
     batch_inputs,
     episode_rows,
@@ -88,11 +89,11 @@ from methods.common import (
     plan_info,
     resolve_horizon,
 )
-from methods.dynamics import DynamicsModel, InverseDynamics, dynamics_consistent_actions
+from methods.dynamics import DynamicsModel, dynamics_consistent_actions
 from methods.guidance import ComposedGuide, TrajectoryView, UserGuide, goal_spec, interaction_spec, load_guide_file
 from methods.planner import DiffusionInputs, DiffusionPlanner, DiffusionPlannerConfig
 
-__all__ = ["DexHandDiff", "DexHandDiffConfig", "GUIDES", "VARIANTS"]
+__all__ = ["DexHandDiff", "DexHandDiffConfig", "DexHandDiffParts", "GUIDES", "StateDexHandDiff", "VARIANTS"]
 
 GUIDES = ("interaction", "goal", "naive", "none", "inpaint")
 
@@ -187,26 +188,33 @@ class DexHandDiffConfig(DiffusionPlannerConfig):
             raise ValueError(f"guide_target must be one of {', '.join(GUIDE_TARGETS)}, got {self.guide_target!r}")
 
 
-class DexHandDiff(DiffusionPlanner):
-    method_id = "dexhanddiff"
+class DexHandDiffParts:
+    """What every DexHandDiff variant has beside its diffusion backbone: the dynamics model (trained in the loss,
+    the guide's dynamics energy), the composed guide or a user guidance file, the loss and the guided sampling.
+    ``DexHandDiff`` (joint S&A) and ``StateDexHandDiff`` (states only, ``StateDiffusionPlanner``'s backbone) add it
+    to their backbone."""
+
+    method_id = "dexhanddiff"  # both variants: one family of checkpoint keys
     accepts_guide_file = True
     Config = DexHandDiffConfig
     predicts_states = True
 
-    def __init__(self, config: DexHandDiffConfig, problem: PlanningProblem):
-        super().__init__(config, problem)
+    def _init_dims(self, problem: PlanningProblem) -> None:
         s_dim, a_dim = problem.obs_dim, problem.action_dim
         self.state_dim, self.action_dim = s_dim, a_dim
-        self.transition_dim = a_dim + s_dim if config.joint else s_dim
-        self.state_slice = slice(a_dim, a_dim + s_dim) if config.joint else slice(0, s_dim)
-        self.state_normalizer = Normalizer(s_dim, config.normalizer)
-        self.action_normalizer = Normalizer(a_dim, config.normalizer)
-        self.diffusion = self.build_diffusion(
-            self.transition_dim,
-            make_loss_weights(config.horizon, self.transition_dim, action_dim=a_dim if config.joint else 0,
-                              action_weight=config.action_weight, discount=config.loss_discount))
-        self.dynamics = DynamicsModel(s_dim, a_dim, config.dynamics_hidden)
-        self.inv_dyn = None if config.joint else InverseDynamics(s_dim, a_dim, config.inv_dyn_hidden)
+        self.transition_dim = a_dim + s_dim if self.config.joint else s_dim
+        self.state_slice = slice(a_dim, a_dim + s_dim) if self.config.joint else slice(0, s_dim)
+
+    def build_diffusion(self, transition_dim: int, loss_weights: torch.Tensor, **kwargs):
+        """The backbone's diffusion model, then the dynamics model right after it: its initial weights draw from
+        the seeded RNG there and its parameters follow the diffusion's (the order the saved optimiser states
+        index)."""
+        self.diffusion = super().build_diffusion(transition_dim, loss_weights, **kwargs)
+        self.dynamics = DynamicsModel(self.state_dim, self.action_dim, self.config.dynamics_hidden)
+        return self.diffusion
+
+    def _init_guidance(self, problem: PlanningProblem) -> None:
+        config = self.config
         self._last_pred_x0: torch.Tensor | None = None
         if config.consistency_loss_weight and config.joint:
             self.diffusion.extra_losses.append(self._capture_pred_x0)
@@ -267,20 +275,6 @@ class DexHandDiff(DiffusionPlanner):
         return self.dynamics(s, a)
 
     # ---- training ---------------------------------------------------------------------------------------------
-    def fit_normalizers(self, data: EpisodeBatch) -> None:
-        mode = self.config.normalizer
-        self.state_normalizer.load_state_dict(fit_normalizer(data.observations, mode).state_dict())
-        self.action_normalizer.load_state_dict(fit_normalizer(data.actions, mode).state_dict())
-
-    def training_data(self, data: EpisodeBatch, device="cpu") -> NamedWindows:
-        rows = episode_rows(data)
-        cols = {
-            "s": [self.state_normalizer.normalize(torch.as_tensor(s, dtype=torch.float32)) for s in rows["s"]],
-            "a": [self.action_normalizer.normalize(torch.as_tensor(a, dtype=torch.float32)) for a in rows["a"]],
-            "valid": rows["valid"],
-        }
-        return NamedWindows(cols, self.config.horizon, device=device)
-
     def _x(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         return torch.cat([a, s], dim=-1) if self.config.joint else s
 
@@ -297,15 +291,6 @@ class DexHandDiff(DiffusionPlanner):
             return torch.func.functional_call(self.dynamics, params, (s, a))
         finally:
             self.dynamics.train(was)
-
-    def diffusion_inputs(self, batch) -> DiffusionInputs:
-        s, a = batch["s"], batch["a"]
-        inpaint = {0: (self.state_slice, s[:, 0])}
-        if self.goal_dims:  # "-disc.": the model learns p(tau | s_0, goal dims of the last state)
-            inpaint[-1] = ([self.state_slice.start + d for d in self.goal_dims], s[:, -1, self.goal_dims])
-        states = tuple(range(self.state_slice.start, self.state_slice.stop))
-        actions = tuple(range(self.action_dim)) if self.config.joint else ()
-        return DiffusionInputs(self._x(s, a), None, inpaint, states, actions)
 
     def loss(self, batch):
         c = self.config
@@ -351,31 +336,41 @@ class DexHandDiff(DiffusionPlanner):
             states_n=s_n, actions_n=a_n, goal=goal, dynamics=self._dyn_fn, actions_inferred=inferred,
         )
 
-    def _guide_fn(self, goal: torch.Tensor, user: UserGuide | None) -> Callable:
+    def _user_reward(self, goal: torch.Tensor, user: UserGuide) -> Callable:
+        """``Guidance.fn`` of a user guidance file: its reward of the normalised plan (no pure form)."""
         gd, gv = self.problem.goal_inpaint(goal)
         gv_n = normalize_inpaint_values(self.state_normalizer, list(gd), gv.to(goal))
 
         def fn(x: torch.Tensor, ctx: GuideContext) -> torch.Tensor:
             view = self._view(x, goal)
-            if user is not None:
-                return user.call(view.states_n, view.actions_n, self._dyn_fn, goal=goal, goal_normed_dims=list(gd),
-                                 goal_normed=gv_n, step=ctx.step, num_steps=ctx.num_steps)
-            self.composed.measuring = ctx.step == ctx.num_steps - 1
-            return self.composed(view)
+            return user.call(view.states_n, view.actions_n, self._dyn_fn, goal=goal, goal_normed_dims=list(gd),
+                             goal_normed=gv_n, step=ctx.step, num_steps=ctx.num_steps)
 
         return fn
 
-    def _pure_guide(self, goal: torch.Tensor) -> Callable:
-        """``Guidance.pure`` of the composed guide: once this episode's scaling factors are all measured, the guide
-        is a pure function of the plan, the goal and those factors (until then None: ``_guide_fn`` runs, measuring)."""
+    def _composed_reward(self, goal: torch.Tensor) -> tuple[Callable, Callable]:
+        """``Guidance.fn`` and ``Guidance.pure`` of the composed guide, both from one statement of its reward
+        (``reward``: the composed terms of the plan's view under given scaling factors). ``fn`` measures this
+        episode's factors (``factors=None``) while some are unset; once all are, ``pure`` gives the same reward as a
+        pure function of the plan, the goal and those factors (None until then)."""
         composed = self.composed
         modules = (self.dynamics, self.inv_dyn, self.state_normalizer, self.action_normalizer)
         term_names = tuple(t.name for t in composed.spec.terms)
         settings = (id(composed), repr(composed.spec))  # read once per plan: a plan changes no guide setting
 
-        def keep(aux: tuple) -> None:  # what `composed(view)` keeps for the plan's info
+        def reward(x: torch.Tensor, goal: torch.Tensor, factors: dict | None) -> tuple[torch.Tensor, ...]:
+            total, terms, m = composed.evaluate(self._view(x, goal), factors)
+            return (total, *terms.values(), m)
+
+        def keep(aux: tuple) -> None:  # the per-term rewards and the phase mask, for the plan's info
             composed.last_terms = dict(zip(term_names, aux[:-1]))
             composed.last_mask = aux[-1]
+
+        def fn(x: torch.Tensor, ctx: GuideContext) -> torch.Tensor:
+            composed.measuring = ctx.step == ctx.num_steps - 1
+            out = reward(x, goal, None)
+            keep(tuple(o.detach() for o in out[1:]))
+            return out[0]
 
         def pure(x: torch.Tensor, ctx: GuideContext) -> PureReward | None:
             fixed = composed.fixed_factors(x.shape[0])
@@ -384,13 +379,12 @@ class DexHandDiff(DiffusionPlanner):
             names = tuple(fixed)
 
             def evaluate(x, goal, *factors):
-                total, terms, m = composed.evaluate(self._view(x, goal), dict(zip(names, factors)))
-                return (total, *terms.values(), m)
+                return reward(x, goal, dict(zip(names, factors)))
 
             return PureReward(evaluate, (goal, *fixed.values()), key=(*settings, names),
                               modules=modules, on_aux=keep)
 
-        return pure
+        return fn, pure
 
     def make_guidance(self, goal: torch.Tensor, user: UserGuide | None = None) -> Guidance | None:
         """The backbone ``Guidance`` for a batch of goals (None when this configuration does not guide), for one
@@ -399,8 +393,9 @@ class DexHandDiff(DiffusionPlanner):
             return None
         c = self.config
         alpha = float(self.problem.guidance_scale if c.guidance_scale is None else c.guidance_scale)
+        fn, pure = (self._user_reward(goal, user), None) if user is not None else self._composed_reward(goal)
         return Guidance(
-            fn=self._guide_fn(goal, user), pure=self._pure_guide(goal) if user is None else None, scale=alpha,
+            fn=fn, pure=pure, scale=alpha,
             target=c.guide_target,
             n_steps=c.n_guide_steps,
             scale_by_variance=c.scale_by_variance,
@@ -487,3 +482,73 @@ class DexHandDiff(DiffusionPlanner):
         if out_device is not None:
             actions, states = actions.to(out_device), states.to(out_device)
         return Plan(actions=actions, states=states, info=info)
+
+
+class DexHandDiff(DexHandDiffParts, DiffusionPlanner):
+    """DexHandDiff on the joint transition ``[a_t, s_t]`` (``joint=True``). Built with ``joint=False`` (the
+    state-only ablations) it is a ``StateDexHandDiff``: one registered class for every variant."""
+
+    def __new__(cls, config: DexHandDiffConfig | None = None, *args, **kwargs):
+        if cls is DexHandDiff and config is not None and not config.joint:
+            return StateDexHandDiff(config, *args, **kwargs)  # (not a DexHandDiff: __init__ is not run again)
+        return super().__new__(cls)
+
+    def __init__(self, config: DexHandDiffConfig, problem: PlanningProblem):
+        if not config.joint:
+            raise ValueError(f"{type(self).__name__} is the joint S&A model; joint=False is StateDexHandDiff")
+        super().__init__(config, problem)
+        self._init_dims(problem)
+        a_dim = problem.action_dim
+        self.state_normalizer = Normalizer(self.state_dim, config.normalizer)
+        self.action_normalizer = Normalizer(a_dim, config.normalizer)
+        self.diffusion = self.build_diffusion(  # (and the dynamics model)
+            self.transition_dim,
+            make_loss_weights(config.horizon, self.transition_dim, action_dim=a_dim, action_weight=config.action_weight,
+                              discount=config.loss_discount))
+        self.inv_dyn = None
+        self._init_guidance(problem)
+
+    def fit_normalizers(self, data: EpisodeBatch) -> None:
+        mode = self.config.normalizer
+        self.state_normalizer.load_state_dict(fit_normalizer(data.observations, mode).state_dict())
+        self.action_normalizer.load_state_dict(fit_normalizer(data.actions, mode).state_dict())
+
+    def training_data(self, data: EpisodeBatch, device="cpu") -> NamedWindows:
+        rows = episode_rows(data)
+        cols = {
+            "s": [self.state_normalizer.normalize(torch.as_tensor(s, dtype=torch.float32)) for s in rows["s"]],
+            "a": [self.action_normalizer.normalize(torch.as_tensor(a, dtype=torch.float32)) for a in rows["a"]],
+            "valid": rows["valid"],
+        }
+        return NamedWindows(cols, self.config.horizon, device=device)
+
+    def diffusion_inputs(self, batch) -> DiffusionInputs:
+        s, a = batch["s"], batch["a"]
+        inpaint = {0: (self.state_slice, s[:, 0])}
+        if self.goal_dims:  # "-disc.": the model learns p(tau | s_0, goal dims of the last state)
+            inpaint[-1] = ([self.state_slice.start + d for d in self.goal_dims], s[:, -1, self.goal_dims])
+        states = tuple(range(self.state_slice.start, self.state_slice.stop))
+        actions = tuple(range(self.action_dim)) if self.config.joint else ()
+        return DiffusionInputs(self._x(s, a), None, inpaint, states, actions)
+
+
+class StateDexHandDiff(DexHandDiffParts, StateDiffusionPlanner):
+    """DexHandDiff on states alone (``joint=False``: the No-guide and Dyn-guide ablations): ``StateDiffusionPlanner``'s
+    backbone (state diffusion with the current state inpainted, Decision Diffuser's inverse dynamics, its
+    normalisers and training windows) with the dynamics model, the guides and the loss of every DexHandDiff."""
+
+    def __init__(self, config: DexHandDiffConfig, problem: PlanningProblem):
+        if config.joint:
+            raise ValueError("StateDexHandDiff is the state-only DexHandDiff (joint=False); joint=True is DexHandDiff")
+        super().__init__(config, problem)
+        self._init_guidance(problem)
+
+    def build_diffusion(self, transition_dim: int, loss_weights: torch.Tensor, **kwargs):
+        self._init_dims(self.problem)
+        return super().build_diffusion(transition_dim, loss_weights, **kwargs)
+
+    def train_inpaint(self, batch) -> dict:
+        inpaint = super().train_inpaint(batch)
+        if self.goal_dims:  # guide="inpaint": the model learns p(tau | s_0, goal dims of the last state)
+            inpaint[-1] = (list(self.goal_dims), batch["s"][:, -1, self.goal_dims])
+        return inpaint

@@ -58,10 +58,10 @@ def main(specs):
     base_cfg, a_dim = pl.config, pl.action_dim
     hinge_entry = a_dim + OBS_HINGE
     grads: list[dict] = []
-    build = pl._guide_fn
+    build = pl._composed_reward
 
-    def recording(goal, user):  # per-term gradients of each guidance call, as the composed guide weighs them
-        fn = build(goal, user)
+    def recording(goal):  # per-term gradients of each guidance call, as the composed guide weighs them
+        fn, pure = build(goal)
 
         def wrapped(x, ctx):
             view = pl._view(x, goal)
@@ -78,9 +78,9 @@ def main(specs):
             grads.append(terms)
             return fn(x, ctx)
 
-        return wrapped
+        return wrapped, pure
 
-    pl._guide_fn = recording
+    pl._composed_reward = recording
 
     def plan(sets, goal_deg):
         over = parse_overrides(sets, "dexhanddiff", "door_open@40")

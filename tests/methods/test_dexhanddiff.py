@@ -178,3 +178,51 @@ def test_user_guide_file_drives_planning(trained, tmp_path):
     assert err(plan) < err(base) - 0.02
     q2 = _clone(planner, p, guide_file=str(f))  # the config field does the same
     assert q2.plan(near, goal, generator=torch.Generator().manual_seed(0)).info["guide"].startswith("file:")
+
+
+def test_state_only_variants_are_state_diffusion_planners():
+    """joint=False builds a StateDexHandDiff: StateDiffusionPlanner's backbone (normalisers, training windows, state
+    diffusion, inverse dynamics) plus the dynamics model, in the parameter order the saved optimiser states index,
+    and the same checkpoint family as the joint model."""
+    from methods.common import StateDiffusionPlanner
+    from methods.dexhanddiff import StateDexHandDiff
+
+    p = toy.problem()
+    state = DexHandDiff(DexHandDiffConfig(**TINY, joint=False, guide="goal"), p)
+    assert type(state) is StateDexHandDiff and isinstance(state, StateDiffusionPlanner)
+    assert list(state._modules) == ["state_normalizer", "action_normalizer", "diffusion", "dynamics", "inv_dyn"]
+    assert type(state).training_data is StateDiffusionPlanner.training_data
+    assert type(state).method_id == "dexhanddiff" and type(state).Config is DexHandDiffConfig
+    joint = DexHandDiff(DexHandDiffConfig(**TINY), p)
+    assert type(joint) is DexHandDiff and list(joint._modules) == ["state_normalizer", "action_normalizer",
+                                                                   "diffusion", "dynamics"]
+    with pytest.raises(ValueError, match="joint=False"):
+        StateDexHandDiff(DexHandDiffConfig(**TINY), p)
+
+
+@pytest.mark.parametrize("joint", [True, False])
+def test_the_composed_reward_is_stated_once(joint):
+    """Guidance.fn (measuring) and Guidance.pure (once the factors are set) are one reward: same value and
+    gradient, bit for bit."""
+    from methods.backbone import GuideContext
+
+    p = toy.problem()
+    torch.manual_seed(0)
+    planner = DexHandDiff(DexHandDiffConfig(**TINY, joint=joint, guide="goal"), p).eval()
+    goal = torch.randn(3, p.goal_dim, generator=torch.Generator().manual_seed(1))
+    x = torch.randn(3, 8, planner.transition_dim, generator=torch.Generator().manual_seed(2))
+    guidance = planner.make_guidance(goal)
+    ctx = GuideContext(step=0, num_steps=5, timestep=4, x_t=x, x0=x, target="x0")
+    assert guidance.pure(x, ctx) is None  # the factors are measured by the first evaluation
+
+    def value_and_grad(reward):
+        xg = x.clone().requires_grad_()
+        r = reward(xg)
+        return r.detach(), torch.autograd.grad(r.sum(), xg)[0]
+
+    first = value_and_grad(lambda xg: guidance.fn(xg, ctx))
+    pure = guidance.pure(x, ctx)
+    assert pure is not None
+    for a, b in zip(value_and_grad(lambda xg: guidance.fn(xg, ctx)), value_and_grad(pure)):
+        assert torch.equal(a, b)
+    assert torch.equal(first[0], value_and_grad(pure)[0])
