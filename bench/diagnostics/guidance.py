@@ -204,7 +204,8 @@ class OracleInpaint:
     demonstrator and a scripted hold, which triggers can stop the door at all. Modes: ``hinge`` pins the hinge of
     every planned step after the first at the goal; ``encodings`` also the other door-angle encodings at their
     observed values; ``freeze`` the whole state at the observation; ``actions`` every planned action at the last
-    executed one (the scripted hold itself, through the planner: the instrument's positive control)."""
+    executed one (the scripted hold itself, through the planner: the instrument's positive control); ``none`` pins
+    nothing and only records when the trigger fires (the same evaluation's baseline)."""
 
     def __init__(self, planner, mode: str, margin_deg: float = 2.0, lead_steps: float = 0.0, replan_every: int = 8):
         self.pl, self.mode = planner, mode
@@ -246,7 +247,9 @@ class OracleInpaint:
         mask = base.mask.expand(shape).clone()
         values = base.values.expand(shape).clone()
         fired = self._fire()
-        if fired.any() and self.mode == "actions":
+        if self.mode == "none":
+            pass
+        elif fired.any() and self.mode == "actions":
             if self._last_action is not None:
                 an = pl.action_normalizer.normalize(self._last_action)
                 for b in torch.nonzero(fired).flatten().tolist():
@@ -430,7 +433,7 @@ def main(argv=None) -> int:
     p.add_argument("--out-dir", default="results/cpu/guidance_law", help="sweep: one record per setting and goal")
     p.add_argument("--preset", default="cpu")
     p.add_argument("--data-source", default="dapg")
-    p.add_argument("--mode", default="hinge", choices=["hinge", "encodings", "freeze", "actions"])
+    p.add_argument("--mode", default="hinge", choices=["hinge", "encodings", "freeze", "actions", "none"])
     p.add_argument("--margin", type=float, default=2.0, help="oracle: trigger at goal - MARGIN degrees")
     p.add_argument("--lead", type=float, default=0.0, help="oracle: the trigger looks LEAD steps ahead at the "
                                                             "hinge's rate (bench.diagnostics.oracle_control)")

@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# DexHandDiff's goal adaptation at one checkpoint of the lean curve, on held-out goals 40 and 60, tune seeds:
+#  - the door oracle with the trigger its positive control validated (hinge + 20 x rate >= goal - 5, replanning
+#    every step; results/lean/README.md section 6): modes none (baseline), actions (the instrument's check),
+#    hinge and freeze;
+#  - the sampling laws at the protocol's replanning: the default law, unguided, Eq. 5 at alpha 0.1 and 1;
+#  - the Jacobian probe (no simulator).
+# The coupling against the linear-Gaussian reference is in the gates record of the same step.
+#   scripts/lean_adaptation.sh STEP        (OUT=DIR; a record already there is kept)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+S=${1:?usage: scripts/lean_adaptation.sh STEP}
+PY=${PY:-.venv/bin/python}
+OUT=${OUT:-results/lean/adaptation/step_$S}
+mkdir -p "$OUT"
+COMMON=(--preset lean --train-steps "$S" --data-source dapg --goals 40 60 --tries 1 --seeds 10)
+for MODE in none actions hinge freeze; do
+  [ -f "$OUT/oracle_$MODE.json" ] && continue
+  $PY -m bench.diagnostics.guidance oracle --mode "$MODE" --margin 5 --lead 20 --replan-every 1 "${COMMON[@]}" \
+    --out "$OUT/oracle_$MODE.json"
+done
+EQ5='guide_target="mean";scale_by_variance=true;guide_max_step=null'
+$PY -m bench.diagnostics.guidance sweep "default=" 'none=guide="none"' "eq5_a0.1=$EQ5;guidance_scale=0.1" \
+  "eq5_a1=$EQ5;guidance_scale=1" "${COMMON[@]}" --out-dir "$OUT/sweep"
+[ -f "$OUT/jacobian.json" ] || $PY -m bench.diagnostics.guidance jacobian --preset lean --train-steps "$S" \
+  --data-source dapg --out "$OUT/jacobian.json"
