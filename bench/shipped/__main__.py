@@ -17,10 +17,15 @@ def main(argv=None) -> int:
     p.add_argument("--data-source", default="auto")
     p.add_argument("--data-root", default=None)
     p.add_argument("--ckpt-dir", default=None)
+    p.add_argument("--train-steps", type=int, default=None,
+                   help="export the checkpoint of this step (a kept one) instead of the preset's last")
     p.add_argument("--force", action="store_true")
     p.add_argument("--note", default=None, help="how the model was trained (threads, what shared the machine)")
     a = p.parse_args(argv)
-    prep = prepare(a.method, a.task, a.preset, data_source=a.data_source, data_root=a.data_root,
+    from bench.presets import get_preset
+
+    preset = get_preset(a.preset) if a.train_steps is None else get_preset(a.preset).with_train_steps(a.train_steps)
+    prep = prepare(a.method, a.task, preset, data_source=a.data_source, data_root=a.data_root,
                    ckpt_dir=a.ckpt_dir, train=False, lazy_data=True)
     if not is_trained(prep.run_dir, prep.preset.train.steps):
         print(f"error: model {prep.model_key} is not trained in {prep.run_dir}", file=sys.stderr)

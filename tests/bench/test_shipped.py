@@ -74,3 +74,23 @@ def test_a_shipped_config_that_does_not_parse_is_one_clear_line(tmp_path, monkey
     err = capsys.readouterr().err
     assert rc == 2 and "Traceback" not in err
     assert "config.json does not parse" in err and str(bad) in err
+
+
+def test_export_of_a_kept_earlier_step(data_root, tmp_path, monkeypatch):
+    """`python -m bench.shipped --train-steps N` ships the checkpoint of step N of a run trained further."""
+    import json
+
+    from bench import shipped
+    from bench.evaluation.cell import prepare
+    from bench.presets import get_preset
+    from bench.shipped.__main__ import main
+
+    monkeypatch.setattr(shipped, "REPO", tmp_path / "repo")
+    kw = dict(data_source="dapg", data_root=data_root, ckpt_dir=tmp_path / "ckpt")
+    prepare("dexhanddiff", "door_open30", "smoke", **kw)
+    prepare("dexhanddiff", "door_open30", get_preset("smoke").with_train_steps(40), **kw)
+    argv = ["--method", "dexhanddiff", "--task", "door_open30", "--preset", "smoke", "--data-source", "dapg",
+            "--data-root", str(data_root), "--ckpt-dir", str(tmp_path / "ckpt"), "--train-steps", "20"]
+    assert main(argv) == 0
+    out = next((tmp_path / "repo" / "results" / "smoke" / "models").iterdir())
+    assert json.loads((out / "provenance.json").read_text())["step"] == 20
