@@ -13,6 +13,9 @@ Result records go to `--out` (default `$DEXBENCH_HOME/runs`, else `~/.cache/dexb
 results worth committing are copied deliberately.
 
 User errors print one line (`error: ...`) and exit 2.
+
+As a library (a notebook), the command line's two halves: the names resolved once into a frozen run
+(`bench.evaluation.run_spec.resolve_run`), then `run(spec, RunOptions(...)) -> record` (docs/planners.md).
 """
 from __future__ import annotations
 
@@ -23,9 +26,14 @@ import json
 import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Callable
 
 from methods.provenance import dexbench_home, git_commit, machine, versions  # noqa: F401 (re-exported)
+
+if TYPE_CHECKING:
+    from bench.evaluation.run_spec import RunSpec
 
 SAMPLERS = ("ddpm", "ddim", "dpmsolver++")
 DATA_SOURCES = ("auto", "dapg", "minari")
@@ -102,31 +110,45 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _method_ids() -> list[str]:
-    from methods import registry
+@dataclass(frozen=True)
+class RunOptions:
+    """Where a run's data, models and record live, and what of the preset's protocol it overrides (None: the
+    preset's). `guide`: a guidance file (a sampling-time choice of the DexHandDiff family: same model).
+    `command_line`: what the record says made it (the CLI's own; a library call is named as one). `log`: where
+    progress lines go (default stderr)."""
 
-    out = []
-    for m in registry.list_methods():
-        out.append(m if isinstance(m, str) else getattr(m, "id", getattr(m, "method_id", str(m))))
-    return out
+    tries: int | None = None
+    seeds: int | None = None
+    sampler: str | None = None
+    steps: int | None = None
+    plan_horizon: int | None = None
+    replan_every: int | None = None
+    split: str = "test"
+    device: str = "cpu"
+    data_source: str = "auto"
+    data_root: str | None = None
+    ckpt_dir: str | None = None
+    max_episodes: int | None = None
+    retrain: bool = False
+    shipped: bool = False
+    guide: str | None = None
+    out: str | None = None
+    command_line: str | None = None
+    log: Callable[[str], None] | None = None
 
 
 def _as_tuple(v):
     return tuple(_as_tuple(x) for x in v) if isinstance(v, list) else v
 
 
-def parse_overrides(items: list[str], method: str, task_id: str) -> dict:
-    """``FIELD=VALUE`` strings -> config overrides, checked against the method's sampling-only fields."""
+def sampling_overrides(items: list[str], method: str, entry, problem) -> dict:
+    """``FIELD=VALUE`` strings -> config overrides of the resolved method `entry`, checked against its sampling-only
+    fields (anything that changes the trained model is refused)."""
     import dataclasses
-
-    from bench.problem import planning_problem
-    from bench.tasks import get_task
-    from methods import registry
 
     if not items:
         return {}
-    problem = planning_problem(get_task(task_id))
-    base = registry.method_config(method, problem)
+    base = entry.make_config()
     cfg_cls = type(base)
     allowed = tuple(getattr(cfg_cls, "SAMPLING_FIELDS", ()))
     fields = {f.name for f in dataclasses.fields(cfg_cls)}
@@ -146,7 +168,7 @@ def parse_overrides(items: list[str], method: str, task_id: str) -> dict:
             value = raw  # a bare string, e.g. guide=goal
         out[name] = _as_tuple(value)
     try:
-        cfg = registry.method_config(method, problem, **out)
+        cfg = entry.make_config(**out)
     except (TypeError, ValueError) as e:
         raise UserError(f"--set: {e}") from None
     if cfg.training_identity() != base.training_identity():  # e.g. a guide choice the training depends on
@@ -155,26 +177,22 @@ def parse_overrides(items: list[str], method: str, task_id: str) -> dict:
     return out
 
 
-def _validate(a) -> None:
-    from bench.presets import get_preset, UnknownPresetError
-    from bench.tasks import UnknownTaskError, get_task
+def parse_overrides(items: list[str], method: str, task_id: str) -> dict:
+    """`sampling_overrides` from a method and a task name, for the diagnostics' command lines (their own edge)."""
+    from bench.problem import planning_problem
+    from bench.tasks import get_task
+    from methods import registry
 
-    try:
-        get_preset(a.preset)
-    except UnknownPresetError as e:
-        raise UserError(str(e)) from None
+    if not items:
+        return {}
+    problem = planning_problem(get_task(task_id))
+    return sampling_overrides(items, method, registry.get_method(method).resolve(problem), problem)
+
+
+def _check_flags(a) -> None:
+    """The checks of the command line that need no name resolved."""
     if a.train_steps is not None and a.train_steps <= 0:
         raise UserError(f"--train-steps must be positive (got {a.train_steps})")
-    try:
-        get_task(a.task)
-    except UnknownTaskError as e:
-        raise UserError(str(e)) from None
-    try:
-        ids = _method_ids()
-    except ImportError as e:
-        raise UserError(f"the planner registry (methods.registry) cannot be imported: {e}") from None
-    if a.method not in ids:
-        raise UserError(f"unknown method {a.method!r}; valid methods: {', '.join(ids)}")
     if a.sampler is not None and a.sampler not in SAMPLERS:
         raise UserError(f"unknown sampler {a.sampler!r}; valid samplers: {', '.join(SAMPLERS)}")
     if a.data_source not in DATA_SOURCES:
@@ -183,9 +201,6 @@ def _validate(a) -> None:
         raise UserError(f"unknown device {a.device!r}; valid: {', '.join(DEVICES)}")
     if a.split not in SPLITS:
         raise UserError(f"unknown split {a.split!r}; valid: {', '.join(SPLITS)}")
-    if a.split == "train_side" and get_task(a.task).split is None:
-        raise UserError(f"--split train_side: task {a.task} has no half-side split, so its goals have no training "
-                        "side (use a *_half task)")
     for name in ("tries", "seeds", "steps", "plan_horizon", "replan_every", "max_episode_steps", "max_episodes",
                  "threads"):
         v = getattr(a, name)
@@ -201,6 +216,26 @@ def _validate(a) -> None:
         problems = check_guidance_source(Path(a.guide).read_text(errors="replace"), filename=a.guide)
         if problems:
             raise UserError(f"guidance file {a.guide} refused: " + "; ".join(p.format(a.guide) for p in problems))
+
+
+def spec_from_args(a) -> RunSpec:
+    """The command line's names turned into the run, once (`resolve_run`), with its checked `--set` overrides."""
+    from bench.evaluation.run_spec import MethodUnavailable, SpeedOptions, resolve_run
+    from bench.presets import UnknownPresetError
+    from bench.tasks import UnknownTaskError
+
+    speed = SpeedOptions(denoiser="inductor" if a.compile else a.denoiser, guide_backend=a.guide_backend,
+                         unet_layout=a.unet_layout)
+    try:
+        spec = resolve_run(a.method, a.task, a.preset, max_episode_steps=a.max_episode_steps,
+                           train_steps=a.train_steps, speed=speed)
+    except (UnknownPresetError, UnknownTaskError, MethodUnavailable) as e:
+        raise UserError(str(e)) from None
+    except ImportError as e:
+        raise UserError(f"the planner registry (methods.registry) cannot be imported: {e}") from None
+    if a.split == "train_side" and spec.task.split is None:
+        raise UserError(f"--split train_side: task {a.task} has no half-side split, so its goals have no "
+                        "training side (use a *_half task)")
     if a.device == "cuda":
         from bench.sweep.placement import cuda_status
 
@@ -211,7 +246,15 @@ def _validate(a) -> None:
             if value in CPU_ONLY_SPEED:
                 raise UserError(f"{flag} {value} is a CPU speed path (convolutions as CPU matrix products); on "
                                 f"CUDA leave it out (denoiser jit or inductor, layout channels_first)")
-    a.planner_overrides = parse_overrides(a.overrides, a.method, a.task)
+    return spec.with_overrides(sampling_overrides(a.overrides, spec.method, spec.entry, spec.problem))
+
+
+def options_from_args(a, argv: list[str]) -> RunOptions:
+    return RunOptions(tries=a.tries, seeds=a.seeds, sampler=a.sampler, steps=a.steps, plan_horizon=a.plan_horizon,
+                      replan_every=a.replan_every, split=a.split, device=a.device, data_source=a.data_source,
+                      data_root=a.data_root, ckpt_dir=a.ckpt_dir, max_episodes=a.max_episodes, retrain=a.retrain,
+                      shipped=a.shipped, guide=a.guide, out=a.out,
+                      command_line=" ".join(["python", "-m", "bench.run", *argv]), log=_log)
 
 
 def _log(msg: str) -> None:
@@ -234,86 +277,77 @@ def _prevalidate_guide(path: str, problem) -> None:
         raise UserError(" ".join(line.strip() for line in str(e).splitlines())) from None
 
 
-def run(a) -> dict:
-    from bench.evaluation.cell import MethodUnavailable, prepare
+def _check_guide(spec: RunSpec, path: str) -> None:
+    """A guide file for a method that takes one, loaded and run once before any data is read or model trained."""
+    try:
+        cls = spec.entry.planner_class()
+    except (ImportError, ValueError, TypeError) as e:
+        raise UserError(f"method {spec.method} is not available: {e}") from None
+    if not cls.accepts_guide_file:
+        raise UserError(f"method {spec.method} takes no guide file (--guide is for the DexHandDiff family)")
+    _prevalidate_guide(path, spec.problem)
+
+
+def run(spec: RunSpec, options: RunOptions | None = None) -> dict:
+    """Train (or reuse) the model of `spec`, evaluate it under the preset's protocol with `options`' overrides,
+    write the result record to `options.out` (default `$DEXBENCH_HOME/runs`) and return it. User-facing problems
+    raise `UserError` (or `bench.data.DataError`)."""
     from bench.data import state_scale
+    from bench.diagnostics.gate_records import stored_verdict
     from bench.evaluation import evaluate
-    from methods.accel import accelerate, effective_backends
-    from methods.checkpoint import to_jsonable
+    from bench.evaluation.cell import MethodUnavailable, prepare_run
+    from methods.accel import effective_backends
+    from methods.checkpoint import CheckpointError, to_jsonable
     from methods.guidance import GuideFileError
     from methods.numerics import current as numerics_now
-    from bench.diagnostics.gate_records import stored_verdict
-    from bench.problem import planning_problem
-    from bench.tasks import get_task
-    from methods import registry
 
-    from methods.checkpoint import CheckpointError
-
+    o = options or RunOptions()
+    log = o.log or _log
     t_start = time.perf_counter()
-    if a.guide is not None:
-        try:
-            cls = registry.get_method(a.method).resolve(planning_problem(get_task(a.task))).planner_class()
-        except (ImportError, ValueError, TypeError) as e:
-            raise UserError(f"method {a.method} is not available: {e}") from None
-        if not cls.accepts_guide_file:
-            raise UserError(f"method {a.method} takes no guide file (--guide is for the DexHandDiff family)")
-        _prevalidate_guide(a.guide, planning_problem(get_task(a.task)))  # before any data is read or model trained
+    if o.guide is not None:
+        _check_guide(spec, o.guide)
     try:
-        from bench.presets import get_preset
-
-        preset_arg = a.preset if a.train_steps is None else get_preset(a.preset).with_train_steps(a.train_steps)
-        if a.unet_layout is not None:
-            preset_arg = get_preset(preset_arg) if isinstance(preset_arg, str) else preset_arg
-            preset_arg = preset_arg.with_speed_options(unet_layout=a.unet_layout)
-        prep = prepare(a.method, a.task, preset_arg, data_source=a.data_source, data_root=a.data_root,
-                       max_episodes=a.max_episodes, ckpt_dir=a.ckpt_dir, device=a.device,
-                       max_episode_steps=a.max_episode_steps, train=False, log=_log,
-                       planner_overrides=getattr(a, "planner_overrides", None), lazy_data=not a.retrain,
-                       shipped_only=a.shipped)
-    except MethodUnavailable as e:
+        prep = prepare_run(spec, data_source=o.data_source, data_root=o.data_root, max_episodes=o.max_episodes,
+                           ckpt_dir=o.ckpt_dir, device=o.device, train=False, log=log, lazy_data=not o.retrain,
+                           shipped_only=o.shipped)
+        train_info = prep.ensure_trained(o.device, o.retrain, log)
+    except (MethodUnavailable, CheckpointError) as e:  # e.g. a shipped model's files that do not parse
         raise UserError(str(e)) from None
-    except CheckpointError as e:  # e.g. a shipped model's files that do not parse
-        raise UserError(str(e)) from None
-
-    try:
-        train_info = prep.ensure_trained(a.device, a.retrain, _log)
-    except CheckpointError as e:  # e.g. the preset's step of a model trained further is gone
-        raise UserError(str(e)) from None
-    task, preset, planner, data, problem, meta = prep.task, prep.preset, prep.planner, prep.data, prep.problem, prep.meta
+    task, preset, problem = spec.task, spec.preset, spec.problem
+    planner, data, meta = prep.planner, prep.data, prep.meta
     guide_info = None
-    if a.guide is not None:  # a sampling-time choice: the trained model (and its checkpoint key) stay the same
-        guide_path = Path(a.guide).resolve()
+    if o.guide is not None:  # a sampling-time choice: the trained model (and its checkpoint key) stay the same
+        guide_path = Path(o.guide).resolve()
         try:
             planner.set_guide(guide_path)
         except GuideFileError as e:
             raise UserError(" ".join(line.strip() for line in str(e).splitlines())) from None
         guide_info = {"file": str(guide_path), "sha256": hashlib.sha256(guide_path.read_bytes()).hexdigest()}
 
-    accelerate(planner, denoiser="inductor" if a.compile else a.denoiser, guide=a.guide_backend)
-    cfg = prep.eval_config(tries=a.tries, seeds=a.seeds, sampler=a.sampler, steps=a.steps,
-                           plan_horizon=a.plan_horizon, replan_every=a.replan_every,
-                           max_episode_steps=a.max_episode_steps, split=a.split, device=a.device)
+    cfg = prep.eval_config(tries=o.tries, seeds=o.seeds, sampler=o.sampler, steps=o.steps,
+                           plan_horizon=o.plan_horizon, replan_every=o.replan_every,
+                           max_episode_steps=spec.max_episode_steps, split=o.split, device=o.device)
     t_eval = time.perf_counter()
-    res = evaluate(planner, task, cfg, scale=state_scale(data), method_id=a.method, progress=_log)
+    res = evaluate(planner, task, cfg, scale=state_scale(data), method_id=spec.method, progress=log)
     eval_s = time.perf_counter() - t_eval
 
     record = {
         "kind": "dexbench.run",
         "format_version": 1,
         "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "command_line": " ".join(["python", "-m", "bench.run", *a.argv]),
-        "method": a.method,
+        "command_line": o.command_line or f"bench.run.run (a library call: {spec.method} on {task.id}, {preset.name})",
+        "method": spec.method,
         "task": task.id,
         "preset": preset.as_dict(),
         "planner_config": to_jsonable(planner.config),
-        "planner_overrides": to_jsonable(getattr(a, "planner_overrides", None) or {}),
+        "planner_overrides": to_jsonable(dict(spec.planner_overrides)),
         "guide_file": guide_info,
         "predicts_states": bool(getattr(planner, "predicts_states", True)),
         "checkpoint": {"key": meta.key(), **train_info},
         "gates": stored_verdict(prep.run_dir, train_info.get("loaded_step", train_info.get("step", 0)),
                                 train_info.get("shipped")),
         "dataset": {"id": data.dataset_id, "hash": data.dataset_hash, "episodes": len(data),
-                    "source": a.data_source, "root": a.data_root},
+                    "source": o.data_source, "root": o.data_root},
         "problem": {"obs_dim": problem.obs_dim, "action_dim": problem.action_dim, "goal_dim": problem.goal_dim,
                     "cond_dim": problem.cond_dim, "guidance_scale": problem.guidance_scale,
                     "in_hand": problem.in_hand, "max_episode_steps": problem.max_episode_steps},
@@ -321,19 +355,19 @@ def run(a) -> dict:
         "summary": res.summary,
         "per_try": res.per_try,
         "timing": res.timing,
-        **{f"{k}_backend": v for k, v in effective_backends(planner, a.device).items()},
+        **{f"{k}_backend": v for k, v in effective_backends(planner, o.device).items()},
         "episodes": res.records,
         "git": git_commit(),
-        "machine": machine(a.device),
+        "machine": machine(o.device),
         "versions": versions(),
         "numerics": numerics_now(),
         "wall_s": {"train_or_load": train_info["wall_s"], "evaluate": eval_s,
                    "total": time.perf_counter() - t_start},
     }
-    out_dir = Path(a.out).expanduser() if a.out else dexbench_home() / "runs"
+    out_dir = Path(o.out).expanduser() if o.out else dexbench_home() / "runs"
     out_dir.mkdir(parents=True, exist_ok=True)
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    path = out_dir / f"{stamp}_{task.id}_{a.method}_{preset.name}_{os.getpid()}.json"
+    path = out_dir / f"{stamp}_{task.id}_{spec.method}_{preset.name}_{os.getpid()}.json"
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(to_jsonable(record), indent=1, allow_nan=False))
     os.replace(tmp, path)
@@ -352,11 +386,12 @@ def format_summary(rec: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command line: parse, resolve the names once (`spec_from_args`), then `run`."""
     argv_list = list(sys.argv[1:] if argv is None else argv)
     try:
         a = _parser().parse_args(argv_list)
-        a.argv = argv_list
-        _validate(a)
+        _check_flags(a)
+        spec = spec_from_args(a)
         if a.threads is not None:
             import torch
 
@@ -367,7 +402,7 @@ def main(argv: list[str] | None = None) -> int:
         from bench.data import DataError
 
         try:
-            rec = run(a)
+            rec = run(spec, options_from_args(a, argv_list))
         except DataError as e:
             raise UserError(str(e)) from None
         if a.json:

@@ -19,8 +19,8 @@ NO_DATA = "/nonexistent/dexbench-data"  # a fixed absent data root: keys come fr
 
 def keys_snapshot(store_dir: Path) -> dict:
     from bench.presets import PRESETS
-    from bench.sweep.plan import plan_sweep
-    from bench.sweep.store import Store
+    from bench.cells import plan_sweep
+    from bench.store import Store
     from bench.tables import TABLES
 
     recorded = Store(store_dir).dataset_identities

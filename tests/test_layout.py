@@ -1,7 +1,9 @@
 """The package layering the README promises, checked on every import statement (lazy ones inside functions too):
 ``methods/`` imports nothing of ``bench/``; the speed layer ``methods/accel/`` is imported by no planner, backbone
 or guidance module (only the loops that run planners apply it); ``bench/perf/`` is imported by nothing outside it
-but the tests; and no two modules import each other, directly or around a longer loop."""
+but the tests; and no two modules import each other, directly or around a longer loop. An import counts the package
+``__init__`` files it executes too: ``import a.b.c`` runs ``a/__init__`` and ``a/b/__init__`` (those of the importer's
+own packages excepted, which run before it), so a cycle through a package's re-exports is a cycle."""
 from __future__ import annotations
 
 import ast
@@ -22,8 +24,14 @@ def _modules() -> dict[str, Path]:
     return {_module_name(p): p for pkg in PACKAGES for p in (REPO / pkg).rglob("*.py")}
 
 
+def _packages_above(name: str) -> set[str]:
+    parts = name.split(".")
+    return {".".join(parts[:i]) for i in range(1, len(parts))}
+
+
 def _imports(name: str, path: Path, known: set[str]) -> set[str]:
-    """The project modules ``name`` imports (``from a import b`` counts ``a.b`` where that is a module)."""
+    """The project modules ``name`` imports (``from a import b`` counts ``a.b`` where that is a module), with the
+    packages whose ``__init__`` each import executes."""
     is_pkg = path.name == "__init__.py"
     out = set()
     for node in ast.walk(ast.parse(path.read_text())):
@@ -43,7 +51,8 @@ def _imports(name: str, path: Path, known: set[str]) -> set[str]:
                 t = t.rpartition(".")[0]
             if t and t != name:
                 out.add(t)
-    return out
+    already_running = _packages_above(name) | {name}
+    return out | {p for t in out for p in _packages_above(t) if p in known and p not in already_running}
 
 
 def _graph() -> dict[str, set[str]]:
@@ -71,6 +80,25 @@ def test_only_the_loops_import_the_speed_layer():
 def test_nothing_imports_the_timing_package():
     bad = {n for n, ts in _graph().items() if not _within(n, "bench.perf") and any(_within(t, "bench.perf") for t in ts)}
     assert not bad, sorted(bad)
+
+
+def test_the_report_never_imports_the_sweep():
+    """The report reads cells from the store (``bench.store``, keyed by ``bench.cells``); only the sweep runs them."""
+    bad = {n: sorted(t for t in ts if _within(t, "bench.sweep")) for n, ts in _graph().items()
+           if _within(n, "bench.report")}
+    assert not {n: ts for n, ts in bad.items() if ts}
+
+
+def test_package_inits_count(tmp_path):
+    """``import a.b.c`` and ``from a.b import c`` reach ``a`` and ``a.b``; a module inside ``a`` does not reach
+    ``a``."""
+    known = {"a", "a.b", "a.b.c", "a.d", "x"}
+    (tmp_path / "x.py").write_text("import a.b.c\n")
+    (tmp_path / "y.py").write_text("from a.b import c\n")
+    (tmp_path / "d.py").write_text("from a.b import c\n")
+    assert _imports("x", tmp_path / "x.py", known) == {"a", "a.b", "a.b.c"}
+    assert _imports("y", tmp_path / "y.py", known) == {"a", "a.b", "a.b.c"}
+    assert _imports("a.d", tmp_path / "d.py", known) == {"a.b", "a.b.c"}
 
 
 def test_no_import_cycles():

@@ -1,6 +1,7 @@
 """One (method, task, preset) made ready to evaluate: data, planner, trained-or-reused model, eval config.
 
-Shared by `bench.run` (one cell from the command line), `bench.sweep` (many cells) and `bench.report.render` (films).
+Shared by `bench.run` (one cell from the command line), `bench.sweep` (many cells) and `bench.report.film` (films),
+each of which resolves its names once (`bench.evaluation.run_spec.resolve_run`) and passes the `RunSpec` here.
 Training is serialised per model folder with an exclusive `flock`, so two processes that need the same model
 (a resumed sweep beside a straggler, two sweeps sharing a checkpoint dir) never write one checkpoint together: the
 second waits, then reuses what the first trained.
@@ -16,19 +17,16 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-
-from methods.provenance import dexbench_home
 from typing import Any
+
+from bench.evaluation.run_spec import MethodUnavailable, RunSpec, resolve_run
+from methods.provenance import dexbench_home
 
 TRAINED_MARKER = "TRAINED.json"
 
 
 def default_ckpt_dir(ckpt_dir=None) -> Path:
     return Path(ckpt_dir).expanduser() if ckpt_dir else dexbench_home() / "checkpoints"
-
-
-class MethodUnavailable(ValueError):
-    """The method cannot be built for this task (or with these settings)."""
 
 
 @contextmanager
@@ -137,18 +135,32 @@ def eval_config_for(task, preset, planner_config, *, tries=None, seeds=None, sam
 
 @dataclass
 class Prepared:
-    """Everything between the command line and `evaluate`: what a cell runs, and what identifies its model."""
+    """Everything between the command line and `evaluate`: the resolved run, what it builds and what identifies its
+    model."""
 
-    method: str
-    task: Any
-    preset: Any
-    problem: Any
+    spec: RunSpec
     planner: Any
     data: Any
     meta: Any
     run_dir: Path
     train_info: dict = field(default_factory=dict)
     load_episodes: Any = None  # () -> EpisodeBatch, when `data` is only a DatasetSummary
+
+    @property
+    def method(self) -> str:
+        return self.spec.method
+
+    @property
+    def task(self):
+        return self.spec.task
+
+    @property
+    def preset(self):
+        return self.spec.preset
+
+    @property
+    def problem(self):
+        return self.spec.problem
 
     @property
     def model_key(self) -> str:
@@ -172,40 +184,44 @@ class Prepared:
         return eval_config_for(self.task, self.preset, self.planner.config, **overrides)
 
 
-def prepare(method: str, task, preset, *, data_source: str = "auto", data_root=None, max_episodes=None,
-            ckpt_dir=None, device: str = "cpu", retrain: bool = False, train: bool = True,
-            max_episode_steps: int | None = None, data=None, log=None,
-            planner_overrides: dict | None = None, lazy_data: bool = False, shipped_only: bool = False) -> Prepared:
-    """Load data, build the planner and (if `train`) train or reuse its model. Raises DataError or
+def build_planner(spec: RunSpec):
+    """A fresh planner of the resolved entry, with the spec's speed layer (`methods.accel.accelerate`: applied once,
+    here). The preset's planner settings apply where the config has the field, then the sampling-time overrides."""
+    import torch
+
+    from methods.accel import accelerate
+
+    torch.manual_seed(spec.preset.train.seed)
+    try:
+        planner = spec.entry.planner_class()(spec.entry.make_config(spec.preset.planner, **spec.planner_overrides),
+                                             spec.problem)
+    except TypeError as e:
+        raise MethodUnavailable(f"method {spec.method} does not take these settings ({e})") from None
+    planner.method_id = spec.method
+    planner.resolved_method_id = spec.entry.id
+    try:
+        accelerate(planner, denoiser=spec.speed.denoiser, guide=spec.speed.guide_backend)
+    except ValueError as e:
+        raise MethodUnavailable(f"method {spec.method}: {e}") from None
+    return planner
+
+
+def prepare_run(spec: RunSpec, *, data_source: str = "auto", data_root=None, max_episodes=None, ckpt_dir=None,
+                device: str = "cpu", retrain: bool = False, train: bool = True, data=None, log=None,
+                lazy_data: bool = False, shipped_only: bool = False) -> Prepared:
+    """Load data, build the planner of `spec` and (if `train`) train or reuse its model. Raises DataError or
     MethodUnavailable for user-facing problems. `data` may pass an already loaded `EpisodeBatch`. `lazy_data`:
     when the model is already trained (and not `retrain`), `data` is only the dataset's `DatasetSummary`
     (identity, size, ghost-L2 scale; cached on disk) instead of every episode: evaluating a trained model needs
     nothing more, since its normalisers come from the checkpoint. `shipped_only`: the model of this method,
     config and preset shipped in the repository (`bench.shipped`), whatever data this machine has (MethodUnavailable
     when there is none)."""
-    import torch
-
     from bench.data import DataError, dataset_identity, dataset_summary, training_episodes
-    from bench.presets import get_preset
-    from bench.problem import planning_problem
-    from bench.tasks import get_task
-    from methods import registry
-    from methods.accel import accelerate
     from methods.planner import checkpoint_meta
 
-    task = get_task(task) if isinstance(task, str) else task
-    preset = get_preset(preset) if isinstance(preset, str) else preset
-    problem = planning_problem(task, max_episode_steps=max_episode_steps or preset.protocol.max_episode_steps)
-    try:
-        registry.get_method(method).resolve(problem)
-    except (ImportError, ValueError, KeyError) as e:
-        raise MethodUnavailable(f"method {method} is not available: {e}") from None
-    torch.manual_seed(preset.train.seed)
-    try:
-        planner = registry.build_planner(method, problem, defaults=preset.planner, **(planner_overrides or {}))
-    except TypeError as e:
-        raise MethodUnavailable(f"method {method} does not take these settings ({e})") from None
-    accelerate(planner)  # the default speed layer (bitwise the plain planner's plans); callers may choose others
+    method, task, preset = spec.method, spec.task, spec.preset
+    planner = build_planner(spec)
+
     def shipped_by_identity():  # a shipped model of this method, training config, preset and env (any data)
         from bench.shipped import find_by_identity
 
@@ -250,12 +266,21 @@ def prepare(method: str, task, preset, *, data_source: str = "auto", data_root=N
             log(f"{task.id}: {len(data)} training episodes from {data.dataset_id} (hash {data.dataset_hash})")
     meta = checkpoint_meta(type(planner), planner.config, data.dataset_id, data.dataset_hash, preset.key())
     run_dir = default_ckpt_dir(ckpt_dir) / meta.key()
-    prep = Prepared(method, task, preset, problem, planner, data, meta, run_dir,
+    prep = Prepared(spec, planner, data, meta, run_dir,
                     load_episodes=lambda: training_episodes(task, data_source, data_root, max_episodes))
     if train:
         prep.ensure_trained(device, retrain, log)
     return prep
 
 
-__all__ = ["MethodUnavailable", "Prepared", "TRAINED_MARKER", "default_ckpt_dir", "dexbench_home", "eval_config_for",
-           "is_trained", "model_lock", "prepare", "train_or_load"]
+def prepare(method: str, task, preset, *, max_episode_steps: int | None = None,
+            planner_overrides: dict | None = None, **options) -> Prepared:
+    """`prepare_run` from names (a task id or `TaskSpec`, a preset name or `Preset`), for scripts and tests: the
+    names are resolved here, once (`resolve_run`); `options` are `prepare_run`'s."""
+    spec = resolve_run(method, task, preset, max_episode_steps=max_episode_steps, planner_overrides=planner_overrides)
+    return prepare_run(spec, **options)
+
+
+__all__ = ["MethodUnavailable", "Prepared", "RunSpec", "TRAINED_MARKER", "build_planner", "default_ckpt_dir",
+           "dexbench_home", "eval_config_for", "is_trained", "model_lock", "prepare", "prepare_run", "resolve_run",
+           "train_or_load"]

@@ -8,7 +8,7 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-from bench.sweep.store import Store
+from bench.store import Store
 from bench.tasks import get_task
 
 

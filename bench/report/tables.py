@@ -353,7 +353,7 @@ def render_table(table, preset, store, out: Path, plan, n_boot: int = 2000) -> l
 
 def render_tables(tables, preset, store, out, *, data_source="auto", data_root=None, device="cpu", plan=None,
                   n_boot: int = 2000) -> list[Path]:
-    from bench.sweep.plan import plan_sweep
+    from bench.cells import plan_sweep
 
     if plan is None:
         plan = plan_sweep(tables, preset, data_source=data_source, data_root=data_root, device=device,
@@ -367,7 +367,7 @@ def render_tables(tables, preset, store, out, *, data_source="auto", data_root=N
 def main(argv=None) -> int:
     from methods.provenance import dexbench_home
     from bench.presets import UnknownPresetError, get_preset
-    from bench.sweep.store import Store
+    from bench.store import Store
     from bench.tables import UnknownTableError, get_table
 
     p = argparse.ArgumentParser(prog="python -m bench.report", description="render tables from the store")
@@ -382,7 +382,7 @@ def main(argv=None) -> int:
     p.add_argument("--tasks", default=None, help="comma-separated task ids: only these entries")
     a = p.parse_args(argv)
     try:
-        from bench.sweep.plan import restrict
+        from bench.cells import restrict
 
         methods = list(dict.fromkeys(a.methods.split(","))) if a.methods else None
         tasks = set(a.tasks.split(",")) if a.tasks else None

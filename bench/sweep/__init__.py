@@ -8,7 +8,7 @@ A cell is one try of one method on one task (its `seeds` episodes run as one loc
 trained model (same method config, dataset id + hash and preset: all door goals share the open-90 model,
 hammer_half shares hammer_full's) train it once: phase 1 trains every missing model (one job per model), phase 2
 evaluates the cells (one job per method x task x guide, split by tries when there are fewer jobs than workers).
-Finished cells are in the store (`bench.sweep.store`; default `$DEXBENCH_HOME/store`); a rerun of the same command skips
+Finished cells are in the store (`bench.store`; default `$DEXBENCH_HOME/store`); a rerun of the same command skips
 them, retrains nothing that finished and resumes interrupted training from its last checkpoint. Tables render from
 the store to `--out` (default `results/<preset>/`), see `bench.report`.
 """
@@ -22,8 +22,8 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-from bench.sweep.plan import (PlannedCell, SweepPlan, cell_preset_spec, denoiser_spec,  # noqa: F401 (the API)
-                              model_identity, plan_sweep, restrict, sampling_settings)
+from bench.cells import (PlannedCell, SweepPlan, cell_preset_spec, denoiser_spec,  # noqa: F401 (the API)
+                         model_identity, plan_sweep, restrict, sampling_settings)
 from methods.provenance import dexbench_home
 
 
@@ -31,7 +31,7 @@ class SweepError(Exception):
     """A user-facing sweep problem: printed as one line."""
 
 
-SPEED_FLAGS = ("denoiser", "guide_backend", "unet_layout")  # how jobs run, never what they compute (keys: plan.py)
+SPEED_FLAGS = ("denoiser", "guide_backend", "unet_layout")  # how jobs run, never what they compute (keys: bench.cells)
 
 
 def make_jobs(plan: SweepPlan, store, preset, *, ckpt_dir, data_source, data_root, device, workers,
@@ -130,7 +130,7 @@ def run_sweep(tables, preset, *, store, executor, ckpt_dir=None, data_source="au
               workers=1, progress=True, log=None, speed=None, numerics=None) -> dict:
     """Train what is missing and evaluate every cell of `tables` not in `store`. `speed`: {"denoiser",
     "guide_backend", "unet_layout"} for the jobs (None: the defaults); the denoiser is part of a cell's key where
-    it changes results (`plan.denoiser_spec`)."""
+    it changes results (`bench.cells.denoiser_spec`)."""
     from tqdm.auto import tqdm
 
     from bench.evaluation.cell import default_ckpt_dir
@@ -275,7 +275,7 @@ def main(argv=None) -> int:
         a = _parser().parse_args(argv)
         from bench.sweep.executors import ExecutorError, make_executor
         from bench.presets import UnknownPresetError, get_preset
-        from bench.sweep.store import Store
+        from bench.store import Store
         from bench.tables import UnknownTableError, get_table, with_methods
 
         try:

@@ -31,21 +31,22 @@ def init_worker(threads: int = 1) -> None:
     torch.set_num_threads(threads)
 
 
-def _prepare(job: dict, train: bool = True, lazy_data: bool = False):
-    """The job's planner, with the sweep's speed options: the U-Net layout it trains with, the denoiser and guide
-    backends it plans with (none of them changes the model key)."""
-    from bench.evaluation.cell import prepare
-    from bench.presets import get_preset
-    from methods.accel import accelerate
+def job_spec(job: dict):
+    """The job's names (plain strings, so jobs pickle) resolved once into its run, with the sweep's speed options:
+    the U-Net layout it trains with, the denoiser and guide backends it plans with (none changes the model key)."""
+    from bench.evaluation.run_spec import SpeedOptions, resolve_run
 
-    preset = get_preset(job["preset"])
-    if job.get("unet_layout"):
-        preset = preset.with_speed_options(unet_layout=job["unet_layout"])
-    prep = prepare(job["method"], job["task"], preset, data_source=job.get("data_source", "auto"),
-                   data_root=job.get("data_root"), ckpt_dir=job.get("ckpt_dir"), device=job.get("device", "cpu"),
-                   train=train, lazy_data=lazy_data)
-    accelerate(prep.planner, denoiser=job.get("denoiser"), guide=job.get("guide_backend"))
-    return prep
+    speed = SpeedOptions(denoiser=job.get("denoiser"), guide_backend=job.get("guide_backend"),
+                         unet_layout=job.get("unet_layout") or None)
+    return resolve_run(job["method"], job["task"], job["preset"], speed=speed)
+
+
+def _prepare(job: dict, train: bool = True, lazy_data: bool = False):
+    from bench.evaluation.cell import prepare_run
+
+    return prepare_run(job_spec(job), data_source=job.get("data_source", "auto"), data_root=job.get("data_root"),
+                       ckpt_dir=job.get("ckpt_dir"), device=job.get("device", "cpu"), train=train,
+                       lazy_data=lazy_data)
 
 
 def train_job(job: dict) -> dict:
@@ -101,8 +102,8 @@ def eval_job(job: dict) -> dict:
     from bench.diagnostics.gate_records import stored_verdict
     from methods.numerics import current as numerics_now
     from methods.provenance import git_commit, machine, versions
-    from bench.sweep.store import FORMAT_VERSION
-    from bench.sweep.plan import denoiser_spec, sampling_settings
+    from bench.cells import denoiser_spec, sampling_settings
+    from bench.store import FORMAT_VERSION
     from methods.accel import backends, effective_backends
     from methods.checkpoint import to_jsonable
 

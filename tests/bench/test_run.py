@@ -166,3 +166,56 @@ def test_unet_layout_is_a_speed_option_of_the_same_model(data_root, tmp_path):
     b = json.loads(plain.stdout)
     assert b["checkpoint"]["key"] == a["checkpoint"]["key"] and b["checkpoint"]["trained"] is False
     assert b["preset"]["train"]["unet_layout"] == "channels_first"
+
+
+def test_each_name_is_resolved_once_per_run(data_root, tmp_path, monkeypatch):
+    """One bench.run looks up its task, preset and method once (bench.evaluation.run_spec.resolve_run) and builds
+    its speed layer once: everything after the command line takes the resolved run."""
+    pytest.importorskip("methods.registry")
+    import bench.presets
+    import bench.tasks
+    import methods.accel
+    from methods import registry
+
+    from bench import run as bench_run
+
+    calls: dict = {}
+
+    def counting(module, name, key=lambda *a, **k: a[0] if a else None):
+        real = getattr(module, name)
+
+        def wrapper(*a, **k):
+            calls.setdefault(name, []).append(key(*a, **k))
+            return real(*a, **k)
+
+        monkeypatch.setattr(module, name, wrapper)
+
+    counting(bench.tasks, "get_task")
+    counting(bench.presets, "get_preset")
+    counting(registry, "get_method")
+    counting(methods.accel, "accelerate", key=lambda planner, **k: type(planner).__name__)
+    monkeypatch.setenv("DEXBENCH_HOME", str(tmp_path / "home"))
+    rc = bench_run.main(["--method", "diffuser", "--task", "door_open30", "--preset", "smoke", "--data-root",
+                         str(data_root), "--ckpt-dir", str(tmp_path / "ckpt"), "--out", str(tmp_path / "out"),
+                         "--threads", "1"])
+    assert rc == 0
+    assert calls["get_task"].count("door_open30") == 1, calls["get_task"]
+    assert calls["get_preset"] == ["smoke"] and calls["get_method"] == ["diffuser"]
+    assert len(calls["accelerate"]) == 1, calls["accelerate"]
+    rec = json.loads(next((tmp_path / "out").glob("*.json")).read_text())
+    assert rec["method"] == "diffuser" and rec["command_line"].startswith("python -m bench.run --method diffuser")
+
+
+def test_run_is_a_library_function(data_root, tmp_path, monkeypatch):
+    """`run(spec, options) -> record`, as docs/planners.md shows it, writes the record the command line writes."""
+    pytest.importorskip("methods.registry")
+    from bench.evaluation.run_spec import resolve_run
+    from bench.run import RunOptions, run
+
+    monkeypatch.setenv("DEXBENCH_HOME", str(tmp_path / "home"))
+    spec = resolve_run("diffusion_policy", "door_open30", "smoke", max_episode_steps=8)
+    rec = run(spec, RunOptions(seeds=1, data_root=str(data_root), ckpt_dir=str(tmp_path / "ckpt"),
+                               out=str(tmp_path / "out"), log=lambda msg: None))
+    assert rec["method"] == "diffusion_policy" and rec["task"] == "door_open30" and len(rec["episodes"]) == 1
+    assert rec["eval_config"]["max_episode_steps"] == 8 and rec["problem"]["max_episode_steps"] == 8
+    assert json.loads(open(rec["record_path"]).read())["summary"] == rec["summary"]

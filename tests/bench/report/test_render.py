@@ -1,5 +1,6 @@
-"""bench.report.render: the observation -> qpos mapping of the ghost, offscreen frames, and the film of a smoke episode
-(its ghost L2 equals bench.evaluation's for the same seed), plus one-line user errors."""
+"""bench.report.film (run as its former command, python -m bench.report.render): the observation -> qpos mapping of
+the ghost, offscreen frames, and the film of a smoke episode (its ghost L2 equals bench.evaluation's for the same
+seed), plus one-line user errors."""
 from __future__ import annotations
 
 import json
@@ -12,7 +13,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from bench.report import render
+from bench.report import film
 from bench.evaluation import episode_seed
 from bench.tasks import get_task
 from tests import REPO_ROOT
@@ -46,8 +47,8 @@ def offscreen_gl(monkeypatch):
     monkeypatch.delenv("MUJOCO_GL", raising=False)  # restored afterwards
     monkeypatch.delenv("PYOPENGL_PLATFORM", raising=False)
     try:
-        return render.select_gl()
-    except render.UserError as e:
+        return film.select_gl()
+    except film.UserError as e:
         pytest.skip(str(e))
 
 
@@ -82,8 +83,8 @@ def test_ghost_qpos_round_trip(task_id):
     u = env.unwrapped
     try:
         obs, q_true = _consistent_obs(task, env), u.data.qpos.copy()
-        gm = render.ghost_map(task)
-        q = render.ghost_qpos(task, obs, template, u.model)
+        gm = film.ghost_map(task)
+        q = film.ghost_qpos(task, obs, template, u.model)
         for o, start, n in gm.copies:  # copied from the observation (block quaternion: already unit)
             np.testing.assert_allclose(q[start:start + n], obs[o:o + n], atol=1e-12)
         kept = sorted(set(range(u.model.nq)) - set(gm.set_qpos))
@@ -96,7 +97,7 @@ def test_ghost_qpos_round_trip(task_id):
         if task_id != "pen_full":  # the pen's roll about its axis is not observed; everything else is
             np.testing.assert_allclose(q[list(gm.set_qpos)], q_true[list(gm.set_qpos)], atol=1e-6)
             # the step observation (what planners see) lands within the one-substep lag of the true pose
-            q_step = render.ghost_qpos(task, step_obs, template, u.model)
+            q_step = film.ghost_qpos(task, step_obs, template, u.model)
             assert np.abs(q_step - q_true)[list(gm.set_qpos)].max() < 0.02
     finally:
         env.close()
@@ -106,7 +107,7 @@ def test_ghost_qpos_round_trip(task_id):
 def test_ghost_of_the_real_state_reproduces_the_real_frame(task_id, offscreen_gl):
     task = get_task(task_id)
     env, _, _ = _moved_env(task)
-    panels = render.Panels(task, env, W, H)
+    panels = film.Panels(task, env, W, H)
     try:
         real = panels.real(env)
         ghost, q = panels.ghost(env, _consistent_obs(task, env))
@@ -196,7 +197,7 @@ def test_film_matches_evaluate(data_root, tmp_path, offscreen_gl):
 
 
 def _error(capsys, args) -> str:
-    rc = render.main(args)
+    rc = film.main(args)
     err = capsys.readouterr().err
     lines = [line for line in err.splitlines() if line.strip() and "reward" not in line.lower()]
     assert rc == 2 and "Traceback" not in err, err
@@ -222,7 +223,7 @@ def test_user_errors_one_line(capsys, monkeypatch, args, expect):
 
 
 def test_mp4_without_an_encoder_suggests_gif(capsys, monkeypatch):
-    monkeypatch.setattr(render, "ffmpeg_exe", lambda: None)
+    monkeypatch.setattr(film, "ffmpeg_exe", lambda: None)
     assert "use --format gif" in _error(capsys, ["--method", "diffuser", "--task", "door_open30", "--format", "mp4"])
 
 
@@ -243,10 +244,10 @@ def test_user_error_in_a_real_process_exits_2_without_traceback(tmp_path):
 def test_gl_falls_back_to_osmesa_and_names_both_failures(monkeypatch):
     monkeypatch.delenv("MUJOCO_GL", raising=False)
     monkeypatch.delenv("PYOPENGL_PLATFORM", raising=False)
-    monkeypatch.setattr(render, "_use_backend_in_process", lambda backend: None)
-    monkeypatch.setattr(render, "_probe_gl", lambda b: None if b == "osmesa" else "no EGL device")
-    assert render.select_gl() == "osmesa" and os.environ["MUJOCO_GL"] == "osmesa"
+    monkeypatch.setattr(film, "_use_backend_in_process", lambda backend: None)
+    monkeypatch.setattr(film, "_probe_gl", lambda b: None if b == "osmesa" else "no EGL device")
+    assert film.select_gl() == "osmesa" and os.environ["MUJOCO_GL"] == "osmesa"
     monkeypatch.delenv("MUJOCO_GL")
-    monkeypatch.setattr(render, "_probe_gl", lambda b: f"no {b}")
-    with pytest.raises(render.UserError, match="MUJOCO_GL=egl: no egl; MUJOCO_GL=osmesa: no osmesa"):
-        render.select_gl()
+    monkeypatch.setattr(film, "_probe_gl", lambda b: f"no {b}")
+    with pytest.raises(film.UserError, match="MUJOCO_GL=egl: no egl; MUJOCO_GL=osmesa: no osmesa"):
+        film.select_gl()
