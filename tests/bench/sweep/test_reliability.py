@@ -63,6 +63,12 @@ GUIDE_HEAD = "import torch\n\ndef guidance_fn(self, normed_obs, normed_actions, 
              "without_normalizer=False, **kwargs):\n"
 
 
+def _cpu_only_torch() -> bool:
+    import torch
+
+    return torch.version.cuda is None and getattr(torch.version, "hip", None) is None
+
+
 @dataclass
 class Case:
     id: str
@@ -126,7 +132,7 @@ CASES = [
                        _guide(t, GUIDE_HEAD + "    return normed_obs.sum((1, 2))\n")]),
     Case("missing-guide-file", "bench.run", "no such file",
          lambda r, t: ["--method", "dexhanddiff", "--task", "door_open30", "--guide", str(t / "nope.py")]),
-    Case("no-cuda", "bench.run", "no CUDA device",
+    Case("no-cuda", "bench.run", "--device cuda: this torch" if _cpu_only_torch() else "--device cuda: torch has CUDA",
          lambda r, t: ["--method", "diffuser", "--task", "door_open30", "--device", "cuda"]),
     Case("unknown-table", "bench.sweep", "unknown table 'table9'; valid tables: table1",
          lambda r, t: ["table9"]),
