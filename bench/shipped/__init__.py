@@ -99,7 +99,6 @@ def load_into(planner, folder: Path, meta) -> int:
 def export(prep, *, command: str | None = None, force: bool = False, compute_note: str | None = None) -> Path:
     """Write the trained model of `prep` (a `bench.evaluation.cell.Prepared`, trained to its preset's steps) as a shipped
     folder; returns it. `compute_note`: how it was trained (threads, what shared the machine), for the record."""
-    import dataclasses
 
     from bench.data import summarize
     from methods.provenance import git_commit, machine
