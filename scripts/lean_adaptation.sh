@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # DexHandDiff's goal adaptation at one checkpoint of the lean curve, on held-out goals 40 and 60, tune seeds:
 #  - the door oracle with the trigger its positive control validated (hinge + 20 x rate >= goal - 5, replanning
-#    every step; results/lean/README.md section 6): modes none (baseline), actions (the instrument's check),
-#    hinge and freeze;
+#    every step; results/lean/README.md section 6): modes none (baseline), actions (the instrument's check) and
+#    hinge (freeze is left out: from a trigger this early the scripted freeze hold stops the door short, so pinning
+#    the frozen state is no valid oracle);
 #  - the sampling laws at the protocol's replanning: the default law, unguided, Eq. 5 at alpha 0.1 and 1;
 #  - the Jacobian probe (no simulator).
 # The coupling against the linear-Gaussian reference is in the gates record of the same step.
@@ -14,7 +15,7 @@ PY=${PY:-.venv/bin/python}
 OUT=${OUT:-results/lean/adaptation/step_$S}
 mkdir -p "$OUT"
 COMMON=(--preset lean --train-steps "$S" --data-source dapg --goals 40 60 --tries 1 --seeds 10)
-for MODE in none actions hinge freeze; do
+for MODE in none actions hinge; do
   [ -f "$OUT/oracle_$MODE.json" ] && continue
   $PY -m bench.diagnostics.guidance oracle --mode "$MODE" --margin 5 --lead 20 --replan-every 1 "${COMMON[@]}" \
     --out "$OUT/oracle_$MODE.json"
