@@ -195,7 +195,7 @@ def restrict(table, methods=None, tasks=None):
     does not list gets a row of its own (`bench.tables.with_methods`)."""
     import dataclasses
 
-    from bench.tables import with_methods
+    from bench.tables import NOT_IN_PAPER, with_methods
 
     if not methods and not tasks:
         return table
@@ -207,6 +207,7 @@ def restrict(table, methods=None, tasks=None):
     cols = tuple(c for c in table.cols if any(e.col == c for e in entries))
     paper_average, note = table.paper_average, table.note
     averaged_over, all_of = (rows, table.rows) if table.average == "row" else (cols, table.cols)
+    all_of = tuple(lab for lab in all_of if not lab.endswith(NOT_IN_PAPER))  # the paper's (not with_tasks' new)
     if table.average and paper_average and averaged_over != all_of:
         # the paper's printed average covers every row (column); beside ours, over fewer, it would mislead
         paper_average = _paper_mean_over(entries, table.average)

@@ -10,6 +10,7 @@ ghost-state L2 as printed; control frequency in Hz on an RTX 3090). `None` marks
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import PurePosixPath
 
 from methods.provenance import REPO
 
@@ -200,6 +201,46 @@ def with_methods(table: TableSpec, methods) -> TableSpec:
     return dataclasses.replace(table, entries=tuple(entries), rows=table.rows + tuple(labels))
 
 
+def with_tasks(table: TableSpec, tasks) -> TableSpec:
+    """The table with a column (a row, where columns are methods) for every task id in `tasks` it does not list: each
+    of the table's methods on that task with the default evaluation settings and no paper number (a guide file named
+    for the entry's task, `<dir>/<task>.py`, becomes the new task's). This is how `bench.sweep TABLE --tasks
+    yours,...` measures a task of one's own (docs/tasks.md, "Adding a task"); an unknown id raises
+    `bench.tasks.UnknownTaskError`."""
+    import dataclasses
+
+    from bench.tasks import get_task
+
+    new = [t for t in dict.fromkeys(tasks or ()) if all(e.task != t for e in table.entries)]
+    if not new:
+        return table
+    for t in new:
+        get_task(t)
+    on_cols = table.methods_on == "cols"
+    entries, labels = list(table.entries), []
+    for t in new:
+        label = f"{t} {NOT_IN_PAPER}"
+        labels.append(label)
+        for other in (table.cols if on_cols else table.rows):
+            like = next(e for e in table.entries if (e.col if on_cols else e.row) == other)
+            row, col = (label, other) if on_cols else (other, label)
+            entries.append(Entry(row, col, like.method, t, None, _guide_for(like.guide, like.task, t)))
+    if on_cols:
+        return dataclasses.replace(table, entries=tuple(entries), rows=table.rows + tuple(labels))
+    return dataclasses.replace(table, entries=tuple(entries), cols=table.cols + tuple(labels))
+
+
+def unlisted_tasks(tables, tasks) -> list[str]:
+    """The task ids of `tasks` that none of `tables` lists, in their order (what `with_tasks` adds to each)."""
+    return [t for t in dict.fromkeys(tasks or ()) if all(e.task != t for table in tables for e in table.entries)]
+
+
+def _guide_for(guide: str | None, task: str, new_task: str) -> str | None:
+    if guide is None or PurePosixPath(guide).stem != task:
+        return guide
+    return str(PurePosixPath(guide).with_name(f"{new_task}.py"))
+
+
 class UnknownTableError(ValueError):
     pass
 
@@ -212,4 +253,4 @@ def get_table(name: str) -> TableSpec:
 
 
 __all__ = ["DOOR_ANGLES", "Entry", "LLM_GUIDE_DIR", "METRICS", "NOT_IN_PAPER", "TABLES", "TableSpec",
-           "UnknownTableError", "get_table", "with_methods"]
+           "UnknownTableError", "get_table", "unlisted_tasks", "with_methods", "with_tasks"]

@@ -368,7 +368,8 @@ def main(argv=None) -> int:
     from methods.provenance import dexbench_home
     from bench.presets import UnknownPresetError, get_preset
     from bench.store import Store
-    from bench.tables import UnknownTableError, get_table
+    from bench.tables import UnknownTableError, get_table, unlisted_tasks, with_tasks
+    from bench.tasks import UnknownTaskError
 
     p = argparse.ArgumentParser(prog="python -m bench.report", description="render tables from the store")
     p.add_argument("tables", nargs="+")
@@ -385,10 +386,11 @@ def main(argv=None) -> int:
         from bench.cells import restrict
 
         methods = list(dict.fromkeys(a.methods.split(","))) if a.methods else None
-        tasks = set(a.tasks.split(",")) if a.tasks else None
-        tables = [restrict(get_table(t), methods, tasks) for t in a.tables]
+        tasks = list(dict.fromkeys(a.tasks.split(","))) if a.tasks else None
+        tables = [get_table(t) for t in a.tables]
+        tables = [restrict(with_tasks(t, unlisted_tasks(tables, tasks)), methods, tasks) for t in tables]
         preset = get_preset(a.preset)
-    except (UnknownTableError, UnknownPresetError) as e:
+    except (UnknownTableError, UnknownPresetError, UnknownTaskError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     store = Store(a.store or dexbench_home() / "store")

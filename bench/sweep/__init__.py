@@ -276,7 +276,7 @@ def main(argv=None) -> int:
         from bench.sweep.executors import ExecutorError, make_executor
         from bench.presets import UnknownPresetError, get_preset
         from bench.store import Store
-        from bench.tables import UnknownTableError, get_table, with_methods
+        from bench.tables import UnknownTableError, get_table, unlisted_tasks, with_methods, with_tasks
 
         try:
             tables = [get_table(t) for t in a.tables]
@@ -284,8 +284,10 @@ def main(argv=None) -> int:
         except (UnknownTableError, UnknownPresetError) as e:
             raise SweepError(str(e)) from None
         methods = list(dict.fromkeys(a.methods.split(","))) if a.methods else None
-        tasks = set(a.tasks.split(",")) if a.tasks else None
+        tasks = list(dict.fromkeys(a.tasks.split(","))) if a.tasks else None
         _check_ids(methods, tasks)
+        # a task none of the chosen tables lists (a task of one's own) gets a column (row) in each of them
+        tables = [with_tasks(t, unlisted_tasks(tables, tasks)) for t in tables]
         store = Store(a.store or dexbench_home() / "store")
         # the tables are rendered whole (every cell the store has, the rest marked not run): running a few
         # methods must not overwrite a table with fewer rows than the store holds, and a method the table does not
