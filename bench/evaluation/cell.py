@@ -59,6 +59,26 @@ def is_trained(run_dir: Path, steps: int) -> bool:
     return (step is not None and step >= steps) or shipped_step(run_dir.name) == steps
 
 
+def _load_kept(planner, preset, meta, run_dir: Path, device: str, t0: float) -> dict | None:
+    """Load the kept checkpoint of exactly the preset's step without the training lock, or None. A kept checkpoint
+    (``methods.checkpoint.keep_checkpoint``) is never rewritten or pruned, so it can be read while a trainer holds
+    the lock to continue the same run (a learning curve's diagnostics beside its training)."""
+    from methods.checkpoint import KEEP_FILE, CheckpointError, checkpoint_at
+
+    finished = _trained_step(run_dir)
+    if finished is None or finished < preset.train.steps:
+        return None
+    try:
+        folder = checkpoint_at(run_dir, preset.train.steps)
+    except CheckpointError:
+        return None
+    if not (folder / KEEP_FILE).is_file():
+        return None
+    planner.to(device)
+    step = planner.load_trained(run_dir, meta, step=preset.train.steps)
+    return {"trained": False, "loaded_step": step, "run_dir": str(run_dir), "wall_s": time.perf_counter() - t0}
+
+
 def train_or_load(planner, data, preset, meta, run_dir: Path, device: str, retrain: bool = False) -> dict:
     """Reuse a finished model in `run_dir`, else train (resuming from its checkpoints); returns what happened."""
     from bench.shipped import load_into as load_shipped, shipped_model, shipped_step
@@ -66,6 +86,9 @@ def train_or_load(planner, data, preset, meta, run_dir: Path, device: str, retra
     from methods.checkpoint import CheckpointError, checkpoint_at, checkpoint_step, keep_checkpoint, latest_checkpoint
 
     t0 = time.perf_counter()
+    kept = None if retrain else _load_kept(planner, preset, meta, run_dir, device, t0)
+    if kept is not None:
+        return kept
     with model_lock(run_dir):
         if retrain and run_dir.exists():
             shutil.rmtree(run_dir)

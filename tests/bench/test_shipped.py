@@ -94,3 +94,23 @@ def test_export_of_a_kept_earlier_step(data_root, tmp_path, monkeypatch):
     assert main(argv) == 0
     out = next((tmp_path / "repo" / "results" / "smoke" / "models").iterdir())
     assert json.loads((out / "provenance.json").read_text())["step"] == 20
+
+
+def test_a_kept_checkpoint_loads_while_a_trainer_holds_the_lock(data_root, tmp_path):
+    """Diagnostics of a curve's earlier step run beside the training that continues the same model."""
+    import threading
+
+    from bench.evaluation.cell import model_lock, prepare
+
+    kw = dict(data_source="dapg", data_root=data_root, ckpt_dir=tmp_path / "ckpt")
+    trained = prepare("dexhanddiff", "door_open30", "smoke", **kw)
+    loaded = {}
+    with model_lock(trained.run_dir):  # what a trainer of the next stage holds
+        t = threading.Thread(target=lambda: loaded.update(p=prepare("dexhanddiff", "door_open30", "smoke", **kw)),
+                             daemon=True)
+        t.start()
+        t.join(timeout=120)
+        assert not t.is_alive(), "the load waited for the training lock"
+    assert loaded["p"].train_info == {**loaded["p"].train_info, "trained": False, "loaded_step": 20}
+    for (k, a), (_, b) in zip(trained.planner.state_dict().items(), loaded["p"].planner.state_dict().items()):
+        assert torch.equal(a, b), k
