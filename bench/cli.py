@@ -52,8 +52,11 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(f"error: unknown command {cmd!r}; valid: {', '.join([*COMMANDS, *GROUPS])}", file=sys.stderr)
         return 2
-    sys.argv = [f"dexbench {cmd}", *rest]  # what argparse prints in its usage lines
-    rc = importlib.import_module(module).main(rest)
+    saved, sys.argv = sys.argv, [f"dexbench {cmd}", *rest]  # what argparse prints in its usage lines
+    try:
+        rc = importlib.import_module(module).main(rest)
+    finally:
+        sys.argv = saved  # a caller in the same process (a test, a notebook) keeps its own
     return int(rc or 0)
 
 
