@@ -174,13 +174,14 @@ def denoising_errors(planner, inputs, reference: GaussianReference | None, seed:
 
 @torch.no_grad()
 def coupling(planner, inputs, reference: GaussianReference, *, n_exec: int = 8, delta: float = 0.05,
-             seed: int = 0) -> dict | None:
+             seed: int = 0, network: bool = True) -> dict | None:
     """Does the predicted x0's *action* part follow the *goal quantity* of x_t (the door's hinge), as guidance on
     the states needs? For windows in which the goal quantity moves (the top half by its change over the window),
     x_t's goal-quantity entries after step 0 are moved by `delta` (normalised units) and the mean |change| of the
     first `n_exec` predicted actions per unit is measured for the network (finite difference) and for the
     linear-Gaussian reference (exact: its gain matrix), the positive control: what the data's linear structure
-    couples. None for planners without both state and action channels."""
+    couples. None for planners without both state and action channels. ``network=False``: the reference only (a
+    property of the data: `bench.diagnostics.data_coupling`)."""
     dims = planner.problem.role_dims("goal_quantity") if "goal_quantity" in planner.problem.roles else []
     if not inputs.state_channels or not inputs.action_channels or not dims:
         return None
@@ -207,14 +208,17 @@ def coupling(planner, inputs, reference: GaussianReference, *, n_exec: int = 8, 
         x_t = diff.q_sample(x0, tt, noise)
         if inp is not None:
             x_t = inp.apply(x_t)
-        f0 = diff.to_x0(diff.network(x_t, tt, sub_inputs.cond), x_t, tt)
         x_d = x_t + delta * direction
-        f1 = diff.to_x0(diff.network(x_d, tt, sub_inputs.cond), x_d, tt)
-        net = float((f1 - f0)[:, :n_exec, out_ch].abs().mean() / delta)
+        net = None
+        if network:
+            f0 = diff.to_x0(diff.network(x_t, tt, sub_inputs.cond), x_t, tt)
+            f1 = diff.to_x0(diff.network(x_d, tt, sub_inputs.cond), x_d, tt)
+            net = float((f1 - f0)[:, :n_exec, out_ch].abs().mean() / delta)
         r0 = reference.predict(sub_inputs, t, x_t, pinned)
         r1 = reference.predict(sub_inputs, t, x_d, pinned)
         ref = float((r1 - r0)[:, :n_exec, out_ch].abs().mean() / delta)
-        rows.append({"t": t, "network": net, "reference": ref, "ratio": net / ref if ref > 0 else None})
+        rows.append({"t": t, "network": net, "reference": ref,
+                     "ratio": net / ref if net is not None and ref > 0 else None})
     return {"windows": int(b), "direction": "goal quantity of every step after the first, +1 normalised unit",
             "response": f"mean |change| of the first {n_exec} predicted actions per unit", "per_t": rows}
 
