@@ -178,27 +178,35 @@ TABLES: dict[str, TableSpec] = {t.name: t for t in (TABLE1, TABLE2, TABLE3, TABL
 NOT_IN_PAPER = "(not in the paper)"
 
 
+def _with_lines(table: TableSpec, items, entry_for, *, as_cols: bool) -> TableSpec:
+    """The table with one line per item, labelled `<item> (not in the paper)`: a column if `as_cols`, else a row.
+    At its crossing with each existing line of the other axis, `entry_for(item, like)` gives the (method, task,
+    guide, eval) of the new entry, `like` being the table's first entry on that other line; no paper number."""
+    import dataclasses
+
+    entries, labels = list(table.entries), []
+    for item in items:
+        label = f"{item} {NOT_IN_PAPER}"
+        labels.append(label)
+        for other in (table.rows if as_cols else table.cols):
+            like = next(e for e in table.entries if (e.row if as_cols else e.col) == other)
+            method, task, guide, ev = entry_for(item, like)
+            row, col = (other, label) if as_cols else (label, other)
+            entries.append(Entry(row, col, method, task, None, guide, ev))
+    if as_cols:
+        return dataclasses.replace(table, entries=tuple(entries), cols=table.cols + tuple(labels))
+    return dataclasses.replace(table, entries=tuple(entries), rows=table.rows + tuple(labels))
+
+
 def with_methods(table: TableSpec, methods) -> TableSpec:
     """The table with a row (a column, where columns are methods) for every method id in `methods` it does not list:
     the same tasks and evaluation settings as the table's own entries on that task, no guide file, no paper number.
     This is how `bench.sweep TABLE --methods yours,...` measures a planner of one's own against the paper's."""
-    import dataclasses
-
     new = [m for m in dict.fromkeys(methods or ()) if all(e.method != m for e in table.entries)]
     if not new:
         return table
-    on_cols = table.methods_on == "cols"
-    entries, labels = list(table.entries), []
-    for m in new:
-        label = f"{m} {NOT_IN_PAPER}"
-        labels.append(label)
-        for other in (table.rows if on_cols else table.cols):
-            like = next(e for e in table.entries if (e.row if on_cols else e.col) == other)
-            row, col = (other, label) if on_cols else (label, other)
-            entries.append(Entry(row, col, m, like.task, None, None, like.eval))
-    if on_cols:
-        return dataclasses.replace(table, entries=tuple(entries), cols=table.cols + tuple(labels))
-    return dataclasses.replace(table, entries=tuple(entries), rows=table.rows + tuple(labels))
+    return _with_lines(table, new, lambda m, like: (m, like.task, None, like.eval),
+                       as_cols=table.methods_on == "cols")
 
 
 def with_tasks(table: TableSpec, tasks) -> TableSpec:
@@ -207,8 +215,6 @@ def with_tasks(table: TableSpec, tasks) -> TableSpec:
     for the entry's task, `<dir>/<task>.py`, becomes the new task's). This is how `bench.sweep TABLE --tasks
     yours,...` measures a task of one's own (docs/tasks.md, "Adding a task"); an unknown id raises
     `bench.tasks.UnknownTaskError`."""
-    import dataclasses
-
     from bench.tasks import get_task
 
     new = [t for t in dict.fromkeys(tasks or ()) if all(e.task != t for e in table.entries)]
@@ -216,18 +222,8 @@ def with_tasks(table: TableSpec, tasks) -> TableSpec:
         return table
     for t in new:
         get_task(t)
-    on_cols = table.methods_on == "cols"
-    entries, labels = list(table.entries), []
-    for t in new:
-        label = f"{t} {NOT_IN_PAPER}"
-        labels.append(label)
-        for other in (table.cols if on_cols else table.rows):
-            like = next(e for e in table.entries if (e.col if on_cols else e.row) == other)
-            row, col = (label, other) if on_cols else (other, label)
-            entries.append(Entry(row, col, like.method, t, None, _guide_for(like.guide, like.task, t)))
-    if on_cols:
-        return dataclasses.replace(table, entries=tuple(entries), rows=table.rows + tuple(labels))
-    return dataclasses.replace(table, entries=tuple(entries), cols=table.cols + tuple(labels))
+    return _with_lines(table, new, lambda t, like: (like.method, t, _guide_for(like.guide, like.task, t), ()),
+                       as_cols=table.methods_on != "cols")
 
 
 def unlisted_tasks(tables, tasks) -> list[str]:
