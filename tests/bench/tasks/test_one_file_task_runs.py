@@ -17,10 +17,10 @@ from bench.cells import restrict
 from bench.tables import NOT_IN_PAPER, get_table, unlisted_tasks, with_tasks
 from bench.tasks import UnknownTaskError
 from tests import REPO_ROOT
+from tests.bench.test_run import data_root  # noqa: F401 - the 4-episode door set fixture
 
 TOY_DIR = Path(__file__).parent
 TOY_ID, TOY_COL = "toy_door45", f"toy_door45 {NOT_IN_PAPER}"
-DAPG_DIR = Path(os.environ.get("HAND_DAPG_DIR") or (REPO_ROOT / ".." / "shared" / "data" / "hand_dapg")).resolve()
 
 
 def _env(home):
@@ -71,18 +71,6 @@ def test_an_unknown_task_is_still_one_clear_line(tmp_path, capsys):
 
 
 # ----- end to end -----------------------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def data_root(tmp_path_factory):
-    if not (DAPG_DIR / "policies").is_dir():
-        pytest.skip(f"hand_dapg files not found at {DAPG_DIR}")
-    from data_collection import adroit
-
-    root = tmp_path_factory.mktemp("toy_task_data")
-    adroit.build_dapg("door", episodes=4, seed=0, root=root, dapg_dir=DAPG_DIR, workers=1, chunk_size=4,
-                      progress=False)
-    return root
-
-
 def test_a_one_file_task_runs_in_bench_run_and_bench_sweep(data_root, tmp_path):
     home, ckpt = tmp_path / "home", tmp_path / "ckpt"
     run = _cli("bench.run", ["--method", "diffusion_policy", "--task", TOY_ID, "--preset", "smoke", "--data-root",
