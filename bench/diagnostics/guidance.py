@@ -18,9 +18,9 @@ that no guidance on the door state can change what is executed.
 
 ``oracle`` (closed loop, bench.evaluation on the tune split): once a door's trigger fires (observed hinge + --lead x
 its rate per step >= goal - --margin degrees; 2 and 0 by default), every later plan has, for all its steps after
-the first, (``hinge``) the hinge entry inpainted at the goal, (``encodings``) also the latch, handle, palm - handle and flag at their observed values
-(the door is at the goal, so these are its consistent encodings), (``freeze``) the whole state held at the
-observation, or (``actions``) every action at the last executed one: the scripted hold, which says whether the
+the first, (``hinge``) the hinge entry inpainted at the goal, (``encodings``) also the latch, handle, palm - handle
+and flag at their observed values (consistent encodings only if the door is at the goal when the trigger fires),
+(``freeze``) the whole state held at the observation with its hinge at the goal, or (``actions``) every action at the last executed one: the scripted hold, which says whether the
 trigger itself can work. Does the executed door stop there?
 
 ``dynamics`` (simulator): does the learned dynamics model know what an action change does? From 200 demonstration
@@ -203,16 +203,20 @@ class OracleInpaint:
     ``margin_deg`` and stays fired for the rest of the episode. ``bench.diagnostics.oracle_control`` tests, with the
     demonstrator and a scripted hold, which triggers can stop the door at all. Modes: ``hinge`` pins the hinge of
     every planned step after the first at the goal; ``encodings`` also the other door-angle encodings at their
-    observed values; ``freeze`` the whole state at the observation; ``actions`` every planned action at the last
-    executed one (the scripted hold itself, through the planner: the instrument's positive control); ``none`` pins
-    nothing and only records when the trigger fires (the same evaluation's baseline)."""
+    observed values; ``freeze`` the whole state at the observation but its hinge at the goal; ``actions`` every
+    planned action at the last executed one (the scripted hold itself, through the planner: the instrument's
+    positive control); ``none`` pins nothing and only records when the trigger fires (the same evaluation's
+    baseline). With a look-ahead trigger the door may still be far from the goal when it fires
+    (``trigger_hinge_deg``): the pinned hinge then is a jump, not a hold."""
 
     def __init__(self, planner, mode: str, margin_deg: float = 2.0, lead_steps: float = 0.0, replan_every: int = 8):
         self.pl, self.mode = planner, mode
         self.tol, self.lead, self.every = math.radians(margin_deg), lead_steps, replan_every
         self._sample = planner.diffusion.sample
         self._obs = self._goal = self._prev_hinge = self._fired = self._last_action = None
-        self.trigger_plans: list[int | None] = []
+        self.trigger_plans: list[int | None] = []  # per episode, over every batch: the plan the trigger fired at
+        self.trigger_hinge_deg: list[float | None] = []  # and the observed hinge then
+        self._start = 0
         self._plans = 0
         planner.diffusion.sample = self._wrapped_sample
 
@@ -230,11 +234,14 @@ class OracleInpaint:
         rate = torch.zeros_like(hinge) if self._prev_hinge is None else (hinge - self._prev_hinge) / self.every
         self._prev_hinge = hinge.clone()
         fired = hinge + self.lead * rate >= self._goal[:, 0] - self.tol
-        if self._fired is None:
+        if self._fired is None:  # the first plan of a batch
             self._fired = torch.zeros_like(fired)
-            self.trigger_plans = [None] * len(fired)
+            self._start = len(self.trigger_plans)
+            self.trigger_plans += [None] * len(fired)
+            self.trigger_hinge_deg += [None] * len(fired)
         for b in torch.nonzero(fired & ~self._fired).flatten().tolist():
-            self.trigger_plans[b] = self._plans
+            self.trigger_plans[self._start + b] = self._plans
+            self.trigger_hinge_deg[self._start + b] = round(math.degrees(float(hinge[b])), 1)
         self._fired |= fired
         return self._fired
 
@@ -243,7 +250,8 @@ class OracleInpaint:
 
         pl = self.pl
         shape = (batch_size, horizon, pl.transition_dim)
-        base = make_inpaint(inpaint, shape, "cpu")
+        device = next(pl.parameters()).device
+        base = make_inpaint(inpaint, shape, device)
         mask = base.mask.expand(shape).clone()
         values = base.values.expand(shape).clone()
         fired = self._fire()
@@ -251,14 +259,14 @@ class OracleInpaint:
             pass
         elif fired.any() and self.mode == "actions":
             if self._last_action is not None:
-                an = pl.action_normalizer.normalize(self._last_action)
+                an = pl.action_normalizer.normalize(self._last_action.to(device))
                 for b in torch.nonzero(fired).flatten().tolist():
                     mask[b, :, : pl.action_dim] = True
                     values[b, :, : pl.action_dim] = an[b]
         elif fired.any():
             target = self._obs.clone()
             target[:, OBS_HINGE] = self._goal[:, 0]
-            tn = pl.state_normalizer.normalize(target)
+            tn = pl.state_normalizer.normalize(target.to(device))
             if self.mode == "hinge":
                 dims = [OBS_HINGE]
             elif self.mode == "encodings":
@@ -305,6 +313,7 @@ def oracle(preset: str, data_source: str, mode: str, goals, tries: int, seeds: i
         extra = {} if replan_every is None else {"replan_every": replan_every}
         cfg = prep.eval_config(tries=tries, seeds=seeds, split="tune", timing_episodes=0, progress=False, **extra)
         out["replan_every"] = cfg.replan_every
+        out["loaded_step"] = prep.train_info.get("loaded_step")
         wrapped = OracleInpaint(pl, mode, margin_deg, lead_steps, cfg.replan_every)
         res = evaluate(wrapped, get_task(f"door_open@{g}"), cfg, scale=state_scale(prep.data), method_id="oracle")
         eps = res.records
@@ -314,6 +323,7 @@ def oracle(preset: str, data_source: str, mode: str, goals, tries: int, seeds: i
                                 "final_hinge_deg": [round(f, 1) for f in finals],
                                 **reached_summary(eps, g),
                                 "triggered": sum(t is not None for t in wrapped.trigger_plans),
+                                "trigger_hinge_deg": wrapped.trigger_hinge_deg,
                                 "episodes": [{k: e[k] for k in ("seed", "success", "final_goal_quantity",
                                                                 "goal_trace")} for e in eps]}
         print(f"oracle {mode} open {g}: success {res.summary['success_mean']:.2f}, median final hinge "
@@ -411,7 +421,7 @@ def sweep(preset: str, data_source: str, specs: list[str], goals, tries: int, se
                        "final_hinge_deg_median": round(float(np.median(finals)), 1),
                        "final_hinge_deg": [round(x, 1) for x in finals],
                        "plan_end_deg_median_below_goal": _promised_end_deg(res.records, math.radians(g)),
-                       "model": prep.model_key,
+                       "model": prep.model_key, "loaded_step": prep.train_info.get("loaded_step"),
                        "episodes": [{k: e[k] for k in ("seed", "try", "success", "final_goal_quantity",
                                                        "ghost_l2", "min_contact_distance", "goal_trace")}
                                     for e in res.records]}

@@ -118,8 +118,11 @@ def export(prep, *, command: str | None = None, force: bool = False, compute_not
         "obs_key": prep.task.layout.obs_key}, indent=1) + "\n")
     trained = {}
     marker = prep.run_dir / "TRAINED.json"
-    if marker.is_file():
+    if marker.is_file():  # the run's last finished training: its record only if that is the exported step
         trained = {k: v for k, v in json.loads(marker.read_text()).items() if k != "meta"}
+        if trained.get("step") != ck.step:
+            trained = {"note": f"the run was trained on to step {trained.get('step')}; step {ck.step} is a kept "
+                               f"checkpoint of it"}
     from bench.diagnostics.gate_records import loss_rows, stored_verdict
 
     (out / PROVENANCE_FILE).write_text(json.dumps({

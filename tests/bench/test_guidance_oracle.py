@@ -43,7 +43,13 @@ def test_actions_mode_holds_the_last_executed_action_after_the_trigger(planner):
     held = first.actions[1, 0]
     assert torch.allclose(second.actions[1], held.expand_as(second.actions[1]), atol=1e-5)
     assert not torch.allclose(second.actions[0], first.actions[0, 0].expand_as(second.actions[0]), atol=1e-3)
-    assert w.trigger_plans == [None, 0]
+    assert w.trigger_plans == [None, 0] and w.trigger_hinge_deg == [None, 29.0]
+    w = OracleInpaint(planner, "actions", margin_deg=2.0, replan_every=1)
+    for hinges in ([0.0, 29.0], [29.0, 0.0]):  # two batches (tries): the records of both are kept
+        w.reset()
+        _plan(w, hinges)
+    w.unwrap()
+    assert w.trigger_plans == [None, 0, 0, None]
 
 
 def test_the_trigger_looks_ahead_and_stays_fired(planner):

@@ -93,7 +93,8 @@ def test_export_of_a_kept_earlier_step(data_root, tmp_path, monkeypatch):
             "--data-root", str(data_root), "--ckpt-dir", str(tmp_path / "ckpt"), "--train-steps", "20"]
     assert main(argv) == 0
     out = next((tmp_path / "repo" / "results" / "smoke" / "models").iterdir())
-    assert json.loads((out / "provenance.json").read_text())["step"] == 20
+    prov = json.loads((out / "provenance.json").read_text())
+    assert prov["step"] == 20 and "trained on to step 40" in prov["training_run"]["note"]
 
 
 def test_a_kept_checkpoint_loads_while_a_trainer_holds_the_lock(data_root, tmp_path):
