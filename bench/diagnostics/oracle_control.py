@@ -53,7 +53,7 @@ def rollout(task, policy, seed: int, margin_rad: float | None, mode: str, gain: 
     try:
         obs, info = env.reset(seed=seed)
         goal = info["goal"]
-        hinges, obs_seq, trigger_step = [], [obs], None
+        hinges, obs_seq, trigger_step, trigger_hinge = [], [obs], None, None
         action = np.zeros(env.action_space.shape)
         prev_hinge = float(obs[OBS_HINGE])
         for t in range(task.max_episode_steps):
@@ -62,7 +62,7 @@ def rollout(task, policy, seed: int, margin_rad: float | None, mode: str, gain: 
                 prev_hinge = float(obs[OBS_HINGE])
                 ahead = obs[OBS_HINGE] + lead_steps * rate
                 if trigger_step is None and margin_rad is not None and ahead >= goal["angle"] - margin_rad:
-                    trigger_step = t
+                    trigger_step, trigger_hinge = t, float(obs[OBS_HINGE])
             if trigger_step is None:
                 expert = np.clip(policy.mean_action(obs), -1.0, 1.0)
                 slowing = gain < 1.0 and t > 0 and obs[OBS_HINGE] >= goal["angle"] - slow_rad
@@ -75,7 +75,9 @@ def rollout(task, policy, seed: int, margin_rad: float | None, mode: str, gain: 
             if term or trunc:
                 break
         obs_arr = np.asarray(obs_seq)
-        return {"seed": seed, "trigger_step": trigger_step, "final_hinge_deg": math.degrees(hinges[-1]),
+        return {"seed": seed, "trigger_step": trigger_step,
+                "trigger_hinge_deg": None if trigger_hinge is None else math.degrees(trigger_hinge),
+                "final_hinge_deg": math.degrees(hinges[-1]),
                 "max_hinge_deg": math.degrees(max(hinges)), "goal_deg": math.degrees(goal["angle"]),
                 "success": bool(task.rule.evaluate(obs_arr, goal))}
     finally:
