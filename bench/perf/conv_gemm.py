@@ -12,8 +12,8 @@ what the rule (``MIN_WEIGHT``, ``MIN_WEIGHT_ONE_ROW``, ``MAX_ROWS``, ``MAX_ROWS_
 
 Network: one denoiser forward at batch ``--batch`` under each backend, the backends in alternation round by
 round (``--net-rounds``; median and quartiles, milliseconds), with the largest absolute difference from eager.
-``gemm`` runs the U-Net time-major (``GemmUnet``); ``gemm_layers`` is the channels-first rewrite of single layers
-under the size rule (``gemm_copy``), which the backend uses for any other denoiser.
+``gemm`` runs the U-Net time-major (the frozen ``TimeMajorUnet``); ``gemm_layers`` is the channels-first rewrite
+of single layers under the size rule (``gemm_copy``), which the backend uses for any other denoiser.
 This machine's speed drifts by up to 2x over minutes, so only figures from one run compare.
 """
 from __future__ import annotations

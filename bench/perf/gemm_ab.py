@@ -1,5 +1,5 @@
-"""In-process A/B of the gemm backend's two U-Net paths on whole guided plans: the time-major GemmUnet (``gemm``,
-now the backend for TemporalUnet) against the channels-first layer rewrite it replaced (``gemm_layers``,
+"""In-process A/B of the gemm backend's two U-Net paths on whole guided plans: the frozen time-major TimeMajorUnet
+(``gemm``, now the backend for TemporalUnet) against the channels-first layer rewrite it replaced (``gemm_layers``,
 ``gemm_copy``), with ``jit`` as the reference, episodes alternating round by round in one process (this VM's speed
 drifts too much between processes to compare runs).
 

@@ -14,8 +14,8 @@ through ~100 Python module calls, and at horizon 8 the Python side costs about a
   `TracedDenoiser.fixed_weights`, else on every call). A module that cannot be traced falls back to eager with one
   warning.
 * ``"gemm"``     -- the ``"jit"`` graph of the U-Net run time-major, every convolution one matrix product of its
-  input windows and its pre-transposed weight (`methods.accel.gemm_conv.GemmUnet`: the product MKL does fast on
-  these CPUs, taps that only read zero padding left out, no activation transposed); other denoisers get their
+  input windows and its pre-transposed weight (`methods.accel.time_major.TimeMajorUnet`, frozen: the product MKL
+  does fast on these CPUs, taps that only read zero padding left out, no activation transposed); other denoisers get their
   wide, short convolutions rewritten alone. A different summation order, so plans match eager to float rounding
   (~1e-6), not bit for bit: a named option, not the default.
 * ``"inductor"`` -- `torch.compile` with weight freezing (fused C++ kernels; minutes of compilation per shape,
