@@ -130,7 +130,12 @@ def build_planner(method_id: str, problem: PlanningProblem, *, defaults: Mapping
     """A fresh (untrained) planner for ``problem``; ``defaults`` (a preset's planner settings) apply where the
     config has the field, ``overrides`` are config fields. Seed torch before calling for a reproducible
     initialisation."""
-    entry = get_method(method_id).resolve(problem)
+    return planner_of(get_method(method_id).resolve(problem), method_id, problem, defaults=defaults, **overrides)
+
+
+def planner_of(entry, method_id: str, problem: PlanningProblem, *, defaults: Mapping[str, Any] | None = None,
+               **overrides) -> Planner:
+    """`build_planner` for an entry already resolved for ``problem`` (the harness resolves names once)."""
     planner = entry.planner_class()(entry.make_config(defaults, **overrides), problem)
     planner.method_id = method_id
     planner.resolved_method_id = entry.id

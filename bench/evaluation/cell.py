@@ -213,15 +213,14 @@ def build_planner(spec: RunSpec):
     import torch
 
     from methods.accel import accelerate
+    from methods.registry import planner_of
 
     torch.manual_seed(spec.preset.train.seed)
     try:
-        planner = spec.entry.planner_class()(spec.entry.make_config(spec.preset.planner, **spec.planner_overrides),
-                                             spec.problem)
+        planner = planner_of(spec.entry, spec.method, spec.problem, defaults=spec.preset.planner,
+                             **spec.planner_overrides)
     except TypeError as e:
         raise MethodUnavailable(f"method {spec.method} does not take these settings ({e})") from None
-    planner.method_id = spec.method
-    planner.resolved_method_id = spec.entry.id
     try:
         accelerate(planner, denoiser=spec.speed.denoiser, guide=spec.speed.guide_backend)
     except ValueError as e:
