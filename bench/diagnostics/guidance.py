@@ -40,12 +40,13 @@ import argparse
 import json
 import math
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from bench.tasks.door import LAYOUT, OBS_HINGE
+from bench.tasks.door import LAYOUT, OBS_HINGE, angle_encodings
 
 FIELDS = {n: (a, b) for n, a, b in LAYOUT.fields}
 
@@ -205,15 +206,19 @@ class OracleInpaint:
     every planned step after the first at the goal; ``encodings`` also the other door-angle encodings at their
     observed values; ``freeze`` the whole state at the observation but its hinge at the goal; ``actions`` every
     planned action at the last executed one (the scripted hold itself, through the planner: the instrument's
-    positive control); ``none`` pins nothing and only records when the trigger fires (the same evaluation's
+    positive control); ``ramp`` pins the hinge of planned step k at min(goal, hinge + k x its observed rate per
+    step), so the plan keeps the door's speed until it reaches the goal and then holds it there (a brake in the
+    plan, with no jump); ``ramp_door`` the same ramp for the door's whole state: the latch held at its observed
+    angle and the handle position and open flag re-derived from the ramped hinge (``angle_encodings``), so the
+    pinned door is one the data could contain; ``none`` pins nothing and only records when the trigger fires (the same evaluation's
     baseline). With a look-ahead trigger the door may still be far from the goal when it fires
-    (``trigger_hinge_deg``): the pinned hinge then is a jump, not a hold."""
+    (``trigger_hinge_deg``): the ``hinge`` pin then is a jump, not a hold."""
 
     def __init__(self, planner, mode: str, margin_deg: float = 2.0, lead_steps: float = 0.0, replan_every: int = 8):
         self.pl, self.mode = planner, mode
         self.tol, self.lead, self.every = math.radians(margin_deg), lead_steps, replan_every
         self._sample = planner.diffusion.sample
-        self._obs = self._goal = self._prev_hinge = self._fired = self._last_action = None
+        self._obs = self._goal = self._prev_hinge = self._fired = self._last_action = self._rate = None
         self.trigger_plans: list[int | None] = []  # per episode, over every batch: the plan the trigger fired at
         self.trigger_hinge_deg: list[float | None] = []  # and the observed hinge then
         self._start = 0
@@ -225,14 +230,14 @@ class OracleInpaint:
         self.pl.diffusion.sample = self._sample
 
     def reset(self):
-        self._prev_hinge = self._fired = self._last_action = None
+        self._prev_hinge = self._fired = self._last_action = self._rate = None
         self._plans = 0
         return self.pl.reset()
 
     def _fire(self) -> torch.Tensor:
         hinge = self._obs[:, OBS_HINGE]
         rate = torch.zeros_like(hinge) if self._prev_hinge is None else (hinge - self._prev_hinge) / self.every
-        self._prev_hinge = hinge.clone()
+        self._prev_hinge, self._rate = hinge.clone(), rate
         fired = hinge + self.lead * rate >= self._goal[:, 0] - self.tol
         if self._fired is None:  # the first plan of a batch
             self._fired = torch.zeros_like(fired)
@@ -263,6 +268,21 @@ class OracleInpaint:
                 for b in torch.nonzero(fired).flatten().tolist():
                     mask[b, :, : pl.action_dim] = True
                     values[b, :, : pl.action_dim] = an[b]
+        elif fired.any() and self.mode in ("ramp", "ramp_door"):
+            goal = self._goal[:, :1]
+            steps = torch.arange(horizon, dtype=torch.float32)[None]
+            hinge = torch.minimum(goal, self._obs[:, OBS_HINGE, None] + steps * self._rate.clamp(min=0)[:, None])
+            target = self._obs[:, None].repeat(1, horizon, 1)
+            target[..., OBS_HINGE] = torch.maximum(hinge, self._obs[:, OBS_HINGE, None])  # never below the door
+            dims = [OBS_HINGE]
+            if self.mode == "ramp_door":
+                target = angle_encodings(target, self._obs)
+                dims = [d for n in ("latch", "hinge", "handle", "open_flag") for d in range(*FIELDS[n])]
+            tn = pl.state_normalizer.normalize(target.to(device))
+            cols = [pl.state_slice.start + d for d in dims]
+            for b in torch.nonzero(fired).flatten().tolist():
+                mask[b, 1:, cols] = True
+                values[b, 1:, cols] = tn[b, 1:][:, dims]
         elif fired.any():
             target = self._obs.clone()
             target[:, OBS_HINGE] = self._goal[:, 0]
@@ -315,6 +335,7 @@ def oracle(preset: str, data_source: str, mode: str, goals, tries: int, seeds: i
         out["replan_every"] = cfg.replan_every
         out["loaded_step"] = prep.train_info.get("loaded_step")
         wrapped = OracleInpaint(pl, mode, margin_deg, lead_steps, cfg.replan_every)
+        t0 = time.perf_counter()
         res = evaluate(wrapped, get_task(f"door_open@{g}"), cfg, scale=state_scale(prep.data), method_id="oracle")
         eps = res.records
         finals = [math.degrees(e["final_goal_quantity"][0]) for e in eps]
@@ -324,6 +345,7 @@ def oracle(preset: str, data_source: str, mode: str, goals, tries: int, seeds: i
                                 **reached_summary(eps, g),
                                 "triggered": sum(t is not None for t in wrapped.trigger_plans),
                                 "trigger_hinge_deg": wrapped.trigger_hinge_deg,
+                                "wall_s": round(time.perf_counter() - t0, 1),
                                 "episodes": [{k: e[k] for k in ("seed", "success", "final_goal_quantity",
                                                                 "goal_trace")} for e in eps]}
         print(f"oracle {mode} open {g}: success {res.summary['success_mean']:.2f}, median final hinge "
@@ -443,7 +465,8 @@ def main(argv=None) -> int:
     p.add_argument("--out-dir", default="results/cpu/guidance_law", help="sweep: one record per setting and goal")
     p.add_argument("--preset", default="cpu")
     p.add_argument("--data-source", default="dapg")
-    p.add_argument("--mode", default="hinge", choices=["hinge", "encodings", "freeze", "actions", "none"])
+    p.add_argument("--mode", default="hinge", choices=["hinge", "ramp", "ramp_door", "encodings", "freeze", "actions",
+                                                   "none"])
     p.add_argument("--margin", type=float, default=2.0, help="oracle: trigger at goal - MARGIN degrees")
     p.add_argument("--lead", type=float, default=0.0, help="oracle: the trigger looks LEAD steps ahead at the "
                                                             "hinge's rate (bench.diagnostics.oracle_control)")

@@ -74,3 +74,37 @@ def test_the_trigger_looks_ahead_and_stays_fired(planner):
     _plan(ahead, [0.0])
     ahead.unwrap()
     assert ahead.trigger_plans == [None]
+
+
+def test_ramp_mode_keeps_the_doors_speed_until_the_goal_then_holds(planner):
+    from bench.diagnostics.guidance import OracleInpaint
+    from bench.tasks.door import OBS_HINGE
+
+    w = OracleInpaint(planner, "ramp", margin_deg=2.0, lead_steps=2.0, replan_every=1)
+    w.reset()
+    _plan(w, [16.0, 0.0])
+    out = _plan(w, [22.0, 0.0])  # episode 0: 6 degrees a step, 22 + 2 x 6 >= 28 fires; episode 1 never fires
+    w.unwrap()
+    assert w.trigger_plans == [1, None]
+    expect = [min(30.0, 22.0 + 6.0 * k) for k in range(1, out.states.shape[1])]
+    got = [math.degrees(float(v)) for v in out.states[0, 1:, OBS_HINGE]]
+    assert got == pytest.approx(expect, abs=1e-3)
+
+
+def test_ramp_door_mode_pins_a_consistent_door(planner):
+    from bench.diagnostics.guidance import FIELDS, OracleInpaint
+    from bench.tasks.door import OBS_HINGE, angle_encodings
+
+    w = OracleInpaint(planner, "ramp_door", margin_deg=2.0, lead_steps=2.0, replan_every=1)
+    w.reset()
+    _plan(w, [16.0])
+    out = _plan(w, [22.0])
+    w.unwrap()
+    states = out.states[:, 1:]
+    expect = [min(30.0, 22.0 + 6.0 * k) for k in range(1, out.states.shape[1])]
+    assert [math.degrees(float(v)) for v in states[0, :, OBS_HINGE]] == pytest.approx(expect, abs=1e-3)
+    assert torch.allclose(states[..., FIELDS["latch"][0]], torch.zeros(1), atol=1e-4)  # held at the observed 0
+    derived = angle_encodings(states, _obs([22.0]))
+    h0, h1 = FIELDS["handle"]
+    assert torch.allclose(states[..., h0:h1], derived[..., h0:h1], atol=1e-4)
+    assert torch.allclose(states[..., FIELDS["open_flag"][0]], torch.full((1,), -1.0), atol=1e-4)
