@@ -20,7 +20,7 @@ SWEEP = $(PY) -m bench.sweep --preset $(PRESET) --executor $(EXECUTOR) $(if $(WO
 	$(DATA_ARGS) $(SPEED)
 
 .PHONY: install test test-fast tasks data-door data-smoke quick quick-train clean table1 table2 table3 table4 ablation \
-	efficiency efficiency-table door-curve tables data-door-full door-cpu door-lean lean-curve gpu-smoke
+	efficiency efficiency-table door-curve tables data-door-full door-cpu door-lean lean-curve data-heldout gpu-smoke
 
 # One command installs everything into .venv (torch first, so no CUDA build is pulled in). The llm-local extra (a
 # local OpenAI-compatible server and a small GGUF model, for the LLM-guidance integration test) compiles
@@ -107,6 +107,18 @@ SPEED ?=
 door-cpu: data-door-full
 	$(PY) -m bench.sweep table1 ablation table3 --tasks $(DOOR_TASKS) --preset cpu --workers 1 --threads 2 \
 	  --data-source dapg --store results/cpu/store --out results/cpu $(SPEED)
+
+# The held-out sets of the training gates (bench.diagnostics.gates): 200 episodes per env from the same expert as
+# the training set, on seeds it does not use (from 1 000 000). Each is built once (an existing set is kept).
+HELDOUT_SEED ?= 1000000
+data-heldout:
+	@for t in door pen hammer relocate; do \
+	  test -f $${MINARI_DATASETS_PATH:-$$HOME/.minari/datasets}/dexbench/$$t/dapg-heldout-v0/data/metadata.json || \
+	  $(PY) -m data_collection.adroit --task $$t --source dapg --episodes 200 --seed $(HELDOUT_SEED) \
+	    --dataset-id dexbench/$$t/dapg-heldout-v0 --no-progress || exit 1; done
+	@test -f $${MINARI_DATASETS_PATH:-$$HOME/.minari/datasets}/dexbench/block-rotate-z/tqc-heldout-v0/data/metadata.json || \
+	  $(PY) -m data_collection.block collect --episodes 200 --seed $(HELDOUT_SEED) \
+	    --dataset-id dexbench/block-rotate-z/tqc-heldout-v0 --quiet
 
 # The door reproduction at the `lean` preset (trained until the training gates, results/lean/README.md). Each model
 # is first trained in stages with its curve and gates, two at a time (`make lean-curve METHOD=...`, resumable);

@@ -6,19 +6,23 @@
 # machine fields. The evaluation runs before the gates, so its record's `gates` field is empty; the gates record is
 # beside it.
 #   scripts/lean_curve.sh METHOD            (STAGES="1000 3000 10000 ..." to choose the points)
+# TASK=relocate_half SPLIT=train_side: another task's model, evaluated on its training side (the half-side tasks'
+# in-distribution control); its records go to results/lean/curve/<task>/<method>.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 METHOD=${1:?usage: scripts/lean_curve.sh METHOD}
 STAGES=${STAGES:-"1000 3000 10000 20000 30000 45000 60000"}
 PY=${PY:-.venv/bin/python}
-OUT=${OUT:-results/lean/curve/$METHOD}
+TASK=${TASK:-door_open90}
+SPLIT=${SPLIT:-tune}
+if [ "$TASK" = door_open90 ]; then OUT=${OUT:-results/lean/curve/$METHOD}; else OUT=${OUT:-results/lean/curve/$TASK/$METHOD}; fi
 mkdir -p "$OUT"
 for S in $STAGES; do
   [ -f "$OUT/gates_$S.json" ] && continue
-  $PY -m bench.run --method "$METHOD" --task door_open90 --preset lean --train-steps "$S" --split tune --tries 1 \
+  $PY -m bench.run --method "$METHOD" --task "$TASK" --preset lean --train-steps "$S" --split "$SPLIT" --tries 1 \
     --seeds 10 --threads 1 --unet-layout time_major --data-source dapg --out "$OUT/eval_$S"
   rc=0
-  $PY -m bench.diagnostics.gates --method "$METHOD" --task door_open90 --preset lean --step "$S" --threads 1 \
+  $PY -m bench.diagnostics.gates --method "$METHOD" --task "$TASK" --preset lean --step "$S" --threads 1 \
     --data-source dapg --out "$OUT/gates_$S.json" || rc=$?
   # exit 1 with a record = the model fails a gate: recorded, go on; anything else is an error: stop
   if [ "$rc" -gt 1 ] || [ ! -f "$OUT/gates_$S.json" ]; then echo "gates failed to run at step $S (rc $rc)" >&2; exit 1; fi

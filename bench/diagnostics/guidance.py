@@ -221,6 +221,10 @@ class OracleInpaint:
         self._obs = self._goal = self._prev_hinge = self._fired = self._last_action = self._rate = None
         self.trigger_plans: list[int | None] = []  # per episode, over every batch: the plan the trigger fired at
         self.trigger_hinge_deg: list[float | None] = []  # and the observed hinge then
+        # per plan after the trigger: mean over its first 8 transitions of (the learned dynamics' next hinge from the
+        # planned state and action) - (the planned next hinge), degrees: > 0 when the plan's actions would open the
+        # door further than its states say
+        self.dynamics_gap_deg: list[float] = []
         self._start = 0
         self._plans = 0
         planner.diffusion.sample = self._wrapped_sample
@@ -306,10 +310,32 @@ class OracleInpaint:
         self._plans += 1
         n_exec = min(self.every, out.actions.shape[1])
         self._last_action = out.actions[:, n_exec - 1].detach().to("cpu", torch.float32)
+        if getattr(self.pl, "dynamics", None) is not None and self._fired is not None and self._fired.any():
+            gap = self._dynamics_gap(out.states, out.actions)
+            self.dynamics_gap_deg += [round(float(gap[b]), 3) for b in torch.nonzero(self._fired).flatten().tolist()]
         return out
+
+    @torch.no_grad()
+    def _dynamics_gap(self, states, actions, n: int = 8) -> torch.Tensor:
+        pl = self.pl
+        sn = pl.state_normalizer.normalize(states[:, : n + 1].float())
+        an = pl.action_normalizer.normalize(actions[:, :n].float())
+        b, h, d = sn.shape
+        pred = pl.dynamics(sn[:, :-1].reshape(-1, d), an[:, : h - 1].reshape(-1, an.shape[-1])).reshape(b, h - 1, d)
+        pred_hinge = pl.state_normalizer.unnormalize(pred)[..., OBS_HINGE]
+        return torch.rad2deg(pred_hinge - states[:, 1 : n + 1, OBS_HINGE].float()).mean(1)
 
     def __getattr__(self, name):
         return getattr(self.pl, name)
+
+
+def _spread(v: list) -> dict | None:
+    """Mean, quartiles and count of a list of numbers (None when empty)."""
+    if not v:
+        return None
+    q = np.percentile(v, [25, 50, 75])
+    return {"mean": round(float(np.mean(v)), 3), "q25": round(float(q[0]), 3), "median": round(float(q[1]), 3),
+            "q75": round(float(q[2]), 3), "n": len(v)}
 
 
 def reached_summary(episodes, goal_deg: float, tol_deg: float = 2.0) -> dict:
@@ -346,6 +372,7 @@ def oracle(preset: str, data_source: str, mode: str, goals, tries: int, seeds: i
                                 "triggered": sum(t is not None for t in wrapped.trigger_plans),
                                 "trigger_hinge_deg": wrapped.trigger_hinge_deg,
                                 "wall_s": round(time.perf_counter() - t0, 1),
+                                "dynamics_gap_deg": _spread(wrapped.dynamics_gap_deg),
                                 "episodes": [{k: e[k] for k in ("seed", "success", "final_goal_quantity",
                                                                 "goal_trace")} for e in eps]}
         print(f"oracle {mode} open {g}: success {res.summary['success_mean']:.2f}, median final hinge "

@@ -149,6 +149,7 @@ FAMILY = EnvFamily(
     ghost=GhostMap(copies=((0, 0, 24), (54, 24, 7))),
     paper_hz=6.92,
     paper_efficiency_horizons=(8, 8),  # the paper's implementation details plan 8 on the block
+    heldout_dataset="dexbench/block-rotate-z/tqc-heldout-v0",  # make data-heldout (tries from 1 000 000)
 )
 
 BLOCK_SPLIT = HalfSplit(

@@ -25,7 +25,7 @@ from data_collection.adroit_specs import DOOR as DOOR_DATA
 ENV_ID = "AdroitHandDoor-v1"
 MAX_STEPS = 200
 DATASET_ID = "D4RL/door/expert-v2"
-HELDOUT_DATASET_ID = "dexbench/door/dapg-heldout-v0"  # (data_collection.adroit --seed 1000000)
+HELDOUT_DATASET_ID = "dexbench/door/dapg-heldout-v0"  # make data-heldout (data_collection.adroit --seed 1000000)
 
 # Observation / qpos indices (FACTS.md section 2, checked in tests against the simulator).
 OBS_LATCH, OBS_HINGE = 27, 28

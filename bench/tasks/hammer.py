@@ -201,6 +201,7 @@ FAMILY = EnvFamily(
     ghost=GhostMap(copies=((0, 0, 27),), fits=(Fit(tuple(range(27, 33)), tuple(range(36, 42)), _hammer_pose),),
                    derived=(33, 34, 35, 42, 43, 44)),
     paper_hz=5.86,
+    heldout_dataset="dexbench/hammer/dapg-heldout-v0",  # make data-heldout (seeds from 1 000 000)
 )
 
 HAMMER_FULL = TaskSpec(

@@ -168,6 +168,7 @@ FAMILY = EnvFamily(
     ghost=GhostMap(copies=((0, 0, 24),), fits=(Fit(tuple(range(24, 30)), (24, 25, 26, 33, 34, 35), _pen_pose),),
                    derived=tuple(range(36, 45))),
     paper_hz=5.88,
+    heldout_dataset="dexbench/pen/dapg-heldout-v0",  # make data-heldout (seeds from 1 000 000)
 )
 
 # "right" = target axis pointing to +x, the side the pen starts pointing to.

@@ -150,6 +150,7 @@ FAMILY = EnvFamily(
     ghost=GhostMap(copies=((0, 0, 30),), fits=(Fit((30, 31, 32), (30, 31, 32, 36, 37, 38), _relocate_ball),),
                    derived=(33, 34, 35)),
     paper_hz=5.78,
+    heldout_dataset="dexbench/relocate/dapg-heldout-v0",  # make data-heldout (seeds from 1 000 000)
 )
 
 RELOCATE_SPLIT = HalfSplit(

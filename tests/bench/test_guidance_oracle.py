@@ -86,6 +86,7 @@ def test_ramp_mode_keeps_the_doors_speed_until_the_goal_then_holds(planner):
     out = _plan(w, [22.0, 0.0])  # episode 0: 6 degrees a step, 22 + 2 x 6 >= 28 fires; episode 1 never fires
     w.unwrap()
     assert w.trigger_plans == [1, None]
+    assert len(w.dynamics_gap_deg) == 1 and math.isfinite(w.dynamics_gap_deg[0])  # the fired episode's plan only
     expect = [min(30.0, 22.0 + 6.0 * k) for k in range(1, out.states.shape[1])]
     got = [math.degrees(float(v)) for v in out.states[0, 1:, OBS_HINGE]]
     assert got == pytest.approx(expect, abs=1e-3)
