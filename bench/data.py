@@ -196,9 +196,23 @@ def _load_dataset(task, source: str, root, dataset_id: str | None = None):
         raise _unreadable(task, root, e) from None
 
 
+LOCAL_SOURCE = "local:"  # data source "local:<dataset id>": that local set of the task's env (a named data arm)
+
+
+def is_data_source(source: str) -> bool:
+    """Whether `source` names a data source: auto, dapg, minari, or local:<dataset id>."""
+    return source in ("auto", "dapg", "minari") or (source.startswith(LOCAL_SOURCE) and len(source) > len(LOCAL_SOURCE))
+
+
 def _open_dataset(task, source: str, root):
     from data_collection import minari_io
 
+    if source.startswith(LOCAL_SOURCE):
+        dataset_id = source[len(LOCAL_SOURCE):]
+        if not minari_io.local_exists(dataset_id, root):
+            raise DataError(f"{task.id}: dataset {dataset_id} (data source {source}) is not in "
+                            f"{minari_io.resolve_root(root)}")
+        return minari_io.load_local(dataset_id, root)
     if task.family.adroit is None:  # a set built locally (the block expert set)
         if source not in ("auto", "local", "dapg"):
             raise DataError(f"{task.id}: data source {source!r} does not exist for {task.train_data}; use auto")

@@ -61,7 +61,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--sampler", default=None, help=f"one of {', '.join(SAMPLERS)} (default ddpm)")
     p.add_argument("--steps", type=int, default=None, help="denoising steps at inference (default: the model's K)")
     p.add_argument("--guide", default=None, help="guidance spec file (methods that take one)")
-    p.add_argument("--data-source", default="auto", help=f"one of {', '.join(DATA_SOURCES)}")
+    p.add_argument("--data-source", default="auto", help=f"one of {', '.join(DATA_SOURCES)}, or local:DATASET_ID (a "
+                                                          "named data arm: that local set of the task's env)")
     p.add_argument("--data-root", default=None, help="Minari datasets root (default $MINARI_DATASETS_PATH)")
     p.add_argument("--ckpt-dir", default=None)
     p.add_argument("--train-steps", type=int, default=None,
@@ -195,8 +196,10 @@ def _check_flags(a) -> None:
         raise UserError(f"--train-steps must be positive (got {a.train_steps})")
     if a.sampler is not None and a.sampler not in SAMPLERS:
         raise UserError(f"unknown sampler {a.sampler!r}; valid samplers: {', '.join(SAMPLERS)}")
-    if a.data_source not in DATA_SOURCES:
-        raise UserError(f"unknown data source {a.data_source!r}; valid: {', '.join(DATA_SOURCES)}")
+    from bench.data import is_data_source
+
+    if not is_data_source(a.data_source):
+        raise UserError(f"unknown data source {a.data_source!r}; valid: {', '.join(DATA_SOURCES)}, local:DATASET_ID")
     if a.device not in DEVICES:
         raise UserError(f"unknown device {a.device!r}; valid: {', '.join(DEVICES)}")
     if a.split not in SPLITS:

@@ -19,6 +19,7 @@ import platform
 import shlex
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,7 @@ from data_collection import minari_io
 from data_collection.adroit_specs import ADROIT_TASKS, adroit_spec
 from data_collection.dapg import DapgLoadError, load_demos, load_policy
 from data_collection.minari_io import DatasetError
-from data_collection.rollout import RolloutConfig, collect_chunks, load_chunk, make_env, remove_partial_dir
+from data_collection.rollout import DoorHold, RolloutConfig, collect_chunks, load_chunk, make_env, remove_partial_dir
 from methods.provenance import package_versions
 
 SOURCES = ("dapg", "human", "minari")
@@ -47,8 +48,9 @@ class UserError(Exception):
     """A mistake in the command line or a missing input: printed as one line, no traceback."""
 
 
-def dapg_dataset_id(task: str, deterministic: bool = False, reward: str = "d4rl") -> str:
-    name = "dapg-expert" + ("-det" if deterministic else "") + ("-envreward" if reward == "env" else "")
+def dapg_dataset_id(task: str, deterministic: bool = False, reward: str = "d4rl", hold: bool = False) -> str:
+    name = ("dapg-expert" + ("-det" if deterministic else "") + ("-hold" if hold else "")
+            + ("-envreward" if reward == "env" else ""))
     return f"dexbench/{task}/{name}-v0"
 
 
@@ -110,7 +112,7 @@ def _common_provenance(task, source, reward, argv) -> dict:
 
 
 def _same_build(final: Path, task: str, seed: int, episodes: int, deterministic: bool, reward: str,
-                dapg_dir) -> dict | None:
+                dapg_dir, hold: DoorHold | None = None) -> dict | None:
     """The existing dataset's provenance if it was built with exactly these settings (same policy file), else
     None: rerunning a finished build is then a no-op instead of an error."""
     try:
@@ -119,34 +121,40 @@ def _same_build(final: Path, task: str, seed: int, episodes: int, deterministic:
         return None
     want = {"source": "dapg", "task": task, "seed": seed, "n_episodes": episodes, "deterministic": deterministic,
             "reward_convention": reward, "policy_sha256": load_policy(task, dapg_dir).sha256}
-    return prov if all(prov.get(k) == v for k, v in want.items()) else None
+    same_hold = prov.get("hold") == (asdict(hold) if hold is not None else None)
+    return prov if same_hold and all(prov.get(k) == v for k, v in want.items()) else None
 
 
 def build_dapg(task: str, episodes: int = 5000, seed: int = 0, root=None, dapg_dir=None,
                deterministic: bool = False, workers: int | None = None, dataset_id: str | None = None,
                force: bool = False, reward: str = "d4rl", chunk_size: int = 50, progress: bool = True,
-               argv: list[str] | None = None) -> dict:
-    """Roll out the DAPG expert into a Minari dataset; returns a summary (path, stats, timings)."""
+               argv: list[str] | None = None, hold: DoorHold | None = None) -> dict:
+    """Roll out the DAPG expert into a Minari dataset; returns a summary (path, stats, timings). `hold` (door only):
+    the scripted holds of a named data arm (`data_collection.rollout.DoorHold`)."""
+    if hold is not None and task != "door":
+        raise UserError(f"holds exist for the door only (got task {task!r})")
     spec = adroit_spec(task)
-    dataset_id = dataset_id or dapg_dataset_id(task, deterministic, reward)
+    dataset_id = dataset_id or dapg_dataset_id(task, deterministic, reward, hold is not None)
     final = minari_io.dataset_path(root, dataset_id)
     policy = load_policy(task, dapg_dir) if not final.exists() or force else None
     partial = minari_io.partial_path(root, dataset_id)
     if final.exists() and not force:
-        done = _same_build(final, task, seed, episodes, deterministic, reward, dapg_dir)
+        done = _same_build(final, task, seed, episodes, deterministic, reward, dapg_dir, hold)
         if done is None:
             raise DatasetError(f"dataset {dataset_id} already exists at {final}; pass --force to overwrite it")
         remove_partial_dir(partial)  # a run killed after the final rename may have left it
         return {"dataset_id": dataset_id, "path": str(final), "stats": done["stats_d4rl_reward"], "unstable":
                 done.get("unstable_episodes", []), "collection_seconds": 0.0, "write_seconds": 0.0,
                 "chunks": {"reused": 0, "generated": 0}, "already_built": True}
-    cfg = RolloutConfig(task, seed, episodes, deterministic, policy.sha256, chunk_size)
+    cfg = RolloutConfig(task, seed, episodes, deterministic, policy.sha256, chunk_size, hold)
     workers = workers or os.cpu_count() or 1
     t0 = time.perf_counter()
     chunks = collect_chunks(cfg, policy, partial, workers=workers, progress=progress)
     t_collect = time.perf_counter() - t0
     stats = _Stats(spec)
     unstable: list[int] = []
+    hold_goals: list[float | None] = []
+    hold_steps: list[int] = []
 
     def batches():
         for (start, stop), path in zip(cfg.chunk_ranges(), chunks["paths"]):
@@ -159,6 +167,10 @@ def build_dapg(task: str, episodes: int = 5000, seed: int = 0, root=None, dapg_d
                 stats.add(ep["success"], spec.d4rl_reward(r, ep["observations"][1:]))
                 if ep["unstable"]:
                     unstable.append(start + j)
+                if hold is not None:
+                    g = float(ep["hold_goal_deg"])
+                    hold_goals.append(None if np.isnan(g) else round(g, 2))
+                    hold_steps.append(int(ep["hold_step"]))
                 buffers.append(minari_io.episode_buffer(ep, start + j, int(ep["episode_seeds"]), rewards))
             yield buffers
 
@@ -178,6 +190,8 @@ def build_dapg(task: str, episodes: int = 5000, seed: int = 0, root=None, dapg_d
             "stats_d4rl_reward": stats.summary("d4rl"),
             "unstable_episodes": unstable,  # MuJoCo reported NaN/huge qacc (and reset itself) in these
         })
+        if hold is not None:  # per episode: the hold's goal (None: a full swing) and its first held step (-1: none)
+            prov.update(hold=asdict(hold), hold_goals_deg=hold_goals, hold_steps=hold_steps)
         return {"dexbench_provenance": prov}
 
     t1 = time.perf_counter()
@@ -199,7 +213,8 @@ def build_dapg(task: str, episodes: int = 5000, seed: int = 0, root=None, dapg_d
         print(f"warning: MuJoCo went unstable in {len(unstable)} episodes (listed in the provenance)",
               file=sys.stderr)
     return {"dataset_id": dataset_id, "path": str(path), "stats": stats.summary("d4rl"), "unstable": unstable,
-            "collection_seconds": t_collect, "write_seconds": t_write, "chunks": chunks}
+            "collection_seconds": t_collect, "write_seconds": t_write, "chunks": chunks,
+            "hold_steps": hold_steps if hold is not None else None}
 
 
 def build_human(root=None, dapg_dir=None, dataset_id: str | None = None, force: bool = False,
@@ -311,6 +326,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--reward", default="d4rl", help="d4rl (D4RL-comparable, default) or env (raw v1 reward)")
     p.add_argument("--chunk-size", type=int, default=50, help="dapg: episodes per resumable chunk (default 50)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--hold-fraction", type=float, default=0.0,
+                   help="door, a named data arm: this share of the episodes stops the door at a drawn goal with a "
+                        "scripted hold (data_collection.rollout.DoorHold; default 0: none)")
+    p.add_argument("--hold-goals", type=float, nargs=2, default=(25.0, 85.0), metavar=("LO", "HI"),
+                   help="degrees: the hold goals' range (default 25 85)")
     return p
 
 
@@ -333,6 +353,12 @@ def _validate(a) -> None:
         raise UserError(f"unknown split {a.split!r}; valid: {', '.join(SPLITS)}")
     if a.source == "human" and a.task != "door":
         raise UserError("--source human exists for door only (the hand_dapg door teleoperation demos)")
+    if not 0.0 <= a.hold_fraction <= 1.0:
+        raise UserError(f"--hold-fraction must be in [0, 1] (got {a.hold_fraction})")
+    if a.hold_fraction and (a.task != "door" or a.source != "dapg"):
+        raise UserError("--hold-fraction exists for --task door --source dapg only")
+    if not 0.0 < a.hold_goals[0] <= a.hold_goals[1]:
+        raise UserError(f"--hold-goals must be 0 < LO <= HI degrees (got {a.hold_goals[0]} {a.hold_goals[1]})")
     if a.dapg_dir is not None and not Path(a.dapg_dir).is_dir():
         raise UserError(f"--dapg-dir {a.dapg_dir} is not a directory")
 
@@ -344,8 +370,9 @@ def main(argv: list[str] | None = None) -> int:
         a = _parser().parse_args(argv_list)
         _validate(a)
         if a.source == "dapg":
+            hold = DoorHold(a.hold_fraction, *a.hold_goals) if a.hold_fraction else None
             out = build_dapg(a.task, a.episodes, a.seed, a.out, a.dapg_dir, a.deterministic, a.workers,
-                             a.dataset_id, a.force, a.reward, a.chunk_size, not a.no_progress, full_cmd)
+                             a.dataset_id, a.force, a.reward, a.chunk_size, not a.no_progress, full_cmd, hold)
             s = out["stats"]
             verb = "already built (same settings):" if out.get("already_built") else "wrote"
             print(f"{verb} {out['dataset_id']} at {out['path']}: {s['n_episodes']} episodes, D4RL success "

@@ -35,6 +35,32 @@ def make_env(task: str, max_episode_steps: int | None = None):
     return gym.make(spec.env_id, max_episode_steps=max_episode_steps or spec.max_episode_steps)
 
 
+DOOR_HINGE_OBS = 28  # the door hinge angle's index in the door observation
+
+
+@dataclass(frozen=True)
+class DoorHold:
+    """Door episodes that stop short of the swing, a named data arm (not the paper's data): in a ``fraction`` of the
+    episodes a goal is drawn uniformly from [goal_lo_deg, goal_hi_deg], and from the step where hinge +
+    ``lead_steps`` x (its change over the last step) reaches goal - ``margin_deg`` the expert's last action is
+    repeated to the end (the scripted hold that stopped 9-10 of 10 expert doors within 10 degrees of goals 40 and
+    60 in results/lean/README.md section 6). The draws use their own generator, so the action noise of episode i
+    is the plain set's until its hold starts."""
+
+    fraction: float = 0.5
+    goal_lo_deg: float = 25.0
+    goal_hi_deg: float = 85.0
+    lead_steps: float = 20.0
+    margin_deg: float = 5.0
+
+    def draw(self, seed: int) -> float | None:
+        """The hold goal (radians) of the episode seeded `seed`, or None for a full swing."""
+        rng = np.random.default_rng([seed, 7919])
+        held = rng.random() < self.fraction
+        goal = np.radians(rng.uniform(self.goal_lo_deg, self.goal_hi_deg))
+        return float(goal) if held else None
+
+
 @dataclass(frozen=True)
 class RolloutConfig:
     task: str
@@ -43,6 +69,7 @@ class RolloutConfig:
     deterministic: bool
     policy_sha256: str
     chunk_size: int = 50
+    hold: DoorHold | None = None
 
     @property
     def spec(self) -> AdroitSpec:
@@ -54,6 +81,8 @@ class RolloutConfig:
 
         d = asdict(self)
         d.pop("n_episodes")
+        if d["hold"] is None:  # sets without holds keep the identity they had before holds existed
+            d.pop("hold")
         d.update(max_episode_steps=self.spec.max_episode_steps, env_id=self.spec.env_id,
                  mujoco=mujoco.__version__, chunk_format=CHUNK_FORMAT_VERSION)
         return d
@@ -66,9 +95,14 @@ def chunk_name(start: int, stop: int) -> str:
     return f"chunk_{start:07d}-{stop - 1:07d}.npz"
 
 
-def rollout_episode(env, policy, spec: AdroitSpec, seed: int, deterministic: bool) -> dict[str, np.ndarray]:
-    """One episode of `spec.max_episode_steps` steps. Actions are clipped to [-1,1] and stored as stepped."""
+def rollout_episode(env, policy, spec: AdroitSpec, seed: int, deterministic: bool,
+                    hold: DoorHold | None = None) -> dict[str, np.ndarray]:
+    """One episode of `spec.max_episode_steps` steps. Actions are clipped to [-1,1] and stored as stepped. With
+    `hold` (door only) the episode may stop the door short of its swing; its goal and first held step are returned
+    (NaN and -1 for a full swing)."""
     rng = np.random.default_rng(seed)
+    hold_goal = hold.draw(seed) if hold is not None else None
+    hold_step, prev_hinge = -1, 0.0
     obs, _ = env.reset(seed=seed)
     T = spec.max_episode_steps
     observations = np.empty((T + 1, spec.obs_dim))
@@ -80,8 +114,14 @@ def rollout_episode(env, policy, spec: AdroitSpec, seed: int, deterministic: boo
     for k, v in env_state(env, spec).items():
         states[k].append(v)
     for t in range(T):
-        raw = policy.mean_action(obs) if deterministic else policy.sample_action(obs, rng)
-        action = np.clip(raw, -1.0, 1.0).astype(np.float32)
+        if hold_goal is not None and hold_step < 0:
+            hinge = float(obs[DOOR_HINGE_OBS])
+            if t > 0 and hinge + hold.lead_steps * (hinge - prev_hinge) >= hold_goal - np.radians(hold.margin_deg):
+                hold_step = t
+            prev_hinge = hinge
+        if hold_step < 0:
+            raw = policy.mean_action(obs) if deterministic else policy.sample_action(obs, rng)
+            action = np.clip(raw, -1.0, 1.0).astype(np.float32)
         obs, reward, terminated, truncated, info = env.step(action)
         actions[t] = action
         observations[t + 1] = obs
@@ -95,6 +135,9 @@ def rollout_episode(env, policy, spec: AdroitSpec, seed: int, deterministic: boo
            # MuJoCo resets the simulation itself when it goes unstable (NaN/huge qacc): flag such episodes
            "unstable": np.bool_(_bad_qacc_count(env) > 0)}
     out.update({f"state/{k}": np.stack(v) for k, v in states.items()})
+    if hold is not None:  # only then, so a plain set's chunks stay as they were
+        out.update(hold_goal_deg=np.float64(np.nan if hold_goal is None else np.degrees(hold_goal)),
+                   hold_step=np.int64(hold_step))
     return out
 
 
@@ -116,7 +159,8 @@ def _init_worker(task: str, policy) -> None:
 
 def _rollout_chunk(cfg: RolloutConfig, start: int, stop: int, out_dir: str) -> tuple[int, int, str]:
     env, policy, spec = _WORKER["env"], _WORKER["policy"], _WORKER["spec"]
-    episodes = [rollout_episode(env, policy, spec, cfg.seed + i, cfg.deterministic) for i in range(start, stop)]
+    episodes = [rollout_episode(env, policy, spec, cfg.seed + i, cfg.deterministic, cfg.hold)
+                for i in range(start, stop)]
     arrays = {key: np.stack([ep[key] for ep in episodes]) for key in episodes[0]}
     arrays["episode_seeds"] = np.arange(cfg.seed + start, cfg.seed + stop, dtype=np.int64)
     final = Path(out_dir) / chunk_name(start, stop)

@@ -195,3 +195,15 @@ def test_a_generated_set_keeps_its_identity_under_other_cpu_kernels(tmp_path):
     del meta["dexbench_provenance"]["generator"]  # not generated here: identified by its content
     (b / "metadata.json").write_text(json.dumps(meta))
     assert dataset_digest(b) == dataset_digest(b, content=True) and (b / DIGEST_CACHE).is_file()
+
+
+@needs_dapg
+def test_a_local_data_source_names_one_set_of_the_env(root):
+    from bench.data import is_data_source
+
+    b = training_episodes("door_open90", root=root, source="local:dexbench/door/dapg-expert-v0")
+    assert b.dataset_id == "dexbench/door/dapg-expert-v0"
+    assert b.dataset_hash == training_episodes("door_open90", root=root, source="dapg").dataset_hash
+    with pytest.raises(DataError, match="dexbench/door/no-such-v0.*is not in"):
+        training_episodes("door_open90", root=root, source="local:dexbench/door/no-such-v0")
+    assert is_data_source("local:x/y-v0") and not is_data_source("local:") and not is_data_source("d4rl")

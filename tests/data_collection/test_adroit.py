@@ -262,6 +262,9 @@ def _cli(*args, env_extra=None):
     (["--task", "door", "--source", "youtube"], "valid sources"),
     (["--task", "hammer", "--source", "human"], "door only"),
     (["--task", "door", "--source", "minari", "--split", "expert"], "minari download D4RL/door/expert-v2"),
+    (["--task", "pen", "--hold-fraction", "0.5"], "--task door --source dapg only"),
+    (["--task", "door", "--hold-fraction", "1.5"], "--hold-fraction must be in [0, 1]"),
+    (["--task", "door", "--hold-fraction", "0.5", "--hold-goals", "60", "40"], "0 < LO <= HI"),
 ])
 def test_cli_user_errors_are_one_line(tmp_path, args, needle):
     proc = _cli(*args, "--out", str(tmp_path))
@@ -288,3 +291,36 @@ def test_cli_writes_dataset(tmp_path):
     prov = meta["dexbench_provenance"]
     assert prov["command_line"].startswith("python -m data_collection.adroit --task door")
     assert prov["stats_d4rl_reward"]["success_rate_d4rl_rule"] == 1.0
+
+
+@needs_data
+def test_door_holds_stop_the_door_short_and_are_recorded(tmp_path):
+    from data_collection.rollout import DoorHold
+
+    hold = DoorHold(fraction=0.75, goal_lo_deg=40.0, goal_hi_deg=60.0)
+    out = adroit.build_dapg("door", episodes=8, seed=0, root=tmp_path, dapg_dir=DAPG_DIR, workers=1, chunk_size=8,
+                            progress=False, hold=hold)
+    assert out["dataset_id"] == "dexbench/door/dapg-expert-hold-v0"
+    prov = json.loads((Path(out["path"]) / "data" / "metadata.json").read_text())["dexbench_provenance"]
+    goals, steps = prov["hold_goals_deg"], prov["hold_steps"]
+    assert prov["hold"]["fraction"] == 0.75 and len(goals) == len(steps) == 8
+    assert goals == [None if hold.draw(i) is None else round(np.degrees(hold.draw(i)), 2) for i in range(8)]
+    ds = minari_io.load_local(out["dataset_id"], tmp_path)
+    plain = adroit.build_dapg("door", episodes=8, seed=0, root=tmp_path, dapg_dir=DAPG_DIR, workers=1,
+                              chunk_size=8, progress=False)
+    plain_ds = minari_io.load_local(plain["dataset_id"], tmp_path)
+    for i, (g, s) in enumerate(zip(goals, steps)):
+        ep, ref = ds[i], plain_ds[i]
+        if g is None:  # a full swing is the plain set's episode
+            assert s == -1 and np.array_equal(ep.actions, ref.actions)
+            continue
+        assert s > 0 and np.array_equal(ep.actions[:s], ref.actions[:s])  # the same expert until the hold
+        assert (ep.actions[s:] == ep.actions[s - 1]).all()  # then its last action, repeated
+        assert np.degrees(ep.observations[-1, 28]) < 75.0  # the door stops short of the swing (about 88)
+    assert sum(g is not None for g in goals) >= 4
+    again = adroit.build_dapg("door", episodes=8, seed=0, root=tmp_path, dapg_dir=DAPG_DIR, progress=False,
+                              hold=hold)
+    assert again.get("already_built")
+    with pytest.raises(DatasetError, match="already exists"):
+        adroit.build_dapg("door", episodes=8, seed=0, root=tmp_path, dapg_dir=DAPG_DIR, progress=False,
+                          hold=DoorHold(fraction=0.5), dataset_id=out["dataset_id"])
