@@ -221,10 +221,10 @@ class OracleInpaint:
         self._obs = self._goal = self._prev_hinge = self._fired = self._last_action = self._rate = None
         self.trigger_plans: list[int | None] = []  # per episode, over every batch: the plan the trigger fired at
         self.trigger_hinge_deg: list[float | None] = []  # and the observed hinge then
-        # per plan after the trigger: mean over its first 8 transitions of (the learned dynamics' next hinge from the
-        # planned state and action) - (the planned next hinge), degrees: > 0 when the plan's actions would open the
-        # door further than its states say
-        self.dynamics_gap_deg: list[float] = []
+        # per plan after the trigger, over its first 8 transitions, degrees: the hinge rise the plan's states promise
+        # and the rise its actions give under the learned dynamics (the sum of T(s_k, a_k)'s hinge increments over
+        # the planned s_k), and whether the observed door was moving then (>= 0.5 degrees per step)
+        self.dynamics_rows: list[tuple[bool, float, float]] = []
         self._start = 0
         self._plans = 0
         planner.diffusion.sample = self._wrapped_sample
@@ -311,19 +311,24 @@ class OracleInpaint:
         n_exec = min(self.every, out.actions.shape[1])
         self._last_action = out.actions[:, n_exec - 1].detach().to("cpu", torch.float32)
         if getattr(self.pl, "dynamics", None) is not None and self._fired is not None and self._fired.any():
-            gap = self._dynamics_gap(out.states, out.actions)
-            self.dynamics_gap_deg += [round(float(gap[b]), 3) for b in torch.nonzero(self._fired).flatten().tolist()]
+            planned, acted = self._rises(out.states, out.actions)
+            moving = self._rate >= math.radians(0.5)
+            self.dynamics_rows += [(bool(moving[b]), round(float(planned[b]), 3), round(float(acted[b]), 3))
+                                   for b in torch.nonzero(self._fired).flatten().tolist()]
         return out
 
     @torch.no_grad()
-    def _dynamics_gap(self, states, actions, n: int = 8) -> torch.Tensor:
+    def _rises(self, states, actions, n: int = 8) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per plan, degrees over its first `n` transitions: the planned hinge rise, and the rise of the learned
+        dynamics' one-step hinge predictions from the planned states and actions."""
         pl = self.pl
         sn = pl.state_normalizer.normalize(states[:, : n + 1].float())
         an = pl.action_normalizer.normalize(actions[:, :n].float())
         b, h, d = sn.shape
         pred = pl.dynamics(sn[:, :-1].reshape(-1, d), an[:, : h - 1].reshape(-1, an.shape[-1])).reshape(b, h - 1, d)
         pred_hinge = pl.state_normalizer.unnormalize(pred)[..., OBS_HINGE]
-        return torch.rad2deg(pred_hinge - states[:, 1 : n + 1, OBS_HINGE].float()).mean(1)
+        hinge = states[:, :h, OBS_HINGE].float()
+        return torch.rad2deg(hinge[:, -1] - hinge[:, 0]), torch.rad2deg((pred_hinge - hinge[:, :-1]).sum(1))
 
     def __getattr__(self, name):
         return getattr(self.pl, name)
@@ -336,6 +341,18 @@ def _spread(v: list) -> dict | None:
     q = np.percentile(v, [25, 50, 75])
     return {"mean": round(float(np.mean(v)), 3), "q25": round(float(q[0]), 3), "median": round(float(q[1]), 3),
             "q75": round(float(q[2]), 3), "n": len(v)}
+
+
+def _rises_summary(rows: list) -> dict:
+    """`OracleInpaint.dynamics_rows` summarised for the plans made while the door moved and for all of them: the
+    planned hinge rise over the first 8 transitions, the learned dynamics' rise from the planned actions, and
+    their difference (> 0: the actions would open the door further than the plan's states say)."""
+    out = {}
+    for name, keep in (("door_moving", lambda r: r[0]), ("all", lambda r: True)):
+        sel = [r for r in rows if keep(r)]
+        out[name] = {"planned": _spread([r[1] for r in sel]), "dynamics": _spread([r[2] for r in sel]),
+                     "dynamics_minus_planned": _spread([r[2] - r[1] for r in sel])}
+    return out
 
 
 def reached_summary(episodes, goal_deg: float, tol_deg: float = 2.0) -> dict:
@@ -372,7 +389,7 @@ def oracle(preset: str, data_source: str, mode: str, goals, tries: int, seeds: i
                                 "triggered": sum(t is not None for t in wrapped.trigger_plans),
                                 "trigger_hinge_deg": wrapped.trigger_hinge_deg,
                                 "wall_s": round(time.perf_counter() - t0, 1),
-                                "dynamics_gap_deg": _spread(wrapped.dynamics_gap_deg),
+                                "dynamics_rises_deg": _rises_summary(wrapped.dynamics_rows),
                                 "episodes": [{k: e[k] for k in ("seed", "success", "final_goal_quantity",
                                                                 "goal_trace")} for e in eps]}
         print(f"oracle {mode} open {g}: success {res.summary['success_mean']:.2f}, median final hinge "

@@ -86,7 +86,9 @@ def test_ramp_mode_keeps_the_doors_speed_until_the_goal_then_holds(planner):
     out = _plan(w, [22.0, 0.0])  # episode 0: 6 degrees a step, 22 + 2 x 6 >= 28 fires; episode 1 never fires
     w.unwrap()
     assert w.trigger_plans == [1, None]
-    assert len(w.dynamics_gap_deg) == 1 and math.isfinite(w.dynamics_gap_deg[0])  # the fired episode's plan only
+    [(moving, planned, acted)] = w.dynamics_rows  # the fired episode's plan only
+    assert moving and math.isfinite(acted)
+    assert planned == pytest.approx(min(30.0, 22.0 + 6.0 * 7) - 22.0, abs=1e-3)  # its first 8 transitions
     expect = [min(30.0, 22.0 + 6.0 * k) for k in range(1, out.states.shape[1])]
     got = [math.degrees(float(v)) for v in out.states[0, 1:, OBS_HINGE]]
     assert got == pytest.approx(expect, abs=1e-3)
