@@ -1,4 +1,4 @@
-"""The door oracle's plan wrapper (bench.diagnostics.guidance.OracleInpaint) on a real smoke DexHandDiff model:
+"""The door oracle's plan wrapper (bench.diagnostics.door_oracle.OracleInpaint) on a real smoke DexHandDiff model:
 the trigger (margin, look-ahead on the hinge's rate, latched per episode) and what each mode pins."""
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ def _plan(wrapped, hinges_deg, goal_deg=30.0, seed=0):
 
 
 def test_actions_mode_holds_the_last_executed_action_after_the_trigger(planner):
-    from bench.diagnostics.guidance import OracleInpaint
+    from bench.diagnostics.door_oracle import OracleInpaint
 
     w = OracleInpaint(planner, "actions", margin_deg=2.0, replan_every=1)
     w.reset()
@@ -53,7 +53,7 @@ def test_actions_mode_holds_the_last_executed_action_after_the_trigger(planner):
 
 
 def test_the_trigger_looks_ahead_and_stays_fired(planner):
-    from bench.diagnostics.guidance import OracleInpaint
+    from bench.diagnostics.door_oracle import OracleInpaint
     from bench.tasks.door import OBS_HINGE
 
     wrappers = []
@@ -77,7 +77,7 @@ def test_the_trigger_looks_ahead_and_stays_fired(planner):
 
 
 def test_ramp_mode_keeps_the_doors_speed_until_the_goal_then_holds(planner):
-    from bench.diagnostics.guidance import OracleInpaint
+    from bench.diagnostics.door_oracle import OracleInpaint
     from bench.tasks.door import OBS_HINGE
 
     w = OracleInpaint(planner, "ramp", margin_deg=2.0, lead_steps=2.0, replan_every=1)
@@ -95,7 +95,7 @@ def test_ramp_mode_keeps_the_doors_speed_until_the_goal_then_holds(planner):
 
 
 def test_ramp_door_mode_pins_a_consistent_door(planner):
-    from bench.diagnostics.guidance import FIELDS, OracleInpaint
+    from bench.diagnostics.door_oracle import FIELDS, OracleInpaint
     from bench.tasks.door import OBS_HINGE, angle_encodings
 
     w = OracleInpaint(planner, "ramp_door", margin_deg=2.0, lead_steps=2.0, replan_every=1)
