@@ -44,9 +44,9 @@ class DoorHold:
     episodes a goal is drawn uniformly from [goal_lo_deg, goal_hi_deg], and from the step where hinge +
     ``lead_steps`` x (its change over the last step) reaches goal - ``margin_deg`` the expert's last action is
     repeated to the end (the scripted hold that stopped 9-10 of 10 of the expert's mean-action doors within 10
-    degrees of goals 40 and 60 in results/lean/README.md section 6; with sampled actions the 5 held doors of an 8-episode
-    check ended between 4 degrees short of their goal and 14 past it). The draws use their own generator, so the action noise of episode i
-    is the plain set's until its hold starts."""
+    degrees of goals 40 and 60 in results/lean/README.md section 6; with sampled actions the 5 held doors of an
+    8-episode check ended between 4 degrees short of their goal and 14 past it). The draws use their own
+    generator, so the action noise of episode i is the plain set's until its hold starts."""
 
     fraction: float = 0.5
     goal_lo_deg: float = 25.0
