@@ -196,12 +196,13 @@ def _load_dataset(task, source: str, root, dataset_id: str | None = None):
         raise _unreadable(task, root, e) from None
 
 
+DATA_SOURCES = ("auto", "dapg", "minari")  # bench.run keeps a copy, to stay torch-free at import (tested)
 LOCAL_SOURCE = "local:"  # data source "local:<dataset id>": that local set of the task's env (a named data arm)
 
 
 def is_data_source(source: str) -> bool:
-    """Whether `source` names a data source: auto, dapg, minari, or local:<dataset id>."""
-    return source in ("auto", "dapg", "minari") or (source.startswith(LOCAL_SOURCE) and len(source) > len(LOCAL_SOURCE))
+    """Whether `source` names a data source: one of DATA_SOURCES, or local:<dataset id>."""
+    return source in DATA_SOURCES or (source.startswith(LOCAL_SOURCE) and len(source) > len(LOCAL_SOURCE))
 
 
 def _open_dataset(task, source: str, root):

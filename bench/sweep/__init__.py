@@ -297,10 +297,11 @@ def main(argv=None) -> int:
         tables = [restrict(t, methods, tasks) for t in tables]
         if not any(t.entries for t in tables):
             raise SweepError("--methods / --tasks leave no entries in the chosen tables")
-        from bench.data import is_data_source
+        from bench.data import DATA_SOURCES, is_data_source
 
         if not is_data_source(a.data_source):
-            raise SweepError(f"unknown data source {a.data_source!r}; valid: auto, dapg, minari, local:DATASET_ID")
+            raise SweepError(f"unknown data source {a.data_source!r}; valid: {', '.join(DATA_SOURCES)}, "
+                             "local:DATASET_ID")
         if a.threads <= 0:
             raise SweepError("--threads must be positive")
         if a.device not in ("cpu", "cuda"):

@@ -207,3 +207,7 @@ def test_a_local_data_source_names_one_set_of_the_env(root):
     with pytest.raises(DataError, match="dexbench/door/no-such-v0.*is not in"):
         training_episodes("door_open90", root=root, source="local:dexbench/door/no-such-v0")
     assert is_data_source("local:x/y-v0") and not is_data_source("local:") and not is_data_source("d4rl")
+    import bench.data
+    import bench.run
+
+    assert bench.run.DATA_SOURCES == bench.data.DATA_SOURCES
