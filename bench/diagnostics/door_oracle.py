@@ -111,37 +111,35 @@ class OracleInpaint:
                 for b in torch.nonzero(fired).flatten().tolist():
                     mask[b, :, : pl.action_dim] = True
                     values[b, :, : pl.action_dim] = an[b]
-        elif fired.any() and self.mode in ("ramp", "ramp_door"):
-            goal = self._goal[:, :1]
-            steps = torch.arange(horizon, dtype=torch.float32)[None]
-            hinge = torch.minimum(goal, self._obs[:, OBS_HINGE, None] + steps * self._rate.clamp(min=0)[:, None])
-            target = self._obs[:, None].repeat(1, horizon, 1)
-            target[..., OBS_HINGE] = torch.maximum(hinge, self._obs[:, OBS_HINGE, None])  # never below the door
-            dims = [OBS_HINGE]
-            if self.mode == "ramp_door":
-                target = angle_encodings(target, self._obs)
-                dims = [d for n in ("latch", "hinge", "handle", "open_flag") for d in range(*FIELDS[n])]
+        elif fired.any():
+            target, dims = self._pinned_states(horizon)
             tn = pl.state_normalizer.normalize(target.to(device))
             cols = [pl.state_slice.start + d for d in dims]
             for b in torch.nonzero(fired).flatten().tolist():
                 mask[b, 1:, cols] = True
                 values[b, 1:, cols] = tn[b, 1:][:, dims]
-        elif fired.any():
-            target = self._obs.clone()
-            target[:, OBS_HINGE] = self._goal[:, 0]
-            tn = pl.state_normalizer.normalize(target.to(device))
-            if self.mode == "hinge":
-                dims = [OBS_HINGE]
-            elif self.mode == "encodings":
-                dims = [OBS_HINGE] + [d for n in ("latch", "handle", "palm_minus_handle", "open_flag")
-                                      for d in range(*FIELDS[n])]
-            else:
-                dims = list(range(pl.state_dim))
-            cols = [pl.state_slice.start + d for d in dims]
-            for b in torch.nonzero(fired).flatten().tolist():
-                mask[b, 1:, cols] = True
-                values[b, 1:, cols] = tn[b, dims]
         return self._sample(batch_size, horizon, inpaint=Inpaint(mask, values), **kw)
+
+    def _pinned_states(self, horizon: int) -> tuple[torch.Tensor, list[int]]:
+        """The planned states this mode pins (B, horizon, S), physical units, and which state dims it pins."""
+        def dims_of(*names):
+            return [d for n in names for d in range(*FIELDS[n])]
+
+        target = self._obs[:, None].repeat(1, horizon, 1)
+        if self.mode in ("ramp", "ramp_door"):
+            steps = torch.arange(horizon, dtype=torch.float32)[None]
+            ramp = self._obs[:, OBS_HINGE, None] + steps * self._rate.clamp(min=0)[:, None]
+            hinge = torch.minimum(self._goal[:, :1], ramp)
+            target[..., OBS_HINGE] = torch.maximum(hinge, self._obs[:, OBS_HINGE, None])  # never below the door
+            if self.mode == "ramp":
+                return target, [OBS_HINGE]
+            return angle_encodings(target, self._obs), dims_of("latch", "hinge", "handle", "open_flag")
+        target[..., OBS_HINGE] = self._goal[:, :1]
+        if self.mode == "hinge":
+            return target, [OBS_HINGE]
+        if self.mode == "encodings":
+            return target, [OBS_HINGE] + dims_of("latch", "handle", "palm_minus_handle", "open_flag")
+        return target, list(range(self.pl.state_dim))  # freeze
 
     def plan(self, obs, goal, **kw):
         self._obs, self._goal = torch.as_tensor(obs, dtype=torch.float32), torch.as_tensor(goal, dtype=torch.float32)
